@@ -1,0 +1,1 @@
+"""One module per device and wire format. No Qt, no fusion."""

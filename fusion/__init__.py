@@ -1,0 +1,1 @@
+"""Pure computation on arrays: polarization, calibration, projection, fusion, metrics."""
