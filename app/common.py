@@ -62,3 +62,20 @@ def emit(args: argparse.Namespace, payload: dict[str, Any], text: str | None = N
         for key, value in payload.items():
             sys.stdout.write(f"{key}: {to_json(value, indent=None)}\n")
     sys.stdout.flush()
+
+
+def group(
+    sub: argparse._SubParsersAction, name: str, *, help: str, common: argparse.ArgumentParser
+) -> argparse._SubParsersAction:
+    """The verbs of command group ``name`` (``polarfuse sim …``), created on first use.
+
+    Several command modules may add verbs to one group (the sim bench and the simulated
+    controller both live under ``sim``), so the group is looked up before it is made.
+    """
+    parser = sub.choices.get(name)
+    if parser is None:
+        parser = sub.add_parser(name, help=help, description=help, parents=[common])
+        verbs = parser.add_subparsers(dest="verb", metavar="<verb>")
+        parser.set_defaults(_verbs=verbs)
+        parser.set_defaults(func=lambda args, _p=parser: _p.print_help() or EXIT_USAGE)
+    return parser.get_default("_verbs")
