@@ -1,0 +1,378 @@
+"""UDP datagrams to and from capture files: classic pcap written and read by hand, pcapng read.
+
+Why by hand (``shared/specs/host-stack.md`` §2): a hand reader is 4–5× faster than dpkt and keeps
+nanosecond timestamps exact as integers; dpkt's and scapy's writers lose nanoseconds with float
+timestamps or misplace the header. pcapng (Wireshark's default save format) is read block by block
+with dpkt's block parsers, keeping the interface's ``if_tsresol`` exact as well.
+
+Files written here are classic nanosecond pcap (magic ``0xA1B23C4D``), LINKTYPE_ETHERNET, snaplen
+262144, each record a synthesised Ethernet + IPv4 + UDP frame around the payload, so Wireshark,
+tcpdump and the vendor's viewer open them. Each record goes to the OS in one ``write`` call, so a
+crash leaves every packet already written readable; a reader meeting a torn last record stops there.
+
+Reading understands Ethernet (with any number of 802.1Q/802.1ad VLAN tags), Linux cooked capture
+(SLL and SLL2), raw IPv4 and BSD loopback link types. Frames that are not IPv4/UDP, later IP
+fragments and other ports are skipped.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import logging
+import os
+import struct
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO
+
+log = logging.getLogger(__name__)
+
+# Device defaults (shared/specs/ml30s.md §1): the ML-30S sends from 192.168.10.108 to the limited
+# broadcast address on port 2368; its source port is not fixed, 2368 is the one old firmware used.
+DEFAULT_SRC: tuple[str, int] = ("192.168.10.108", 2368)
+DEFAULT_DST: tuple[str, int] = ("255.255.255.255", 2368)
+
+MAGIC_US = 0xA1B2C3D4
+MAGIC_NS = 0xA1B23C4D
+PCAPNG_SHB = 0x0A0D0D0A
+SNAPLEN = 262144
+
+LINKTYPE_NULL = 0
+LINKTYPE_ETHERNET = 1
+LINKTYPE_RAW = 101
+LINKTYPE_LINUX_SLL = 113
+LINKTYPE_IPV4 = 228
+LINKTYPE_LINUX_SLL2 = 276
+# DLT_RAW is 12 or 14 on some BSDs; libpcap maps both to raw IP in files from those systems.
+_RAW_LINKTYPES = {LINKTYPE_RAW, LINKTYPE_IPV4, 12, 14}
+
+ETHERTYPE_IPV4 = 0x0800
+_VLAN_ETHERTYPES = {0x8100, 0x88A8, 0x9100}
+IPPROTO_UDP = 17
+
+_ETH_HDR = 14
+_IP_HDR = 20
+_UDP_HDR = 8
+_MAX_UDP_PAYLOAD = 65535 - _IP_HDR - _UDP_HDR
+
+
+@dataclass(frozen=True)
+class UdpDatagram:
+    """One UDP datagram as captured.
+
+    t_ns : capture time, host wall clock, ns.
+    src, dst : (IPv4 dotted quad, port).
+    payload : the UDP payload, as many bytes as the capture holds.
+    """
+
+    t_ns: int
+    src: tuple[str, int]
+    dst: tuple[str, int]
+    payload: bytes
+
+
+# --------------------------------------------------------------------------------------- writing
+
+
+def _mac_for(ip: ipaddress.IPv4Address, *, is_dst: bool) -> bytes:
+    """A plausible MAC: broadcast and multicast as the wire would carry them, else derived."""
+    if is_dst and (ip.is_multicast):
+        return bytes((0x01, 0x00, 0x5E, ip.packed[1] & 0x7F, ip.packed[2], ip.packed[3]))
+    if is_dst and (ip == ipaddress.IPv4Address("255.255.255.255") or ip.packed[3] == 255):
+        return b"\xff" * 6
+    # Locally administered unicast address carrying the IPv4 address, so hosts stay apart.
+    return b"\x02\x00" + ip.packed
+
+
+def _ip_checksum(header: bytes) -> int:
+    words = struct.unpack("!10H", header)
+    total = sum(words)
+    while total >> 16:
+        total = (total & 0xFFFF) + (total >> 16)
+    return (~total) & 0xFFFF
+
+
+def _endpoint(value: tuple[str, int], name: str) -> tuple[ipaddress.IPv4Address, int]:
+    try:
+        ip = ipaddress.IPv4Address(value[0])
+        port = int(value[1])
+    except (ValueError, TypeError, IndexError) as exc:
+        raise ValueError(f"{name}={value!r}: expected (IPv4 dotted quad, port)") from exc
+    if not 0 <= port <= 0xFFFF:
+        raise ValueError(f"{name}={value!r}: port must be 0..65535")
+    return ip, port
+
+
+class PcapWriter:
+    """Classic nanosecond pcap of UDP datagrams, written incrementally.
+
+    Parameters
+    ----------
+    path : file to create (truncated if it exists).
+
+    Each :meth:`write_udp` hands one complete record to the OS, so everything written survives
+    the process dying. :meth:`flush` additionally asks the OS to put it on the disk (``fsync``).
+    Use as a context manager or call :meth:`close`.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        self._f: BinaryIO | None = open(self.path, "wb", buffering=0)  # noqa: SIM115
+        self._ip_id = 0
+        self.packets = 0
+        self._write(struct.pack("<IHHiIII", MAGIC_NS, 2, 4, 0, 0, SNAPLEN, LINKTYPE_ETHERNET))
+
+    def _write(self, data: bytes) -> None:
+        if self._f is None:
+            raise ValueError(f"{self.path}: pcap writer is closed")
+        view = memoryview(data)
+        while view:
+            # An unbuffered write may be partial (signals, full pipes); finish the record.
+            n = self._f.write(view)
+            view = view[n or 0 :]
+
+    def write_udp(
+        self,
+        payload: bytes,
+        t_ns: int,
+        *,
+        src: tuple[str, int] = DEFAULT_SRC,
+        dst: tuple[str, int] = DEFAULT_DST,
+    ) -> None:
+        """Append one datagram captured at host time ``t_ns`` (ns since the Unix epoch)."""
+        if len(payload) > _MAX_UDP_PAYLOAD:
+            raise ValueError(f"payload of {len(payload)} B exceeds the UDP maximum")
+        if t_ns < 0:
+            raise ValueError(f"t_ns={t_ns}: must be >= 0")
+        src_ip, src_port = _endpoint(src, "src")
+        dst_ip, dst_port = _endpoint(dst, "dst")
+        udp_len = _UDP_HDR + len(payload)
+        ip_len = _IP_HDR + udp_len
+        self._ip_id = (self._ip_id + 1) & 0xFFFF
+        ip = bytearray(
+            struct.pack(
+                "!BBHHHBBH4s4s",
+                0x45, 0, ip_len, self._ip_id, 0x4000, 64, IPPROTO_UDP, 0,
+                src_ip.packed, dst_ip.packed,
+            )
+        )  # fmt: skip
+        struct.pack_into("!H", ip, 10, _ip_checksum(bytes(ip)))
+        eth = _mac_for(dst_ip, is_dst=True) + _mac_for(src_ip, is_dst=False)
+        eth += struct.pack("!H", ETHERTYPE_IPV4)
+        # UDP checksum 0 = "not computed", allowed over IPv4; Wireshark shows it as absent.
+        udp = struct.pack("!HHHH", src_port, dst_port, udp_len, 0)
+        frame_len = _ETH_HDR + ip_len
+        sec, nsec = divmod(int(t_ns), 1_000_000_000)
+        rec = struct.pack("<IIII", sec, nsec, frame_len, frame_len)
+        self._write(b"".join((rec, eth, ip, udp, payload)))
+        self.packets += 1
+
+    def flush(self) -> None:
+        """Ask the OS to commit what was written to the disk."""
+        if self._f is not None:
+            self._f.flush()
+            os.fsync(self._f.fileno())
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+
+    def __enter__(self) -> PcapWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------------------- reading
+
+
+def _ip_offset(linktype: int, frame: bytes) -> int | None:
+    """Offset of the IPv4 header in a link-layer frame, or None when it carries no IPv4."""
+    if linktype == LINKTYPE_ETHERNET:
+        off, etype = 12, -1
+        while len(frame) >= off + 2:
+            etype = int.from_bytes(frame[off : off + 2], "big")
+            if etype not in _VLAN_ETHERTYPES:
+                break
+            off += 4  # a VLAN tag: TPID already read, 2 bytes TCI, then the next EtherType
+        return off + 2 if etype == ETHERTYPE_IPV4 else None
+    if linktype == LINKTYPE_LINUX_SLL:
+        if len(frame) < 16:
+            return None
+        return 16 if int.from_bytes(frame[14:16], "big") == ETHERTYPE_IPV4 else None
+    if linktype == LINKTYPE_LINUX_SLL2:
+        if len(frame) < 20:
+            return None
+        return 20 if int.from_bytes(frame[0:2], "big") == ETHERTYPE_IPV4 else None
+    if linktype in _RAW_LINKTYPES:
+        return 0
+    if linktype == LINKTYPE_NULL:
+        if len(frame) < 4:
+            return None
+        # The address family is in the writer's byte order; AF_INET is 2 everywhere.
+        family = int.from_bytes(frame[0:4], "little")
+        family = family if family < 0x10000 else int.from_bytes(frame[0:4], "big")
+        return 4 if family == 2 else None
+    return None
+
+
+def _udp_from_frame(linktype: int, frame: bytes, t_ns: int, port: int | None) -> UdpDatagram | None:
+    off = _ip_offset(linktype, frame)
+    if off is None or len(frame) < off + _IP_HDR:
+        return None
+    vihl = frame[off]
+    ihl = (vihl & 0x0F) * 4
+    if vihl >> 4 != 4 or ihl < _IP_HDR or frame[off + 9] != IPPROTO_UDP:
+        return None
+    frag = int.from_bytes(frame[off + 6 : off + 8], "big")
+    if frag & 0x3FFF:
+        # A fragment (more-fragments set or non-zero offset): ML-30S datagrams are never
+        # fragmented, and reassembly is not worth its weight here.
+        return None
+    u = off + ihl
+    if len(frame) < u + _UDP_HDR:
+        return None
+    sport, dport, ulen = struct.unpack_from("!HHH", frame, u)
+    if port is not None and dport != port:
+        return None
+    end = u + ulen if ulen >= _UDP_HDR else len(frame)
+    src = (str(ipaddress.IPv4Address(frame[off + 12 : off + 16])), sport)
+    dst = (str(ipaddress.IPv4Address(frame[off + 16 : off + 20])), dport)
+    # Keep only what the capture holds (snaplen may have cut it); Ethernet padding is dropped.
+    return UdpDatagram(t_ns, src, dst, bytes(frame[u + _UDP_HDR : end]))
+
+
+def _read_classic(f: BinaryIO, head: bytes, name: str) -> Iterator[tuple[int, int, bytes]]:
+    magic_le = int.from_bytes(head[:4], "little")
+    if magic_le in (MAGIC_US, MAGIC_NS):
+        endian = "<"
+        magic = magic_le
+    else:
+        endian = ">"
+        magic = int.from_bytes(head[:4], "big")
+    scale = 1 if magic == MAGIC_NS else 1000
+    rest = f.read(20)
+    if len(rest) < 20:
+        raise ValueError(f"{name}: truncated pcap header")
+    _vmaj, _vmin, _zone, _sig, _snap, network = struct.unpack(endian + "HHiIII", rest)
+    # The top bits of the link type field carry FCS information (pcap-linktype(7)).
+    linktype = network & 0x0FFFFFFF
+    rec = struct.Struct(endian + "IIII")
+    n = 0
+    while True:
+        hdr = f.read(16)
+        if len(hdr) < 16:
+            if hdr:
+                log.warning("%s: torn record header after %d packets; stopping there", name, n)
+            return
+        sec, frac, incl, _orig = rec.unpack(hdr)
+        if incl > SNAPLEN * 4:
+            raise ValueError(f"{name}: record {n} claims {incl} bytes; file is corrupt")
+        data = f.read(incl)
+        if len(data) < incl:
+            log.warning(
+                "%s: torn record %d (%d of %d bytes); stopping there", name, n, len(data), incl
+            )
+            return
+        n += 1
+        yield linktype, sec * 1_000_000_000 + frac * scale, data
+
+
+def _read_pcapng(f: BinaryIO, name: str) -> Iterator[tuple[int, int, bytes]]:
+    import dpkt.pcapng as ng
+
+    # Interfaces are numbered per section; each has its own link type and tick length.
+    ifaces: list[tuple[int, int, int]] = []  # (linktype, ticks per second, offset s)
+    le = True
+    while True:
+        head = f.read(8)
+        if len(head) < 8:
+            return
+        btype_le = int.from_bytes(head[:4], "little")
+        if btype_le == PCAPNG_SHB:
+            bom = f.read(4)
+            le = bom == b"\x4d\x3c\x2b\x1a"
+            blen = int.from_bytes(head[4:8], "little" if le else "big")
+            f.read(blen - 12)  # the rest of the section header: options only
+            ifaces = []
+            continue
+        btype, blen = struct.unpack(("<" if le else ">") + "II", head)
+        if blen < 12:
+            raise ValueError(f"{name}: pcapng block of length {blen} is corrupt")
+        body = f.read(blen - 8)
+        if len(body) < blen - 8:
+            log.warning("%s: torn pcapng block; stopping there", name)
+            return
+        buf = head + body
+        if btype == ng.PCAPNG_BT_IDB:
+            idb = ng.InterfaceDescriptionBlockLE(buf) if le else ng.InterfaceDescriptionBlock(buf)
+            tps, tsoff = 1_000_000, 0
+            for opt in idb.opts:
+                if opt.code == ng.PCAPNG_OPT_IF_TSRESOL:
+                    v = opt.data[0]
+                    tps = 2 ** (v & 0x7F) if v & 0x80 else 10 ** (v & 0x7F)
+                elif opt.code == ng.PCAPNG_OPT_IF_TSOFFSET:
+                    tsoff = struct.unpack(("<" if le else ">") + "q", opt.data[:8])[0]
+            ifaces.append((idb.linktype, tps, tsoff))
+        elif btype == ng.PCAPNG_BT_EPB:
+            epb = ng.EnhancedPacketBlockLE(buf) if le else ng.EnhancedPacketBlock(buf)
+            if epb.iface_id >= len(ifaces):
+                raise ValueError(f"{name}: packet on undeclared interface {epb.iface_id}")
+            linktype, tps, tsoff = ifaces[epb.iface_id]
+            ticks = (epb.ts_high << 32) | epb.ts_low
+            t_ns = tsoff * 1_000_000_000 + ticks * 1_000_000_000 // tps
+            yield linktype, t_ns, bytes(epb.pkt_data)
+        elif btype == ng.PCAPNG_BT_SPB and ifaces:
+            # Simple packet blocks carry no timestamp; the first interface applies.
+            plen = struct.unpack(("<" if le else ">") + "I", body[:4])[0]
+            yield ifaces[0][0], 0, bytes(body[4 : 4 + plen])
+
+
+def read_frames(path: str | os.PathLike[str]) -> Iterator[tuple[int, int, bytes]]:
+    """Every link-layer record of a pcap or pcapng file.
+
+    Yields
+    ------
+    (linktype, t_ns, frame) : the record's link type, capture time in ns, and its bytes.
+
+    Raises
+    ------
+    ValueError : the file is neither pcap nor pcapng (the message names it).
+    FileNotFoundError : no such file.
+    """
+    name = str(path)
+    with open(path, "rb", buffering=1 << 20) as f:
+        head = f.read(4)
+        if len(head) < 4:
+            raise ValueError(f"{name}: empty or truncated capture file")
+        magic = int.from_bytes(head, "little")
+        if magic in (MAGIC_US, MAGIC_NS) or int.from_bytes(head, "big") in (MAGIC_US, MAGIC_NS):
+            yield from _read_classic(f, head, name)
+        elif magic == PCAPNG_SHB:
+            f.seek(0)
+            yield from _read_pcapng(f, name)
+        else:
+            raise ValueError(f"{name}: not a pcap or pcapng file (magic 0x{magic:08x})")
+
+
+def read_udp(path: str | os.PathLike[str], *, port: int | None = None) -> Iterator[UdpDatagram]:
+    """The IPv4 UDP datagrams of a pcap (µs or ns) or pcapng file, in file order.
+
+    Parameters
+    ----------
+    path : the capture file.
+    port : keep only datagrams to this destination port (None keeps all).
+
+    Frames that are not IPv4 UDP (ARP, IGMP, gPTP, IPv6, later fragments) are skipped.
+    """
+    skipped = 0
+    for linktype, t_ns, frame in read_frames(path):
+        dgram = _udp_from_frame(linktype, frame, t_ns, port)
+        if dgram is None:
+            skipped += 1
+            continue
+        yield dgram
+    log.debug("%s: %d records skipped (not UDP%s)", path, skipped, f" to {port}" if port else "")
