@@ -1,0 +1,455 @@
+"""Scenes of the simulated bench: geometry, materials, the pane, sensor poses and the light level.
+
+A scene is plain data. It is written in JSON (``load_scene(path)``) or comes from one of the
+built-in factories (``make_scene(name, seed=...)``: ``glass-cart``, ``open-room``,
+``calib-board``); both go through :func:`scene_from_dict`, so a file and a built-in are checked by
+the same code. A factory returns ``(scene, truth)``: the stimulus, and the ground-truth scalars
+that ``truth.json`` carries (glass corners and normal, targets), computed from the same numbers.
+
+Frames and units. Everything is in the LiDAR frame (``../shared/specs/ml30s.md`` §3.2: X right,
+Y boresight, Z up), metres; the LiDAR sits at the origin. The camera pose is given as its position
+in the LiDAR frame and a small rotation on top of the axis change LiDAR → camera (OpenCV: x right,
+y down, z forward), so ``x_cam = R · x_lidar + t`` with ``t = −R · position``.
+
+Objects are boxes (rotated by ``rotation_deg`` = [rx, ry, rz], applied as Rz·Ry·Rx about their
+centre). A box may carry a checkerboard (``checker_m`` squares on its −Y face, alternating its
+material with ``checker_dark``). Panes are rectangles with a yaw about Z; their normal points
+toward the sensors.
+
+Material reflectances are the defaults of ``../shared/specs/physics.md`` §2.7, per camera band
+(VIS 380–700, NIR1 700–850, NIR2 850–1100 nm) and at the LiDAR's 905 nm.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+BANDS = ("vis", "nir1", "nir2")
+
+
+@dataclass(frozen=True)
+class Material:
+    """Reflectances of one surface (Lambertian-equivalent albedo, 0–1) and its refractive index.
+
+    rho : per camera band (VIS, NIR1, NIR2).
+    rho_905 : at the LiDAR wavelength.
+    n : refractive index for the Fresnel terms of its polarization (§2.5).
+    texture_sigma_ln : lognormal σ of the patch-to-patch variation of ``rho_905`` (§4.5).
+    retro : a retro-reflector (LiDAR returns saturate).
+    """
+
+    rho: tuple[float, float, float]
+    rho_905: float
+    n: float = 1.5
+    texture_sigma_ln: float = 0.5
+    retro: bool = False
+
+
+DEFAULT_MATERIALS: dict[str, Material] = {
+    "white_paint": Material((0.80, 0.80, 0.80), 0.80),
+    "grey_floor": Material((0.30, 0.35, 0.35), 0.30),
+    "cart_paint": Material((0.15, 0.40, 0.40), 0.40, n=1.55),
+    "black_plastic": Material((0.04, 0.05, 0.05), 0.05),
+    "wood": Material((0.35, 0.55, 0.55), 0.55),
+    "board_white": Material((0.85, 0.85, 0.85), 0.85, texture_sigma_ln=0.1),
+    "board_black": Material((0.05, 0.10, 0.10), 0.10, texture_sigma_ln=0.1),
+}
+
+
+@dataclass(frozen=True)
+class Box:
+    """An oriented box. ``R_lidar_from_box`` maps box-local axes into the LiDAR frame."""
+
+    name: str
+    center_m: np.ndarray
+    size_m: np.ndarray
+    material: str
+    R_lidar_from_box: np.ndarray = field(default_factory=lambda: np.eye(3))
+    target: bool = False
+    checker_m: float = 0.0
+    checker_dark: str = ""
+
+
+@dataclass(frozen=True)
+class Pane:
+    """A glass pane (physics.md §3.4 defaults: the ``lidar_opaque`` IR-absorbing pane).
+
+    center_m, width_m, height_m : the rectangle; yaw_deg turns its normal about +Z.
+    t_cam : pane transmittance per camera band at normal incidence (slab, both faces).
+    t_905 : one-way transmittance at 905 nm.
+    rho_d_905 : the pane's diffuse backscatter (equivalent Lambertian reflectance) at 905 nm.
+    specular_half_angle_deg : within this of the normal the LiDAR echo is specular and saturates.
+    """
+
+    name: str
+    center_m: np.ndarray
+    width_m: float
+    height_m: float
+    yaw_deg: float = 0.0
+    thickness_mm: float = 6.0
+    n_vis: float = 1.52
+    n_905: float = 1.51
+    t_cam: tuple[float, float, float] = (0.89, 0.10, 0.03)
+    t_905: float = 0.03
+    rho_d_905: float = 0.01
+    specular_half_angle_deg: float = 1.5
+
+    @property
+    def normal(self) -> np.ndarray:
+        """Unit normal, LiDAR frame, pointing toward the sensors (−Y at yaw 0)."""
+        a = math.radians(self.yaw_deg)
+        return np.array([math.sin(a), -math.cos(a), 0.0])
+
+    @property
+    def corners(self) -> np.ndarray:
+        """(4, 3) metres: counter-clockwise as seen from the sensors (bottom-left first)."""
+        a = math.radians(self.yaw_deg)
+        right = np.array([math.cos(a), math.sin(a), 0.0]) * (self.width_m / 2)
+        up = np.array([0.0, 0.0, self.height_m / 2])
+        c = np.asarray(self.center_m, float)
+        return np.array([c - right - up, c + right - up, c + right + up, c - right + up])
+
+
+@dataclass(frozen=True)
+class Scene:
+    """One bench scene: what the sensors look at and how it is lit.
+
+    lux : illuminance on every surface (uniform, unpolarized hemispherical ambient, both sides
+        of the pane equal), lx, 3200 K halogen spectrum (physics.md §2.6).
+    camera_position_m : camera centre in the LiDAR frame.
+    R_cam_from_lidar, t_cam_from_lidar_m : x_cam = R · x_lidar + t.
+    board_poses : calibration-board poses, each (R_lidar_from_board, centre_m); the board box
+        named ``board`` is placed at ``board_poses[pose_index]``.
+    """
+
+    name: str
+    boxes: tuple[Box, ...]
+    panes: tuple[Pane, ...]
+    materials: dict[str, Material]
+    lux: float
+    R_cam_from_lidar: np.ndarray
+    t_cam_from_lidar_m: np.ndarray
+    board_poses: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
+    pose_index: int = 0
+    source: dict[str, Any] = field(default_factory=dict)
+
+    def with_lux(self, lux: float) -> Scene:
+        if not (lux > 0 and math.isfinite(lux)):
+            raise ValueError(f"--lux: must be a positive number of lux, got {lux}")
+        return _replace(self, lux=float(lux))
+
+    def with_pose(self, index: int) -> Scene:
+        """The scene with the calibration board at pose ``index``."""
+        if not self.board_poses:
+            raise ValueError(f"--pose: scene {self.name!r} has no board poses")
+        if not 0 <= index < len(self.board_poses):
+            raise ValueError(f"--pose: {index} out of range 0..{len(self.board_poses) - 1}")
+        R, c = self.board_poses[index]
+        boxes = tuple(
+            Box(b.name, c, b.size_m, b.material, R, b.target, b.checker_m, b.checker_dark)
+            if b.name == "board"
+            else b
+            for b in self.boxes
+        )
+        return _replace(self, boxes=boxes, pose_index=index)
+
+
+def _replace(scene: Scene, **changes: Any) -> Scene:
+    import dataclasses
+
+    return dataclasses.replace(scene, **changes)
+
+
+def rotation_deg(rx: float, ry: float, rz: float) -> np.ndarray:
+    """Rz·Ry·Rx for angles in degrees (right-hand, about the fixed axes x, then y, then z)."""
+    x, y, z = (math.radians(v) for v in (rx, ry, rz))
+    Rx = np.array([[1, 0, 0], [0, math.cos(x), -math.sin(x)], [0, math.sin(x), math.cos(x)]])
+    Ry = np.array([[math.cos(y), 0, math.sin(y)], [0, 1, 0], [-math.sin(y), 0, math.cos(y)]])
+    Rz = np.array([[math.cos(z), -math.sin(z), 0], [math.sin(z), math.cos(z), 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
+
+
+# The axis change LiDAR (X right, Y forward, Z up) → camera (x right, y down, z forward).
+R_CAM_AXES = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+# -- file format ------------------------------------------------------------------------------
+def _vec(d: dict[str, Any], key: str, where: str, n: int = 3) -> np.ndarray:
+    if key not in d:
+        raise ValueError(f"{where}: missing {key!r}")
+    v = np.asarray(d[key], dtype=float)
+    if v.shape != (n,) or not np.all(np.isfinite(v)):
+        raise ValueError(f"{where}: {key!r} must be {n} finite numbers, got {d[key]!r}")
+    return v
+
+
+def _num(d: dict[str, Any], key: str, where: str, default: float | None = None) -> float:
+    if key not in d:
+        if default is None:
+            raise ValueError(f"{where}: missing {key!r}")
+        return default
+    v = d[key]
+    if not isinstance(v, int | float) or not math.isfinite(v):
+        raise ValueError(f"{where}: {key!r} must be a number, got {v!r}")
+    return float(v)
+
+
+def scene_from_dict(d: dict[str, Any], *, where: str = "scene") -> Scene:
+    """Build and check a :class:`Scene` from its JSON form; errors name ``where`` and the field."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{where}: a scene is a JSON object")
+    materials = dict(DEFAULT_MATERIALS)
+    for name, m in d.get("materials", {}).items():
+        w = f"{where}: materials.{name}"
+        rho = m.get("rho")
+        if not (isinstance(rho, list) and len(rho) == 3):
+            raise ValueError(f"{w}: 'rho' must be 3 numbers (VIS, NIR1, NIR2)")
+        materials[name] = Material(
+            tuple(float(r) for r in rho),  # type: ignore[arg-type]
+            _num(m, "rho_905", w),
+            n=_num(m, "n", w, 1.5),
+            texture_sigma_ln=_num(m, "texture_sigma_ln", w, 0.5),
+            retro=bool(m.get("retro", False)),
+        )
+    boxes = []
+    for i, b in enumerate(d.get("boxes", [])):
+        w = f"{where}: boxes[{i}]"
+        mat = b.get("material")
+        if mat not in materials:
+            raise ValueError(f"{w}: unknown material {mat!r}; known: {sorted(materials)}")
+        dark = b.get("checker_dark", "")
+        if dark and dark not in materials:
+            raise ValueError(f"{w}: unknown checker_dark material {dark!r}")
+        size = _vec(b, "size_m", w)
+        if np.any(size <= 0):
+            raise ValueError(f"{w}: 'size_m' must be positive")
+        rot = _vec(b, "rotation_deg", w) if "rotation_deg" in b else np.zeros(3)
+        boxes.append(
+            Box(
+                str(b.get("name", f"box{i}")),
+                _vec(b, "center_m", w),
+                size,
+                mat,
+                rotation_deg(*rot),
+                bool(b.get("target", False)),
+                _num(b, "checker_m", w, 0.0),
+                dark,
+            )
+        )
+    panes = []
+    for i, p in enumerate(d.get("panes", [])):
+        w = f"{where}: panes[{i}]"
+        kw: dict[str, Any] = {}
+        for key in ("thickness_mm", "n_vis", "n_905", "t_905", "rho_d_905",
+                    "specular_half_angle_deg", "yaw_deg"):
+            if key in p:
+                kw[key] = _num(p, key, w)
+        if "t_cam" in p:
+            kw["t_cam"] = tuple(float(v) for v in _vec(p, "t_cam", w))
+        panes.append(
+            Pane(str(p.get("name", f"pane{i}")), _vec(p, "center_m", w),
+                 _num(p, "width_m", w), _num(p, "height_m", w), **kw)
+        )
+    lux = _num(d, "lux", where, 1e-3)
+    if lux <= 0:
+        raise ValueError(f"{where}: 'lux' must be positive, got {lux}")
+    cam = d.get("camera", {})
+    pos = _vec(cam, "position_m", f"{where}: camera") if "position_m" in cam else np.zeros(3)
+    rot = _vec(cam, "rotation_deg", f"{where}: camera") if "rotation_deg" in cam else np.zeros(3)
+    R = rotation_deg(*rot) @ R_CAM_AXES
+    poses = []
+    for i, bp in enumerate(d.get("board_poses", [])):
+        w = f"{where}: board_poses[{i}]"
+        poses.append((rotation_deg(*_vec(bp, "rotation_deg", w)), _vec(bp, "center_m", w)))
+    if poses and not any(b.name == "board" for b in boxes):
+        raise ValueError(f"{where}: board_poses given but no box named 'board'")
+    scene = Scene(
+        name=str(d.get("name", "scene")),
+        boxes=tuple(boxes),
+        panes=tuple(panes),
+        materials=materials,
+        lux=lux,
+        R_cam_from_lidar=R,
+        t_cam_from_lidar_m=-R @ pos,
+        board_poses=tuple(poses),
+        source=copy.deepcopy(d),
+    )
+    return scene.with_pose(0) if poses else scene
+
+
+def load_scene(path: str | os.PathLike[str]) -> Scene:
+    """Read a scene from a JSON file (the format of :func:`scene_from_dict`)."""
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{p}: line {exc.lineno}: not JSON ({exc.msg})") from exc
+    return scene_from_dict(d, where=str(p))
+
+
+# -- built-in scenes ---------------------------------------------------------------------------
+_ROOM_X, _ROOM_Y0, _ROOM_Y1, _FLOOR_Z, _CEIL_Z = 3.0, -1.0, 8.0, -1.2, 1.6
+_WALL_Y = 3.5  # sensor-side face of the wall holding the pane
+_WIN = (-0.6, 0.6, -0.7, 0.3)  # window opening x0, x1, z0, z1 (1.2 m × 1.0 m)
+
+
+def _room(*, window: bool) -> list[dict[str, Any]]:
+    """Floor, ceiling, walls; the front wall at 3.5 m with a 1.2 × 1.0 m opening."""
+    cy, ly = (_ROOM_Y0 + _ROOM_Y1) / 2, _ROOM_Y1 - _ROOM_Y0
+    h, cz = _CEIL_Z - _FLOOR_Z, (_CEIL_Z + _FLOOR_Z) / 2
+    t = 0.1
+    boxes: list[dict[str, Any]] = [
+        {"name": "floor", "center_m": [0, cy, _FLOOR_Z - t / 2], "size_m": [2 * _ROOM_X, ly, t],
+         "material": "grey_floor"},
+        {"name": "ceiling", "center_m": [0, cy, _CEIL_Z + t / 2], "size_m": [2 * _ROOM_X, ly, t],
+         "material": "white_paint"},
+        {"name": "wall_left", "center_m": [-_ROOM_X - t / 2, cy, cz], "size_m": [t, ly, h],
+         "material": "white_paint"},
+        {"name": "wall_right", "center_m": [_ROOM_X + t / 2, cy, cz], "size_m": [t, ly, h],
+         "material": "white_paint"},
+        {"name": "wall_back", "center_m": [0, _ROOM_Y0 - t / 2, cz], "size_m": [2 * _ROOM_X, t, h],
+         "material": "white_paint"},
+        {"name": "wall_far", "center_m": [0, _ROOM_Y1 + t / 2, cz], "size_m": [2 * _ROOM_X, t, h],
+         "material": "white_paint"},
+    ]
+    x0, x1, z0, z1 = _WIN
+    wy = _WALL_Y + t / 2
+    if not window:
+        return [*boxes, {"name": "wall_front", "center_m": [0, wy, cz],
+                         "size_m": [2 * _ROOM_X, t, h], "material": "white_paint"}]
+    pieces = {
+        "wall_front_left": ((-_ROOM_X + x0) / 2, -_ROOM_X, x0, cz, h),
+        "wall_front_right": ((_ROOM_X + x1) / 2, x1, _ROOM_X, cz, h),
+        "wall_front_below": ((x0 + x1) / 2, x0, x1, (_FLOOR_Z + z0) / 2, z0 - _FLOOR_Z),
+        "wall_front_above": ((x0 + x1) / 2, x0, x1, (z1 + _CEIL_Z) / 2, _CEIL_Z - z1),
+    }
+    for name, (cx, xa, xb, pz, ph) in pieces.items():
+        boxes.append({"name": name, "center_m": [cx, wy, pz], "size_m": [xb - xa, t, ph],
+                      "material": "white_paint"})
+    return boxes
+
+
+def _camera(rng: np.random.Generator) -> dict[str, Any]:
+    # A camera bolted 12 cm above the LiDAR, aimed by hand: a degree or so off in each axis.
+    return {"position_m": [0.03, 0.05, 0.12],
+            "rotation_deg": [float(v) for v in rng.normal(0.0, 0.8, 3)]}
+
+
+def _room_scene(name: str, *, seed: int, glass: bool) -> dict[str, Any]:
+    rng = np.random.default_rng(seed)
+    cart_x = float(rng.uniform(-0.1, 0.1))
+    cart_y = float(rng.uniform(4.9, 5.2))  # 1.4–1.7 m behind the pane
+    boxes = _room(window=True)
+    boxes += [
+        # The cart behind the window: its lower half hides behind the wall below the opening.
+        {"name": "cart", "center_m": [cart_x, cart_y, -0.7], "size_m": [0.7, 0.5, 1.0],
+         "material": "cart_paint", "target": True},
+        # Things in front of the glass.
+        {"name": "desk", "center_m": [-1.4, 2.0, -0.8], "size_m": [0.8, 0.6, 0.8],
+         "material": "wood"},
+        {"name": "bin", "center_m": [1.3, 2.4, -0.95], "size_m": [0.4, 0.4, 0.5],
+         "material": "black_plastic"},
+    ]
+    panes = []
+    if glass:
+        x0, x1, z0, z1 = _WIN
+        panes.append({"name": "pane", "center_m": [(x0 + x1) / 2, _WALL_Y + 0.05, (z0 + z1) / 2],
+                      "width_m": x1 - x0, "height_m": z1 - z0})
+    return {"name": name, "lux": 1e-3, "boxes": boxes, "panes": panes, "camera": _camera(rng),
+            "seed": seed}
+
+
+def _calib_scene(*, seed: int) -> dict[str, Any]:
+    rng = np.random.default_rng(seed)
+    d = _room_scene("calib-board", seed=seed, glass=True)
+    # 9 × 6 squares of 8 cm on a 0.8 × 0.56 m board, 1.4–2.6 m away, in front of the glass.
+    d["boxes"].append({"name": "board", "center_m": [0, 2, 0], "size_m": [0.8, 0.02, 0.56],
+                       "material": "board_white", "checker_m": 0.08, "checker_dark": "board_black",
+                       "target": True})
+    poses = []
+    for _ in range(12):
+        y = float(rng.uniform(1.4, 2.6))
+        poses.append({
+            "center_m": [float(rng.uniform(-0.25, 0.25)) * y, y,
+                         float(rng.uniform(-0.25, 0.1)) * y],
+            "rotation_deg": [float(rng.uniform(-25, 25)), float(rng.uniform(-10, 10)),
+                             float(rng.uniform(-30, 30))],
+        })
+    d["board_poses"] = poses
+    d["lux"] = 1e-2
+    return d
+
+
+SCENE_NAMES = ("glass-cart", "open-room", "calib-board")
+
+
+def scene_dict(name: str, *, seed: int = 0) -> dict[str, Any]:
+    """The JSON form of a built-in scene (what ``load_scene`` would read)."""
+    if name == "glass-cart":
+        return _room_scene(name, seed=seed, glass=True)
+    if name == "open-room":
+        return _room_scene(name, seed=seed, glass=False)
+    if name == "calib-board":
+        return _calib_scene(seed=seed)
+    raise ValueError(f"--scene: unknown scene {name!r}; built-ins: {', '.join(SCENE_NAMES)}")
+
+
+def make_scene(name: str, *, seed: int = 0) -> tuple[Scene, dict[str, Any]]:
+    """A built-in scene (or a JSON file, when ``name`` ends in ``.json``) and its truth.
+
+    Returns
+    -------
+    scene : the stimulus.
+    truth : ``glass`` (corners_lidar (4, 3) m counter-clockwise as seen from the sensors,
+        normal_lidar toward them; None without glass), ``targets`` (name, center_lidar m,
+        size_m [w, h, d] axis-aligned in the LiDAR frame, range_m), ``extrinsics`` (R, t).
+    """
+    scene = load_scene(name) if name.endswith(".json") else scene_from_dict(
+        scene_dict(name, seed=seed), where=f"scene {name}")
+    return scene, scene_truth(scene)
+
+
+def scene_truth(scene: Scene) -> dict[str, Any]:
+    """Ground-truth scalars of a scene (see :func:`make_scene`)."""
+    glass = None
+    if scene.panes:
+        p = scene.panes[0]
+        glass = {"name": p.name, "corners_lidar": p.corners.tolist(),
+                 "normal_lidar": p.normal.tolist(), "type": "lidar_opaque",
+                 "thickness_mm": p.thickness_mm, "t_905": p.t_905, "t_cam": list(p.t_cam)}
+    targets = []
+    for b in scene.boxes:
+        if not b.target:
+            continue
+        # Axis-aligned extent of the (possibly rotated) box in the LiDAR frame.
+        extent = np.abs(b.R_lidar_from_box) @ np.asarray(b.size_m)
+        targets.append({"name": b.name, "center_lidar": np.asarray(b.center_m).tolist(),
+                        "size_m": extent.tolist(),
+                        "range_m": float(np.linalg.norm(b.center_m))})
+    truth: dict[str, Any] = {
+        "scene": scene.name, "lux": scene.lux, "glass": glass, "targets": targets,
+        "extrinsics": {"R": scene.R_cam_from_lidar.tolist(),
+                       "t": scene.t_cam_from_lidar_m.tolist(),
+                       "convention": "x_cam = R x_lidar + t; LiDAR X right Y forward Z up; "
+                                     "camera x right y down z forward"},
+    }
+    if scene.board_poses:
+        board = next(b for b in scene.boxes if b.name == "board")
+        truth["board"] = {
+            "size_m": np.asarray(board.size_m).tolist(), "square_m": board.checker_m,
+            "pose_index": scene.pose_index,
+            "poses": [{"R_lidar_from_board": R.tolist(), "center_lidar": c.tolist()}
+                      for R, c in scene.board_poses],
+        }
+    return truth
