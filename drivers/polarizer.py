@@ -1,0 +1,703 @@
+"""The polarizer controller driver: connect, identify, home, move, stream, calibrate, reconnect.
+
+The device keeps all state (position, target, homed, faults); this driver asks for it and never
+trusts its own memory of it across a reconnect. Every command carries a request tag, so replies
+are matched to requests and a late reply from before a retry or reconnect is dropped; a command
+whose reply does not come is sent again with the same tag, which is safe because every command of
+protocol 1 is absolute and idempotent (``firmware/PROTOCOL.md`` §4: a repeated ``MOVE`` to the
+running target is accepted with ``dup=1`` and changes nothing).
+
+Over a real port (``SerialLink``) a reader thread takes the device's lines as they come, so the
+angle stream and move callbacks run without the caller waiting. Over a link in virtual time
+(``sim.controller.VirtualLink``) there is no thread: whoever waits pumps the link, which advances
+the bench clock, and ``poll()`` lets bench time pass for streams and callbacks.
+
+Example
+-------
+>>> pol = Polarizer.open("/tmp/ttyPOL", log_path="session/streams/polarizer.jsonl")
+>>> pol.home()
+>>> reached_deg = pol.move_to(45.0)
+"""
+
+from __future__ import annotations
+
+import collections
+import itertools
+import logging
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+from drivers.errors import DeviceError, DeviceTimeout, DriverError, LinkLost
+from drivers.polarizer_link import ByteLog, PolarizerLink, SerialLink, find_ports
+from drivers.polarizer_protocol import (
+    ERRORS_CSV,
+    PROTOCOL_VERSION,
+    USB_PID,
+    USB_VID,
+    Banner,
+    ErrorCode,
+    Event,
+    LineSplitter,
+    Reply,
+    StatusFrame,
+    format_angle,
+    format_command,
+    load_errors,
+    parse_line,
+)
+from drivers.types import AngleReport
+
+log = logging.getLogger(__name__)
+
+_PUMP_S = 0.05  # longest single read while waiting, so link loss and deadlines are seen promptly
+_MOVE_MARGIN_S = 1.0  # allowed beyond the planned duration of a move before it is a timeout
+
+
+class DeviceReset(LinkLost):
+    """Raised when the controller reset (its banner's boot count changed or its uptime fell):
+    the position is lost (``homed=0``) and whatever was in progress was abandoned."""
+
+
+class MoveStopped(DriverError):
+    """Raised when a move or homing ended early (``STOP``, ``!``, abort or fault)."""
+
+
+@dataclass(frozen=True)
+class Identity:
+    """Who the controller is: ``{firmware, protocol, serial, boot_count}`` and its uptime, ms."""
+
+    firmware: str
+    protocol: int
+    serial: str
+    boot_count: int
+    up_ms: int
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "firmware": self.firmware,
+            "protocol": self.protocol,
+            "serial": self.serial,
+            "boot_count": self.boot_count,
+        }
+
+
+@dataclass(frozen=True)
+class Status(StatusFrame):
+    """The device's state as it reported it (a status frame), with the fault put into words.
+
+    deg and target_deg are None while not homed: the device never claims a position it does not
+    know. error_text : the name of ``error_code`` from ``errors.csv``, "" when none.
+    """
+
+    error_text: str = ""
+
+    @property
+    def error(self) -> tuple[int, str] | None:
+        """``(code, text)`` of the last fault, None when none."""
+        return None if self.error_code == 0 else (self.error_code, self.error_text)
+
+    def as_dict(self) -> dict[str, object]:
+        err = None if self.error is None else {"code": self.error_code, "text": self.error_text}
+        return {"deg": self.deg, "moving": self.moving, "homed": self.homed, "error": err}
+
+
+@dataclass(frozen=True)
+class MoveResult:
+    """A finished move.
+
+    target_deg : the angle asked for; reached_deg : the device's calibrated angle at the end.
+    device_us : the move's duration on the device clock (first step to last), µs.
+    elapsed_s : from sending ``MOVE`` to the ``DONE`` event, on the link's clock, seconds.
+    steps : signed microsteps the move planned (0 when already there or a retry).
+    """
+
+    target_deg: float
+    reached_deg: float
+    device_us: int
+    elapsed_s: float
+    steps: int
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "target_deg": self.target_deg,
+            "reached_deg": self.reached_deg,
+            "elapsed_s": self.elapsed_s,
+        }
+
+
+class MoveHandle:
+    """A move in progress; ``wait()`` returns its ``MoveResult`` or raises why it failed."""
+
+    def __init__(self, target_deg: float, target_text: str, *, on_done: _DoneCallback | None):
+        self.target_deg = target_deg
+        self.target_text = target_text
+        self.on_done = on_done
+        self.steps = 0
+        self.planned_us = 0
+        self.started_s = 0.0
+        self.result: MoveResult | None = None
+        self.error: DriverError | None = None
+        self._waiter: Callable[[Callable[[], bool], float, str], None] | None = None
+
+    @property
+    def done(self) -> bool:
+        return self.result is not None or self.error is not None
+
+    def wait(self, timeout_s: float | None = None) -> MoveResult:
+        """Block until the move ends (``timeout_s`` on the link's clock; default planned + 1 s)."""
+        if self._waiter is None:
+            raise RuntimeError("move was never started")
+        if timeout_s is None:
+            timeout_s = self.planned_us * 1e-6 + _MOVE_MARGIN_S
+        self._waiter(lambda: self.done, timeout_s, f"move to {self.target_text}")
+        if self.error is not None:
+            raise self.error
+        assert self.result is not None
+        return self.result
+
+
+_DoneCallback = Callable[[MoveHandle], None]
+
+
+class Polarizer:
+    """A connected polarizer controller.
+
+    Parameters
+    ----------
+    link : the transport (``SerialLink``, or the sim's ``VirtualLink``).
+    byte_log : where every byte both ways is recorded (``streams/polarizer.jsonl``); None for none.
+    reopen : makes a new link to the same device, for ``reconnect()``; None: reconnect needs one.
+    timeout_s : how long a command waits for its reply before it is sent again, seconds.
+    retries : how many times an unanswered command is sent again (same tag) before
+        ``DeviceTimeout``.
+    errors_csv : the error table that puts ``err:N`` into words.
+
+    Use ``Polarizer.open(port)`` for hardware or ``Polarizer.from_transport(link)``; both connect.
+    """
+
+    def __init__(
+        self,
+        link: PolarizerLink,
+        *,
+        byte_log: ByteLog | None = None,
+        reopen: Callable[[], PolarizerLink] | None = None,
+        timeout_s: float = 0.5,
+        retries: int = 2,
+        errors_csv: str | Path = ERRORS_CSV,
+    ) -> None:
+        if not timeout_s > 0:
+            raise ValueError(f"timeout_s: {timeout_s!r} must be > 0")
+        if retries < 0:
+            raise ValueError(f"retries: {retries!r} must be >= 0")
+        self.link = link
+        self.byte_log = byte_log
+        self.timeout_s = timeout_s
+        self.retries = retries
+        self._reopen = reopen
+        self._errors: dict[int, ErrorCode] = load_errors(errors_csv)
+        self._cv = threading.Condition(threading.RLock())
+        self._splitter = LineSplitter()
+        self._tags = itertools.count(1)
+        self._replies: dict[int, Reply | None] = {}
+        self._move: MoveHandle | None = None
+        self._homing: list[Event | DriverError] | None = None
+        self._lost: LinkLost | None = None
+        self._banners: list[Banner] = []
+        self.identity: Identity | None = None
+        self.last_status: Status | None = None
+        self.reset_seen = False
+        self._reports: collections.deque[AngleReport] = collections.deque(maxlen=1024)
+        self._angle_callbacks: list[Callable[[AngleReport], None]] = []
+        self._thread: threading.Thread | None = None
+        self._closing = False
+        self._connecting = False
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_transport(cls, link: PolarizerLink, **kwargs: object) -> Polarizer:
+        """Connect over an open transport (the same keyword options as the constructor)."""
+        pol = cls(link, **kwargs)  # type: ignore[arg-type]
+        pol.connect()
+        return pol
+
+    @classmethod
+    def open(
+        cls,
+        port: str | None = None,
+        *,
+        serial_number: str | None = None,
+        log_path: str | Path | None = None,
+        timeout_s: float = 0.5,
+        retries: int = 2,
+    ) -> Polarizer:
+        """Open the controller at ``port``, or find it by USB VID:PID (and serial number).
+
+        Raises ``DriverError`` naming the USB ids when no port is given and none is found, and
+        ``LinkLost``/``DeviceTimeout`` naming the port when it does not open or answer.
+        """
+        path = port or discover(serial_number=serial_number)
+        byte_log = ByteLog(log_path) if log_path is not None else None
+
+        def reopen() -> PolarizerLink:
+            # A given path is stable (a /dev/serial/by-id name, the sim's --link); a
+            # discovered one can come back under another name, so look it up again.
+            again = port or discover(serial_number=serial_number or _serial_of(pol))
+            return SerialLink(again)
+
+        pol = cls(SerialLink(path), byte_log=byte_log, reopen=reopen, timeout_s=timeout_s,
+                  retries=retries)
+        try:
+            pol.connect()
+        except DriverError:
+            pol.close()
+            raise
+        return pol
+
+    @property
+    def port(self) -> str:
+        return self.link.port
+
+    # ------------------------------------------------------------------ connection
+    def connect(self) -> Identity:
+        """The connect routine (PROTOCOL.md §7): end any partial line, HELLO, then STATUS.
+
+        Sets ``identity`` and ``last_status`` from the device, and ``reset_seen`` when the banner
+        shows the device reset since the last identity this object saw.
+        """
+        previous = self.identity
+        with self._cv:
+            self._lost = None
+            self._splitter.reset()
+            self._banners.clear()
+        if not self.link.virtual_time and self._thread is None:
+            self._thread = threading.Thread(
+                target=self._reader, name=f"polarizer {self.port}", daemon=True
+            )
+            self._thread.start()
+        self._connecting = True
+        try:
+            self._send_raw(b"\n")
+            self._command("HELLO")
+        finally:
+            self._connecting = False
+        with self._cv:
+            if not self._banners:
+                raise DeviceTimeout(f"{self.port}: HELLO answered without a banner")
+            banner = self._banners[-1]
+        if banner.protocol != PROTOCOL_VERSION:
+            raise DriverError(
+                f"{self.port}: device speaks protocol {banner.protocol}, "
+                f"this driver {PROTOCOL_VERSION}"
+            )
+        self.identity = Identity(
+            banner.firmware, banner.protocol, banner.serial, banner.boot_count, banner.up_ms
+        )
+        self.reset_seen = previous is not None and _was_reset(previous, banner)
+        if self.reset_seen:
+            log.warning("%s: device reset since last seen (boot %d -> %d)", self.port,
+                        previous.boot_count if previous else -1, banner.boot_count)
+        self.status()
+        return self.identity
+
+    def reconnect(self, link: PolarizerLink | None = None, *, timeout_s: float = 5.0) -> Identity:
+        """Close the link, open it again (``link`` or the ``reopen`` factory, retried for
+        ``timeout_s``) and read the device's state back from the device: ``identity``,
+        ``last_status`` and ``reset_seen`` (the device reset since it was last seen).
+        """
+        old = self.link
+        self._stop_reader()
+        old.close()
+        if link is None:
+            if self._reopen is None:
+                raise LinkLost(f"{old.port}: cannot reconnect: no way to reopen the link")
+            link = self._open_again(timeout_s)
+        self.link = link
+        ident = self.connect()
+        return ident
+
+    def _open_again(self, timeout_s: float) -> PolarizerLink:
+        assert self._reopen is not None
+        clock = self.link
+        deadline = clock.monotonic_s() + timeout_s
+        delay_s = 0.05
+        while True:
+            try:
+                return self._reopen()
+            except DriverError:
+                if clock.monotonic_s() + delay_s > deadline:
+                    raise
+                clock.sleep(delay_s)
+                delay_s = min(2 * delay_s, 0.5)
+
+    def close(self) -> None:
+        """Close the link and the byte log. The device keeps running whatever it was doing."""
+        self._closing = True
+        self._stop_reader()
+        self.link.close()
+        if self.byte_log is not None:
+            self.byte_log.close()
+
+    def __enter__(self) -> Polarizer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ commands
+    def identify(self) -> Identity:
+        """``VERSION``: the firmware, protocol, USB serial and boot count."""
+        reply = self._command("VERSION")
+        f = reply.fields
+        up = self.identity.up_ms if self.identity else 0
+        self.identity = Identity(f["fw"], int(f["proto"]), f["serial"], int(f["boot"]), up)
+        return self.identity
+
+    def status(self) -> Status:
+        """``STATUS``: the device's state now (also kept as ``last_status``)."""
+        reply = self._command("STATUS")
+        if reply.frame is None:
+            raise DriverError(f"{self.port}: STATUS reply without a status frame")
+        with self._cv:
+            self.last_status = self._status_from(reply.frame)
+            return self.last_status
+
+    def home(self, *, timeout_s: float = 40.0) -> Status:
+        """``HOME`` and wait for ``[EV:HOMED]`` (two revolutions at 45°/s take 16 s).
+
+        Raises ``DeviceError`` on a homing fault and ``MoveStopped`` when it was stopped.
+        """
+        with self._cv:
+            self._homing = []
+        try:
+            self._command("HOME")
+            homing = self._homing
+            self._wait(lambda: bool(homing), timeout_s, "homing")
+            outcome = homing[0]
+        finally:
+            with self._cv:
+                self._homing = None
+        if isinstance(outcome, DriverError):
+            raise outcome
+        return self.status()
+
+    def start_move(self, deg: float, *, on_done: _DoneCallback | None = None) -> MoveHandle:
+        """``MOVE deg`` and return at once; ``on_done(handle)`` runs when it ends.
+
+        On a real port ``on_done`` runs on the reader thread; over a virtual-time link it runs
+        inside whichever later call pumps the link (``poll()``, a wait).
+        """
+        text = format_angle(deg, name="deg")
+        handle = MoveHandle(float(text), text, on_done=on_done)
+        handle._waiter = self._wait
+        with self._cv:
+            previous = self._move
+            self._move = handle
+        handle.started_s = self.link.monotonic_s()
+        try:
+            reply = self._command(f"MOVE {text}")
+        except DriverError:
+            with self._cv:
+                self._move = previous if previous is not None and not previous.done else None
+            raise
+        if reply.fields.get("dup") == "1" and previous is not None and not previous.done:
+            with self._cv:  # the device kept the running move: so does the driver
+                self._move = previous
+            return previous
+        handle.steps = int(reply.fields.get("steps", "0"))
+        handle.planned_us = int(reply.fields.get("us", "0"))
+        return handle
+
+    def move_to(self, deg: float, *, timeout_s: float | None = None) -> float:
+        """Move to ``deg`` in [0, 360) and return the angle reached (the device's calibrated
+        angle, degrees). Waits the planned duration + 1 s unless ``timeout_s`` is given."""
+        return self.start_move(deg).wait(timeout_s).reached_deg
+
+    def stop(self) -> None:
+        """``STOP``: decelerate now; a running move ends with ``MoveStopped``."""
+        self._command("STOP")
+
+    def stream(self, hz: int) -> int:
+        """``STREAM hz`` (0–50, 0 = off): status frames become ``AngleReport``s; returns N."""
+        if not isinstance(hz, int) or not 0 <= hz <= 50:
+            raise ValueError(f"hz: {hz!r} is not an integer in 0..50")
+        return int(self._command(f"STREAM {hz}").fields["hz"])
+
+    def on_angle(self, callback: Callable[[AngleReport], None]) -> None:
+        """Call ``callback(report)`` for every status frame that arrives."""
+        with self._cv:
+            self._angle_callbacks.append(callback)
+
+    def reports(self) -> list[AngleReport]:
+        """The ``AngleReport``s received since the last call (at most the last 1024)."""
+        with self._cv:
+            out = list(self._reports)
+            self._reports.clear()
+            return out
+
+    def poll(self, duration_s: float) -> None:
+        """Let ``duration_s`` pass on the link's clock while taking the device's lines."""
+        deadline = self.link.monotonic_s() + duration_s
+        while (remaining := deadline - self.link.monotonic_s()) > 0:
+            if self._thread is None:
+                self._pump(min(remaining, _PUMP_S))
+            else:
+                self.link.sleep(min(remaining, _PUMP_S))
+            self._raise_if_lost()
+
+    def settings(self) -> dict[str, float]:
+        """``GET``: vmax (µsteps/s), amax (µsteps/s²), vhome (µsteps/s), zero (deg), ncal."""
+        return {k: float(v) for k, v in self._command("GET").fields.items()}
+
+    def set_setting(self, key: str, value: float) -> float:
+        """``SET key value``: returns the value now in force."""
+        if key not in ("vmax", "amax", "vhome", "zero"):
+            raise ValueError(f"key: {key!r} is not one of vmax, amax, vhome, zero")
+        text = f"{value:.3f}" if key == "zero" else str(int(value))
+        return float(self._command(f"SET {key} {text}").fields[key])
+
+    def calibration(self) -> dict[float, float]:
+        """``GET CAL``: the correction table, target degrees → correction degrees."""
+        reply = self._command("GET CAL")
+        table = {}
+        for word in reply.words:
+            if ":" in word:
+                target, corr = word.split(":", 1)
+                table[float(target)] = float(corr)
+        return table
+
+    def set_calibration(self, table: Mapping[float, float], *, save: bool = False) -> None:
+        """Replace the correction table (``CLEAR CAL``, then ``SET CAL T C`` per entry)."""
+        entries = [(format_angle(t, name="target"), float(c)) for t, c in table.items()]
+        for _, corr in entries:
+            if not -5.0 <= corr <= 5.0:
+                raise ValueError(f"correction: {corr!r} is not in -5..5 degrees")
+        self._command("CLEAR CAL")
+        for target, corr in entries:
+            self._command(f"SET CAL {target} {corr:.3f}")
+        if save:
+            self.save()
+
+    def save(self) -> None:
+        """``SAVE``: settings and the correction table into flash."""
+        self._command("SAVE", timeout_s=2.0)
+
+    def clear_error(self) -> None:
+        self._command("CLEAR ERR")
+
+    # ------------------------------------------------------------------ the wire
+    def _send_raw(self, data: bytes) -> None:
+        self._raise_if_lost()
+        if self.byte_log is not None:
+            self.byte_log.record("tx", data)
+        try:
+            self.link.write(data)
+        except LinkLost as exc:
+            self._set_lost(exc)
+            raise
+
+    def _command(self, command: str, *, timeout_s: float | None = None) -> Reply:
+        """Send one tagged line and wait for its reply, resending it (same tag) on silence."""
+        tag = next(self._tags) % 1_000_000_000
+        line = format_command(command, tag=tag)
+        wait_s = timeout_s or self.timeout_s
+        with self._cv:
+            self._replies[tag] = None
+        try:
+            for attempt in range(self.retries + 1):
+                if attempt:
+                    log.info("%s: no reply to %r, sending it again", self.port, command)
+                self._send_raw(line)
+                try:
+                    self._wait(lambda: self._replies.get(tag) is not None, wait_s, command)
+                    break
+                except DeviceTimeout:
+                    if attempt == self.retries:
+                        raise
+            with self._cv:
+                reply = self._replies[tag]
+        finally:
+            with self._cv:
+                self._replies.pop(tag, None)
+        assert reply is not None
+        if not reply.ok:
+            raise DeviceError(reply.code, self._error_text(reply.code, reply.text),
+                              where=f"{self.port}: {command}")
+        return reply
+
+    def _error_text(self, code: int, fallback: str = "") -> str:
+        entry = self._errors.get(code)
+        return entry.text if entry else (fallback or "unknown error")
+
+    def _wait(self, done: Callable[[], bool], timeout_s: float, what: str) -> None:
+        deadline = self.link.monotonic_s() + timeout_s
+        with self._cv:
+            while not done():
+                self._raise_if_lost()
+                remaining = deadline - self.link.monotonic_s()
+                if remaining <= 0:
+                    raise DeviceTimeout(f"{self.port}: no answer to {what} in {timeout_s:g} s")
+                if self._thread is None:
+                    self._pump(min(remaining, _PUMP_S))
+                else:
+                    self._cv.wait(min(remaining, _PUMP_S))
+
+    def _pump(self, timeout_s: float) -> None:
+        try:
+            data = self.link.read(timeout_s)
+        except LinkLost as exc:
+            self._set_lost(exc)
+            raise
+        self._take(data)
+
+    def _reader(self) -> None:
+        link = self.link
+        while self._thread is threading.current_thread():
+            try:
+                data = link.read(_PUMP_S)
+            except LinkLost as exc:
+                if self._thread is threading.current_thread() and not self._closing:
+                    self._set_lost(exc)
+                return
+            self._take(data)
+
+    def _stop_reader(self) -> None:
+        thread, self._thread = self._thread, None
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout=2 * _PUMP_S + 1.0)
+
+    def _take(self, data: bytes) -> None:
+        if not data:
+            return
+        if self.byte_log is not None:
+            self.byte_log.record("rx", data)
+        callbacks: list[Callable[[], None]] = []
+        with self._cv:
+            for line in self._splitter.feed(data):
+                try:
+                    msg = parse_line(line)
+                except ValueError:
+                    log.warning("%s: ignoring device line %r", self.port, line)
+                    continue
+                callbacks.extend(self._dispatch(msg))
+            self._cv.notify_all()
+        for cb in callbacks:  # outside the lock: a callback may call back into the driver
+            cb()
+
+    def _dispatch(self, msg: Reply | StatusFrame | Event | Banner) -> list[Callable[[], None]]:
+        if isinstance(msg, Reply):
+            if msg.tag is not None and msg.tag in self._replies:
+                if self._replies[msg.tag] is None:  # a second reply to a resent line is dropped
+                    self._replies[msg.tag] = msg
+            else:
+                log.debug("%s: dropping reply to no pending request: %r", self.port, msg)
+            return []
+        if isinstance(msg, StatusFrame):
+            return self._on_frame(msg)
+        if isinstance(msg, Event):
+            return self._on_event(msg)
+        return self._on_banner(msg)
+
+    def _on_frame(self, frame: StatusFrame) -> list[Callable[[], None]]:
+        self.last_status = self._status_from(frame)
+        report = AngleReport(
+            deg=float("nan") if frame.deg is None else frame.deg,
+            moving=frame.moving,
+            t_ns=time.time_ns(),
+            device_ms=frame.device_ms,
+        )
+        self._reports.append(report)
+        return [lambda cb=cb: cb(report) for cb in self._angle_callbacks]  # type: ignore[misc]
+
+    def _on_event(self, ev: Event) -> list[Callable[[], None]]:
+        move = self._move
+        if ev.kind == "HOMED" and self._homing is not None:
+            self._homing.append(ev)
+        elif ev.kind in ("STOPPED", "FAULT") and self._homing is not None:
+            self._homing.append(self._event_error(ev, "homing"))
+        if move is None or move.done:
+            return []
+        if ev.kind == "DONE" and ev.fields.get("tgt") == move.target_text:
+            reached = ev.angle("deg")
+            move.result = MoveResult(
+                target_deg=move.target_deg,
+                reached_deg=float("nan") if reached is None else reached,
+                device_us=int(ev.fields.get("us", "0")),
+                elapsed_s=self.link.monotonic_s() - move.started_s,
+                steps=move.steps,
+            )
+        elif ev.kind in ("STOPPED", "FAULT"):
+            move.error = self._event_error(ev, f"move to {move.target_text}")
+        else:
+            return []
+        done_cb = move.on_done
+        return [lambda: done_cb(move)] if done_cb is not None else []
+
+    def _event_error(self, ev: Event, what: str) -> DriverError:
+        if ev.kind == "FAULT":
+            code = int(ev.fields.get("code", "0"))
+            return DeviceError(code, self._error_text(code), where=f"{self.port}: {what}")
+        return MoveStopped(f"{self.port}: {what} stopped at {ev.fields.get('deg', '?')} deg")
+
+    def _on_banner(self, banner: Banner) -> list[Callable[[], None]]:
+        self._banners.append(banner)
+        known = self.identity
+        # During connect() the banner answers HELLO; any other one means the MCU restarted.
+        if not self._connecting and known is not None and _was_reset(known, banner):
+            self.reset_seen = True
+            exc = DeviceReset(
+                f"{self.port}: device reset (boot {known.boot_count} -> {banner.boot_count}); "
+                "position lost, HOME again"
+            )
+            self._fail_move(exc)
+            if self._homing is not None:
+                self._homing.append(exc)
+            self._lost = exc
+        return []
+
+    def _fail_move(self, exc: DriverError) -> None:
+        move = self._move
+        if move is not None and not move.done:
+            move.error = exc
+
+    def _status_from(self, frame: StatusFrame) -> Status:
+        text = self._error_text(frame.error_code) if frame.error_code else ""
+        return Status(**vars(frame), error_text=text)
+
+    def _set_lost(self, exc: LinkLost) -> None:
+        with self._cv:
+            if self._lost is None:
+                self._lost = exc
+            self._fail_move(exc)
+            if self._homing is not None:
+                self._homing.append(exc)
+            self._cv.notify_all()
+
+    def _raise_if_lost(self) -> None:
+        lost = self._lost
+        if lost is not None:
+            raise lost
+
+
+def _was_reset(known: Identity, banner: Banner) -> bool:
+    return banner.boot_count != known.boot_count or banner.up_ms < known.up_ms
+
+
+def _serial_of(pol: Polarizer) -> str | None:
+    return pol.identity.serial if pol.identity else None
+
+
+def discover(*, serial_number: str | None = None) -> str:
+    """The tty of the controller (USB 1209:0001, and ``serial_number`` if given).
+
+    Raises ``DriverError`` when none or more than one is found.
+    """
+    ports = find_ports(vid=USB_VID, pid=USB_PID, serial_number=serial_number)
+    ids = f"USB {USB_VID:04X}:{USB_PID:04X}" + (f" serial {serial_number}" if serial_number else "")
+    if not ports:
+        raise DriverError(f"no polarizer controller found ({ids}); give --port")
+    if len(ports) > 1:
+        raise DriverError(f"several polarizer controllers ({ids}): {', '.join(ports)}; give --port")
+    return ports[0]

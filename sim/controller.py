@@ -1,0 +1,198 @@
+"""The simulated polarizer controller: the real firmware core driving a simulated shaft.
+
+Three layers, each usable on its own:
+
+- ``VirtualController``: the core (``sim.core``) and the shaft (``sim.shaft``) on an explicit bench
+  clock in seconds. Nothing runs unless ``advance(t_s)`` is called, so a simulated camera can ask
+  for the shaft's true angle at any exposure time it has reached.
+- ``VirtualLink``: a serial-like transport over a ``VirtualController`` in virtual time; a read
+  that would wait advances the bench clock instead of sleeping. The real driver
+  (``drivers.polarizer.Polarizer``) runs over it faster than real time.
+- ``PtyController``: a ``VirtualController`` served in real time behind a pseudo-terminal, with a
+  stable symlink that survives a simulated unplug or MCU reset (``sim.pty``).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import overload
+
+import numpy as np
+
+from drivers.errors import LinkLost
+from sim.core import FirmwareCore
+from sim.shaft import Shaft, ShaftParams
+
+log = logging.getLogger(__name__)
+
+USTEPS_PER_REV = 12_800  # 200 full steps × 64 microsteps
+_MAX_STEP_S = 1e-3  # longest single MCU step: its main loop runs at least once a millisecond
+_TIME_SLACK_S = 1e-9  # float rounding allowed when asking about "now"
+
+
+class VirtualController:
+    """The firmware core + simulated shaft on an explicit bench clock (seconds from start).
+
+    Parameters
+    ----------
+    zero_offset_deg : θ₀, the film's transmission axis relative to the home flag, degrees.
+    handedness : +1 or −1, which way the axis turns for a positive step.
+    seed : draws the chip UID and where the shaft rests at power-on.
+    boot_count : the MCU's boot counter at the first power-on (it counts up at each reset).
+    shaft : the rest of the mount's mechanics (its offset and handedness are replaced by the
+        two arguments above).
+    """
+
+    def __init__(
+        self,
+        *,
+        zero_offset_deg: float = 0.0,
+        handedness: int = 1,
+        seed: int = 0,
+        boot_count: int = 1,
+        shaft: ShaftParams | None = None,
+    ) -> None:
+        base = shaft or ShaftParams()
+        params = ShaftParams(
+            **{**base.__dict__, "zero_offset_deg": zero_offset_deg, "handedness": handedness}
+        )
+        rng = np.random.default_rng(seed)
+        self.uid_seed = int(rng.integers(1, 2**32))
+        self.boot_count = int(boot_count)
+        # At power-on the mount rests wherever it was left: anywhere on the circle.
+        self.shaft = Shaft(params, start_usteps=int(rng.integers(0, USTEPS_PER_REV)))
+        self.now_s = 0.0
+        self._core = FirmwareCore()
+        self._out: list[bytes] = []
+        self._boot_s = 0.0
+        self._home_at: int | None = None
+        self._power_on()
+
+    def _power_on(self) -> None:
+        self._core.init(self.uid_seed, self.boot_count)
+        self._boot_s = self.now_s
+        self._home_at = None
+        self._sync_home_sensor()
+        self._core.step(0)
+        self._collect()
+
+    def _sync_home_sensor(self) -> None:
+        # The flag is on the mount (shaft 0); in the MCU's count it sits where the count would read
+        # at shaft 0, which moves if the shaft lost steps.
+        offset = self.shaft.position_usteps - self._core.position_usteps()
+        if offset != self._home_at:
+            self._core.set_home_sensor_usteps(-offset)
+            self._home_at = offset
+
+    def _collect(self) -> None:
+        t_us, direction = self._core.step_log()
+        if t_us.size:
+            self.shaft.add_steps(self._boot_s + t_us.astype(float) * 1e-6, direction)
+            self._sync_home_sensor()
+        data = self._core.tx()
+        if data:
+            self._out.append(data)
+
+    def write(self, data: bytes) -> None:
+        """Host → device bytes, arriving at the current bench time."""
+        self._core.rx(bytes(data))
+
+    def advance(self, t_s: float) -> None:
+        """Run the MCU and the shaft up to bench time ``t_s`` (seconds; never backwards)."""
+        if t_s < self.now_s - _TIME_SLACK_S:
+            raise ValueError(f"t_s: {t_s!r} is before the bench time reached ({self.now_s!r})")
+        n = max(1, int(np.ceil((t_s - self.now_s) / _MAX_STEP_S)))
+        for t in np.linspace(self.now_s, t_s, n + 1)[1:]:
+            self._core.step(round((t - self._boot_s) * 1e6))
+            self._collect()
+        self.now_s = max(self.now_s, float(t_s))
+
+    def read(self) -> bytes:
+        """Device → host bytes produced so far and not read yet."""
+        data = b"".join(self._out)
+        self._out.clear()
+        return data
+
+    def pending(self) -> int:
+        """How many device → host bytes wait to be read."""
+        return sum(len(c) for c in self._out)
+
+    @overload
+    def true_angle_deg(self, t_s: float) -> float: ...
+
+    @overload
+    def true_angle_deg(self, t_s: np.ndarray) -> np.ndarray: ...
+
+    def true_angle_deg(self, t_s: float | np.ndarray) -> float | np.ndarray:
+        """The shaft's TRUE optical angle at past bench time(s) ``t_s`` ≤ ``now_s``, degrees.
+
+        With the zero offset, handedness, static errors and ringing of physics.md §5; not wrapped.
+        """
+        t = np.asarray(t_s, dtype=float)
+        if t.size and float(t.max()) > self.now_s + _TIME_SLACK_S:
+            raise ValueError(f"t_s: {float(t.max())!r} is after the bench time {self.now_s!r}")
+        angle = self.shaft.true_angle_deg(t)
+        return float(angle) if np.ndim(t_s) == 0 else angle
+
+    def reported_angle_deg(self) -> float:
+        """The angle the MCU's step count stands for now (no calibration applied), degrees."""
+        return self._core.position_usteps() * 360.0 / USTEPS_PER_REV
+
+    def reset(self) -> None:
+        """MCU reset (watchdog, brown-out, reset button): position unknown, homed=0.
+
+        The shaft stays where it is; the boot counter counts up as the flash copy would.
+        """
+        self._collect()
+        self.boot_count += 1
+        log.info("simulated MCU reset at t=%.6f s (boot %d)", self.now_s, self.boot_count)
+        self._power_on()
+
+    def close(self) -> None:
+        self._core.close()
+
+
+class VirtualLink:
+    """A serial-like transport over a ``VirtualController`` in virtual time.
+
+    ``read(timeout_s)`` returns what the device has sent; when it has sent nothing, the bench clock
+    is advanced in steps of ``poll_s`` until it does or ``timeout_s`` of bench time has passed.
+    So a driver's timeouts are bench seconds, and no real time is spent waiting.
+    """
+
+    virtual_time = True
+
+    def __init__(self, controller: VirtualController, *, poll_s: float = 1e-3) -> None:
+        if not poll_s > 0:
+            raise ValueError(f"poll_s: {poll_s!r} must be > 0")
+        self.controller = controller
+        self.poll_s = poll_s
+        self.port = f"virtual:{id(controller):x}"
+        self.closed = False
+
+    def write(self, data: bytes) -> None:
+        self._check()
+        self.controller.write(data)
+
+    def read(self, timeout_s: float) -> bytes:
+        self._check()
+        vc = self.controller
+        deadline = vc.now_s + max(0.0, timeout_s)
+        while not vc.pending() and vc.now_s < deadline:
+            vc.advance(min(deadline, vc.now_s + self.poll_s))
+        return vc.read()
+
+    def sleep(self, dt_s: float) -> None:
+        """Let ``dt_s`` of bench time pass (what ``time.sleep`` is on a real link)."""
+        self.controller.advance(self.controller.now_s + max(0.0, dt_s))
+
+    def monotonic_s(self) -> float:
+        """The link's clock: bench seconds."""
+        return self.controller.now_s
+
+    def _check(self) -> None:
+        if self.closed:
+            raise LinkLost(f"{self.port}: link closed")
+
+    def close(self) -> None:
+        self.closed = True
