@@ -21,6 +21,7 @@ log = logging.getLogger("polarfuse")
 
 # One line per room's command module; each registers its verbs or groups.
 COMMAND_MODULES: tuple[str, ...] = (
+    "app.cmd_polarizer",
 )
 
 
