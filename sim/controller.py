@@ -41,6 +41,8 @@ class VirtualController:
     boot_count : the MCU's boot counter at the first power-on (it counts up at each reset).
     shaft : the rest of the mount's mechanics (its offset and handedness are replaced by the
         two arguments above).
+    rest_usteps : where the shaft rests at power-on, microsteps from the home flag; None: drawn
+        from ``seed`` anywhere on the circle.
     """
 
     def __init__(
@@ -51,6 +53,7 @@ class VirtualController:
         seed: int = 0,
         boot_count: int = 1,
         shaft: ShaftParams | None = None,
+        rest_usteps: int | None = None,
     ) -> None:
         base = shaft or ShaftParams()
         params = ShaftParams(
@@ -60,7 +63,8 @@ class VirtualController:
         self.uid_seed = int(rng.integers(1, 2**32))
         self.boot_count = int(boot_count)
         # At power-on the mount rests wherever it was left: anywhere on the circle.
-        self.shaft = Shaft(params, start_usteps=int(rng.integers(0, USTEPS_PER_REV)))
+        drawn = int(rng.integers(0, USTEPS_PER_REV))
+        self.shaft = Shaft(params, start_usteps=drawn if rest_usteps is None else rest_usteps)
         self.now_s = 0.0
         self._core = FirmwareCore()
         self._out: list[bytes] = []
@@ -196,3 +200,8 @@ class VirtualLink:
 
     def close(self) -> None:
         self.closed = True
+
+
+from sim.pty_server import PtyController  # noqa: E402  (re-exported: the bench imports it here)
+
+__all__ = ["PtyController", "VirtualController", "VirtualLink"]

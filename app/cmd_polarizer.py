@@ -1,0 +1,142 @@
+"""``polarfuse polarizer identify|home|status|move DEG`` and ``polarfuse sim controller``.
+
+Thin over ``drivers.polarizer`` and ``sim.controller``. Without ``--port`` the controller is found
+by its USB VID:PID (``firmware/PROTOCOL.md`` §6). When no device answers, the dispatcher turns the
+driver's error into exit code 3 with one line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from typing import Any
+
+from app.common import emit, group, to_json
+
+log = logging.getLogger(__name__)
+
+
+def _angle(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of degrees") from None
+    if not 0.0 <= value < 360.0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not in [0, 360)")
+    return value
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    verbs = group(sub, "polarizer", help="the polarizer controller (USB-CDC)", common=common)
+    port_help = "the controller's tty (default: find it by USB VID:PID 1209:0001)"
+    sub.choices["polarizer"].add_argument("--port", default=None, help=port_help)
+    port = argparse.ArgumentParser(add_help=False)
+    # SUPPRESS: a --port given before the verb is not overwritten by the verb's default.
+    port.add_argument("--port", default=argparse.SUPPRESS, help=port_help)
+    port.add_argument(
+        "--timeout", type=float, default=None, metavar="S",
+        help="seconds to wait for the move or homing to end (default: planned time + 1 s; 40 s)",
+    )
+    parents = [common, port]
+    p = verbs.add_parser("identify", help="firmware, protocol, serial, boot count", parents=parents)
+    p.set_defaults(func=_identify)
+    p = verbs.add_parser("status", help="angle, moving, homed, error", parents=parents)
+    p.set_defaults(func=_status)
+    p = verbs.add_parser("home", help="find the index and go to 0°", parents=parents)
+    p.set_defaults(func=_home)
+    p = verbs.add_parser("move", help="move to an absolute angle and wait", parents=parents)
+    p.add_argument("deg", type=_angle, metavar="DEG", help="target angle, degrees in [0, 360)")
+    p.set_defaults(func=_move)
+
+    sim_verbs = group(sub, "sim", help="the simulated bench", common=common)
+    p = sim_verbs.add_parser(
+        "controller", help="serve a simulated polarizer controller on a pty", parents=[common]
+    )
+    p.add_argument("--zero-offset", type=float, default=0.0, metavar="DEG",
+                   help="film axis relative to the home index, degrees (default 0)")
+    p.add_argument("--handedness", type=int, choices=[1, -1], default=1,
+                   help="which way the film turns for a positive step (default +1)")
+    p.add_argument("--link", default=None, metavar="PATH",
+                   help="a stable symlink to the pty, surviving unplug and reset")
+    p.add_argument("--seed", type=int, default=0, help="chip UID and rest position (default 0)")
+    p.set_defaults(func=_serve)
+
+
+def _open(args: argparse.Namespace) -> Any:
+    from drivers.polarizer import Polarizer
+
+    return Polarizer.open(args.port)
+
+
+def _identify(args: argparse.Namespace) -> int:
+    with _open(args) as pol:
+        ident = pol.identify()
+    payload = ident.as_dict()
+    emit(args, payload, " ".join(f"{k}={v}" for k, v in payload.items()))
+    return 0
+
+
+def _status(args: argparse.Namespace) -> int:
+    with _open(args) as pol:
+        payload = pol.status().as_dict()
+    emit(args, payload)
+    return 0
+
+
+def _home(args: argparse.Namespace) -> int:
+    with _open(args) as pol:
+        payload = pol.home(timeout_s=args.timeout or 40.0).as_dict()
+    emit(args, payload)
+    return 0
+
+
+def _move(args: argparse.Namespace) -> int:
+    with _open(args) as pol:
+        result = pol.start_move(args.deg).wait(args.timeout)
+    payload = result.as_dict()
+    emit(args, payload, f"reached {result.reached_deg:.3f} deg in {result.elapsed_s:.3f} s")
+    return 0
+
+
+def _serve(args: argparse.Namespace) -> int:
+    """Serve until SIGTERM or SIGINT; SIGUSR1 unplugs (0.2 s), SIGUSR2 resets the MCU."""
+    from sim.controller import PtyController, VirtualController
+
+    vc = VirtualController(
+        zero_offset_deg=args.zero_offset, handedness=args.handedness, seed=args.seed
+    )
+    server = PtyController(vc, args.link)
+    done = threading.Event()
+    actions = {
+        signal.SIGTERM: done.set,
+        signal.SIGINT: done.set,
+        signal.SIGUSR1: server.unplug,
+        signal.SIGUSR2: server.reset,
+    }
+    pending: list[signal.Signals] = []
+
+    def on_signal(signum: int, _frame: object) -> None:
+        pending.append(signal.Signals(signum))
+        done.set()
+
+    for sig in actions:
+        signal.signal(sig, on_signal)
+    path = server.start()
+    # The contract is one JSON line whatever --json says: scripts read the port from it.
+    sys.stdout.write(to_json({"port": path}, indent=None) + "\n")
+    sys.stdout.flush()
+    try:
+        while True:
+            done.wait()
+            done.clear()
+            while pending:
+                sig = pending.pop(0)
+                if sig in (signal.SIGTERM, signal.SIGINT):
+                    return 0
+                actions[sig]()
+    finally:
+        server.stop()
+        vc.close()

@@ -1,0 +1,169 @@
+"""A ``VirtualController`` served in real time behind a pseudo-terminal, like a USB-CDC port.
+
+The serving thread advances the bench clock with the wall clock, feeds the bytes the host writes
+into the firmware core and writes what the core sends back. A stable symlink (``link``) points at
+the current pty, the way ``/dev/serial/by-id/…`` points at ``/dev/ttyACM0``:
+
+- ``unplug()`` closes the pty (the host's next read or write fails as on a USB unplug) and
+  removes the symlink; the MCU keeps running, and what it sends meanwhile is discarded (DTR low,
+  PROTOCOL.md §6). ``replug()``, or the ``replug_after_s`` given to ``unplug``, makes a new pty
+  and points the symlink at it.
+- ``reset()`` restarts the MCU; as on USB, the device re-enumerates, so the link drops too.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import os
+import select
+import threading
+import time
+import tty
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from sim.controller import VirtualController
+
+log = logging.getLogger(__name__)
+
+
+class PtyController:
+    """Serve ``controller`` on a pty in real time.
+
+    Parameters
+    ----------
+    controller : the simulated MCU and shaft; its bench clock is driven from here.
+    link : a symlink kept pointing at the current pty; None: the pty's own name is the port.
+    tick_s : longest the server sleeps between bench-clock updates, seconds.
+    """
+
+    def __init__(
+        self, controller: VirtualController, link: str | Path | None = None, *,
+        tick_s: float = 1e-3,
+    ) -> None:
+        self.controller = controller
+        self.link = Path(link) if link is not None else None
+        self.tick_s = tick_s
+        self._lock = threading.Lock()
+        self._master: int | None = None
+        self._slave: int | None = None
+        self._tty_name = ""
+        self._replug_at: float | None = None
+        self._thread: threading.Thread | None = None
+        self._running = False
+        self.unplugs = 0
+
+    @property
+    def path(self) -> str:
+        """What a host opens: the symlink if there is one, else the current pty's name."""
+        return str(self.link) if self.link is not None else self._tty_name
+
+    def start(self) -> str:
+        """Open the pty and start serving; returns ``path``."""
+        self._plug()
+        self._running = True
+        self._t0_wall = time.monotonic()
+        self._t0_bench = self.controller.now_s
+        self._thread = threading.Thread(target=self._serve, name="pty controller", daemon=True)
+        self._thread.start()
+        return self.path
+
+    def stop(self) -> None:
+        """Stop serving, close the pty and remove the symlink."""
+        self._running = False
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        self._unplug_now()
+
+    def unplug(self, *, replug_after_s: float | None = 0.2) -> None:
+        """Pull the cable: the pty closes now; a new one appears after ``replug_after_s``
+        (None: only on ``replug()``)."""
+        self._unplug_now()
+        with self._lock:
+            self._replug_at = (
+                None if replug_after_s is None else time.monotonic() + replug_after_s
+            )
+
+    def replug(self) -> str:
+        """Put the cable back: a new pty behind the same symlink."""
+        with self._lock:
+            self._replug_at = None
+        self._plug()
+        return self.path
+
+    def reset(self, *, replug_after_s: float | None = 0.2) -> None:
+        """Restart the MCU mid-whatever; the USB link drops and comes back as after an unplug."""
+        with self._lock:
+            self.controller.reset()
+        self.unplug(replug_after_s=replug_after_s)
+
+    def _plug(self) -> None:
+        master, slave = os.openpty()
+        tty.setraw(slave)  # no echo, no line discipline: a CDC port passes bytes through
+        os.set_blocking(master, False)  # the device's TX never blocks on a host that is not reading
+        name = os.ttyname(slave)
+        with self._lock:
+            self._master, self._slave, self._tty_name = master, slave, name
+        if self.link is not None:
+            tmp = self.link.with_name(self.link.name + ".new")
+            tmp.unlink(missing_ok=True)
+            os.symlink(name, tmp)
+            os.replace(tmp, self.link)  # atomic: a host never sees a half-made link
+        log.info("simulated controller on %s (%s)", name, self.path)
+
+    def _unplug_now(self) -> None:
+        with self._lock:
+            fds = [fd for fd in (self._master, self._slave) if fd is not None]
+            self._master = self._slave = None
+            if fds:
+                self.unplugs += 1
+        for fd in fds:
+            os.close(fd)
+        if self.link is not None and self.link.is_symlink():
+            self.link.unlink(missing_ok=True)
+
+    def _serve(self) -> None:
+        vc = self.controller
+        while self._running:
+            with self._lock:
+                replug_due = self._replug_at is not None and time.monotonic() >= self._replug_at
+            if replug_due:
+                self.replug()
+                continue
+            # The lock is held across select and read, so unplug() never closes an fd under them.
+            with self._lock:
+                master = self._master
+                if master is not None:
+                    ready, _, _ = select.select([master], [], [], self.tick_s)
+                    if ready:
+                        data = self._read(master)
+                        if data:
+                            vc.write(data)
+            if master is None:
+                time.sleep(self.tick_s)
+            with self._lock:
+                vc.advance(self._t0_bench + time.monotonic() - self._t0_wall)
+                out = vc.read()
+                if out and self._master is not None:
+                    self._write(self._master, out)
+
+    def _read(self, master: int) -> bytes:
+        try:
+            return os.read(master, 4096)
+        except OSError as exc:
+            # EIO: no process has the slave open (our own slave fd was just closed by unplug).
+            if exc.errno not in (errno.EIO, errno.EBADF, errno.EAGAIN):
+                raise
+            return b""
+
+    def _write(self, master: int, data: bytes) -> None:
+        try:
+            os.write(master, data)
+        except OSError as exc:
+            # A full pty (host not reading) drops the bytes: the firmware's TX never blocks.
+            if exc.errno not in (errno.EAGAIN, errno.EIO, errno.EBADF):
+                raise
+            log.debug("dropped %d device bytes: %s", len(data), exc)
