@@ -21,6 +21,8 @@ log = logging.getLogger("polarfuse")
 
 # One line per room's command module; each registers its verbs or groups.
 COMMAND_MODULES: tuple[str, ...] = (
+    "app.cmd_polar",
+    "app.cmd_calibrate",
     "app.cmd_polarizer",
 )
 
