@@ -1,0 +1,328 @@
+"""Frame assembly: datagrams in arrival order → :class:`~drivers.types.LidarFrame` with exact loss.
+
+A frame is the packets of one sweep, seq 0 … packets−1, seq 0 flagged 0xAAAA (spec §8). Within a
+frame the device time never decreases with seq, and a frame spans less than the 100 ms frame
+period. That decides where a packet belongs even when the network reorders or repeats packets:
+a packet joins an open frame when its slot is empty, its device time lies between those of its
+received neighbours in seq, and the frame would still span less than 100 ms. Two frames are held
+open (the last one and the one before it) so a packet delayed past the next frame's start still
+lands in its own frame; the older one is delivered once the newer holds ``hold_packets`` packets.
+
+Accounting (DESIGN.md; counts per frame in ``LidarFrame.stats``, for the stream in ``totals``):
+
+* received — distinct packets placed in a frame;
+* duplicated — a packet whose slot already holds the same bytes;
+* out_of_order — a packet that arrived after a packet its device sent later (counted once for
+  the packet that came late, also across a frame boundary);
+* missing — an empty slot between the first and the last packet of the stream; the stream's
+  first frame may start and its last frame may end mid-frame (partial, not missing);
+* malformed — a datagram that is not a valid point packet (wrong length, unknown flag or model,
+  flag and seq that disagree); counted on the frame open when it arrived.
+
+``LidarFrame.missing`` marks every slot whose packet is absent, partial ends included, so
+``frame.complete`` is False for a partial frame.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers.ml30s.calibration import Calibration
+from drivers.ml30s.correction import plus_far_correction
+from drivers.ml30s.packet import (
+    FRAME_PERIOD_NS,
+    MODEL_ML30S_PLUS,
+    PACKET_LEN,
+    POINTS_PER_PACKET,
+    RANGE_UNIT_M,
+    Layout,
+    SlotTables,
+    check_packet,
+    device_time_ns,
+    point_words,
+    slot_tables,
+)
+from drivers.types import LidarFrame, LidarStats
+
+log = logging.getLogger(__name__)
+
+MARK_TAG = b"zvision-lidar-mark-tag"  # a user's frame marker in recordings (spec §7.4)
+CAL_TAG = b"CAL"  # an angle-table packet broadcast on the data port (spec §4.2)
+
+
+@dataclass
+class _Open:
+    """A frame under assembly."""
+
+    number: int
+    layout: Layout
+    buf: np.ndarray  # (packets, 1304) uint8
+    filled: np.ndarray  # (packets,) bool
+    t_dev: np.ndarray  # (packets,) int64 device time of each placed packet
+    t_host: np.ndarray  # (packets,) int64 host time of arrival
+    t_min: int
+    t_max: int
+    last_seq: int
+    first_of_stream: bool
+    stats: LidarStats = field(default_factory=LidarStats)
+
+
+def _packet_time(buf: bytes, gps_year_base: int) -> int:
+    tail = np.frombuffer(buf, dtype=np.uint8, count=10, offset=1284).reshape(1, 10)
+    return int(
+        device_time_ns(tail, np.array([bool(buf[2] & 0x20)]), gps_year_base=gps_year_base)[0]
+    )
+
+
+class FrameAssembler:
+    """Turns datagrams of the data port into frames, streaming.
+
+    Parameters
+    ----------
+    cal : the angle table; None gives frames whose ``xyz`` is NaN (counting and ranges only).
+    hold_packets : packets of the next frame to wait for before delivering a frame, so late and
+        repeated packets still find it (32 ≈ 8 ms at full rate).
+    ep1 : the ML30S+ B1 EP1 variant (packets cannot tell it apart).
+    plus_correction : apply the vendor SDK's ML30S+ far-range angle correction (spec §3.3); off
+        by default, as in the vendor's ROS driver.
+    exact_pi : degrees to radians with ``math.pi`` instead of the vendor's 3.1416.
+    gps_year_base : see :func:`drivers.ml30s.packet.device_time_ns`.
+    """
+
+    def __init__(
+        self,
+        cal: Calibration | None = None,
+        *,
+        hold_packets: int = 32,
+        ep1: bool = False,
+        plus_correction: bool = False,
+        exact_pi: bool = False,
+        gps_year_base: int = 2000,
+    ) -> None:
+        if hold_packets < 1:
+            raise ValueError(f"hold_packets={hold_packets}: must be >= 1")
+        self.cal = cal
+        self.hold_packets = hold_packets
+        self.ep1 = ep1
+        self.plus_correction = plus_correction
+        self.exact_pi = exact_pi
+        self.gps_year_base = gps_year_base
+        self.totals = LidarStats()
+        self.frames_delivered = 0
+        self.complete_frames = 0
+        self.markers = 0
+        self.layout: Layout | None = None
+        self._prev: _Open | None = None
+        self._cur: _Open | None = None
+        self._frames_opened = 0
+        self._pending_malformed = 0
+        self._max_key = (-1, -1)
+        self._tables: dict[Layout, tuple[SlotTables, np.ndarray]] = {}
+
+    # ------------------------------------------------------------------ intake
+
+    def push(self, payload: bytes, t_host_ns: int) -> list[LidarFrame]:
+        """Take one datagram of the data port; return the frames it completes (often none)."""
+        why, layout = check_packet(payload, ep1=self.ep1)
+        if why is not None or layout is None:
+            if payload.startswith(MARK_TAG) or (
+                payload.startswith(CAL_TAG) and len(payload) == 1040
+            ):
+                self.markers += 1
+                log.info("skipping a %d-byte %r datagram", len(payload), payload[:3])
+                return []
+            log.debug("malformed datagram: %s", why)
+            self.totals.malformed += 1
+            target = self._cur
+            if target is None:
+                self._pending_malformed += 1
+            else:
+                target.stats.malformed += 1
+            return []
+        seq = ((payload[2] & 0x0F) << 8) | payload[3]
+        t = _packet_time(payload, self.gps_year_base)
+        out: list[LidarFrame] = []
+        for frame in (self._prev, self._cur):
+            if (
+                frame is not None
+                and frame.layout == layout
+                and frame.filled[seq]
+                and frame.buf[seq].tobytes() == payload
+            ):
+                frame.stats.duplicated += 1
+                self.totals.duplicated += 1
+                return out
+        for frame in (self._prev, self._cur):
+            if frame is not None and self._fits(frame, layout, seq, t):
+                self._place(frame, seq, t, payload, t_host_ns)
+                return self._deliver_held(out)
+        cur = self._cur
+        if cur is not None and cur.t_min <= t <= cur.t_max and cur.layout == layout:
+            log.debug("seq %d at device time %d fits neither open frame; new frame", seq, t)
+        elif cur is not None and t < cur.t_min and t > cur.t_min - 10 * FRAME_PERIOD_NS:
+            # A packet of a frame already delivered: too late to place.
+            log.warning("packet seq %d arrived too late for its frame; dropped", seq)
+            cur.stats.out_of_order += 1
+            self.totals.out_of_order += 1
+            return out
+        if self._prev is not None:
+            out.append(self._deliver(self._prev, last_of_stream=False))
+        self._prev = self._cur
+        self._cur = self._open(layout)
+        self._place(self._cur, seq, t, payload, t_host_ns)
+        return self._deliver_held(out)
+
+    def finish(self) -> list[LidarFrame]:
+        """End of stream: deliver what is open (the last frame may be partial)."""
+        out = []
+        if self._prev is not None:
+            out.append(self._deliver(self._prev, last_of_stream=self._cur is None))
+        if self._cur is not None:
+            out.append(self._deliver(self._cur, last_of_stream=True))
+        self._prev = self._cur = None
+        return out
+
+    # ----------------------------------------------------------------- internals
+
+    def _open(self, layout: Layout) -> _Open:
+        if self.layout is not None and layout != self.layout:
+            log.info("capture mode changed from %s to %s", self.layout.name, layout.name)
+        self.layout = layout
+        P = layout.packets
+        frame = _Open(
+            number=self._frames_opened, layout=layout,
+            buf=np.zeros((P, PACKET_LEN), dtype=np.uint8), filled=np.zeros(P, dtype=bool),
+            t_dev=np.zeros(P, dtype=np.int64), t_host=np.zeros(P, dtype=np.int64),
+            t_min=0, t_max=0, last_seq=-1, first_of_stream=self._frames_opened == 0,
+        )  # fmt: skip
+        frame.stats.malformed += self._pending_malformed
+        self._pending_malformed = 0
+        self._frames_opened += 1
+        return frame
+
+    @staticmethod
+    def _fits(frame: _Open, layout: Layout, seq: int, t: int) -> bool:
+        if frame.layout != layout or frame.filled[seq]:
+            return False
+        if max(t, frame.t_max) - min(t, frame.t_min) >= FRAME_PERIOD_NS:
+            return False
+        if seq > frame.last_seq:  # the usual case: the next packet in order
+            return t >= int(frame.t_dev[frame.last_seq])
+        lower = frame.filled[:seq]
+        upper = frame.filled[seq + 1 :]
+        t_lo = int(frame.t_dev[:seq][lower].max()) if lower.any() else t
+        t_hi = int(frame.t_dev[seq + 1 :][upper].min()) if upper.any() else t
+        return t_lo <= t <= t_hi
+
+    def _place(self, frame: _Open, seq: int, t: int, payload: bytes, t_host_ns: int) -> None:
+        frame.buf[seq] = np.frombuffer(payload, dtype=np.uint8)
+        frame.filled[seq] = True
+        frame.t_dev[seq] = t
+        frame.t_host[seq] = t_host_ns
+        first = frame.stats.received == 0
+        frame.t_min = t if first else min(frame.t_min, t)
+        frame.t_max = t if first else max(frame.t_max, t)
+        frame.last_seq = max(frame.last_seq, seq)
+        frame.stats.received += 1
+        self.totals.received += 1
+        key = (frame.number, seq)
+        if key < self._max_key:
+            frame.stats.out_of_order += 1
+            self.totals.out_of_order += 1
+        else:
+            self._max_key = key
+
+    def _deliver_held(self, out: list[LidarFrame]) -> list[LidarFrame]:
+        cur = self._cur
+        if self._prev is not None and cur is not None and cur.stats.received >= self.hold_packets:
+            out.append(self._deliver(self._prev, last_of_stream=False))
+            self._prev = None
+        return out
+
+    def _slot_info(self, layout: Layout) -> tuple[SlotTables, np.ndarray]:
+        info = self._tables.get(layout)
+        if info is None:
+            info = (slot_tables(layout), np.arange(layout.n_slots, dtype=np.int32))
+            self._tables[layout] = info
+        return info
+
+    def _deliver(self, frame: _Open, *, last_of_stream: bool) -> LidarFrame:
+        filled = frame.filled
+        idx = np.flatnonzero(filled)
+        lo = int(idx[0]) if frame.first_of_stream else 0
+        hi = int(idx[-1]) if last_of_stream else len(filled) - 1
+        missing_pk = int((~filled[lo : hi + 1]).sum())
+        frame.stats.missing = missing_pk
+        self.totals.missing += missing_pk
+        lf = decode_frame(
+            frame.buf, filled, frame.t_dev, frame.layout, self.cal,
+            tables=self._slot_info(frame.layout), frame_id=self.frames_delivered,
+            plus_correction=self.plus_correction, exact_pi=self.exact_pi,
+        )  # fmt: skip
+        lf.stats = frame.stats
+        lf.meta.update(
+            host_t_ns=int(frame.t_host[idx].min()),
+            partial=bool(lo > 0 or hi < len(filled) - 1),
+        )
+        self.frames_delivered += 1
+        if lf.complete:
+            self.complete_frames += 1
+        return lf
+
+
+def decode_frame(
+    packets: np.ndarray,
+    filled: np.ndarray,
+    t_dev_ns: np.ndarray,
+    layout: Layout,
+    cal: Calibration | None,
+    *,
+    tables: tuple[SlotTables, np.ndarray] | None = None,
+    frame_id: int = 0,
+    plus_correction: bool = False,
+    exact_pi: bool = False,
+) -> LidarFrame:
+    """Decode a frame's packets, placed by seq, into a :class:`LidarFrame` (vectorised).
+
+    Parameters
+    ----------
+    packets : (layout.packets, 1304) uint8, row ``seq`` = the packet of that seq (zeros if absent).
+    filled : (layout.packets,) bool, which rows hold a received packet.
+    t_dev_ns : (layout.packets,) int64, each packet's device time.
+    cal : angle table (None: ``xyz`` is NaN).
+    tables : ``(slot_tables(layout), arange(n_slots))`` when the caller keeps them.
+    """
+    st, point_index = tables if tables is not None else (
+        slot_tables(layout), np.arange(layout.n_slots, dtype=np.int32)
+    )  # fmt: skip
+    words = point_words(packets).reshape(-1)
+    raw = words >> 13
+    flags = (words & 0x1FFF).astype(np.uint16)
+    dist64 = raw * RANGE_UNIT_M
+    missing = np.repeat(~filled, POINTS_PER_PACKET)
+    if cal is not None:
+        if plus_correction and layout.model == MODEL_ML30S_PLUS and layout.echo == 1:
+            azi, ele = cal.angles_rad(layout, exact_pi=exact_pi)
+            xyz = plus_far_correction(dist64, azi, ele, st.fov).astype(np.float32)
+        else:
+            # One multiply per frame, in float64 so float32 rounding is the only error.
+            xyz = (dist64[:, None] * cal.directions(layout, exact_pi=exact_pi)).astype(np.float32)
+    else:
+        xyz = np.full((layout.n_slots, 3), np.nan, dtype=np.float32)
+    t_ns = np.repeat(t_dev_ns, POINTS_PER_PACKET) + st.time_offset_ns
+    t_ns[missing] = 0
+    return LidarFrame(
+        xyz=xyz,
+        distance=dist64.astype(np.float32),
+        reflectivity=(flags & 0xFF).astype(np.uint8),
+        flags=flags,
+        point_index=point_index,
+        missing=missing,
+        valid=(raw > 0) & ~missing,
+        t_ns=t_ns,
+        frame_id=frame_id,
+        meta={"device": layout.model, "layout": layout, "t_dev_ns": int(t_dev_ns[filled].min())},
+    )
