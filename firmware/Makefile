@@ -1,0 +1,88 @@
+# polarfuse polarizer controller firmware.
+#   make            cross-build build/ch32/polarctl.{elf,bin,hex} and print flash/RAM use
+#   make host       build/host/libpolarcore.so, the core for the simulated controller
+#   make test       C unit tests + fuzz against the host HAL, then the cross build
+CORE_SRC := core/pf_core.c core/pf_cmds.c core/pf_motion.c core/pf_cal.c core/pf_fmt.c core/pf_ring.c
+HOST_SRC := host/hal_host.c
+CH32_SRC := ch32/hal_ch32.c ch32/usb_cdc.c ch32/vectors.c ch32/libc_min.c
+CH32_ASM := ch32/startup.S
+
+B        := build
+HOST_CC  ?= cc
+HOST_CFLAGS := -std=c11 -O2 -g -Wall -Wextra -Werror -Wshadow -Wstrict-prototypes \
+               -Wimplicit-fallthrough -Icore -Ihost
+
+CROSS    ?= riscv64-unknown-elf-
+XCC      := $(CROSS)gcc
+# Compile with zicsr for the CSR instructions, link with plain rv32imac so that the rv32 multilib
+# (libgcc for 64-bit divides) is picked (ch32v203.md §1.1, pitfall 1).
+XCFLAGS  := -march=rv32imac_zicsr -mabi=ilp32 -Os -g -std=c11 -ffreestanding -ffunction-sections \
+            -fdata-sections -msmall-data-limit=8 -Wall -Wextra -Werror -Werror=attributes \
+            -Wshadow -Wimplicit-fallthrough -Icore -Ich32
+XLDFLAGS := -march=rv32imac -mabi=ilp32 -nostdlib -nostartfiles -T ch32/ch32v203.ld \
+            -Wl,--gc-sections -Wl,-Map=$(B)/ch32/polarctl.map -Wl,--no-warn-rwx-segments
+FLASH_MAX := 65536
+RAM_MAX   := 20480
+
+.PHONY: all host test unit clean
+
+all: $(B)/ch32/polarctl.bin $(B)/ch32/polarctl.hex size
+
+host: $(B)/host/libpolarcore.so
+
+$(B)/host/libpolarcore.so: $(CORE_SRC) $(HOST_SRC) $(wildcard core/*.h host/*.h) Makefile
+	@mkdir -p $(@D)
+	$(HOST_CC) $(HOST_CFLAGS) -fPIC -shared -o $@ $(CORE_SRC) $(HOST_SRC)
+
+$(B)/host/pf_tests: tests/test_main.c tests/test_core.c tests/test_motion.c tests/test_fuzz.c \
+                    tests/ptest.h tests/host_io.c tests/host_io.h $(CORE_SRC) $(HOST_SRC) \
+                    $(wildcard core/*.h host/*.h) Makefile
+	@mkdir -p $(@D)
+	$(HOST_CC) $(HOST_CFLAGS) -Itests -o $@ tests/test_main.c tests/test_core.c \
+	    tests/test_motion.c tests/test_fuzz.c tests/host_io.c $(CORE_SRC) $(HOST_SRC)
+
+unit: $(B)/host/pf_tests
+	$(B)/host/pf_tests
+
+test: unit all
+
+# ---- CH32V203 ----------------------------------------------------------------------------------
+CH32_OBJ := $(patsubst %.c,$(B)/ch32/%.o,$(notdir $(CORE_SRC) $(CH32_SRC))) \
+            $(patsubst %.S,$(B)/ch32/%.o,$(notdir $(CH32_ASM)))
+vpath %.c core ch32
+vpath %.S ch32
+
+$(B)/ch32/%.o: %.c $(wildcard core/*.h ch32/*.h) Makefile | toolchain
+	@mkdir -p $(@D)
+	$(XCC) $(XCFLAGS) -c -o $@ $<
+
+$(B)/ch32/%.o: %.S Makefile | toolchain
+	@mkdir -p $(@D)
+	$(XCC) $(XCFLAGS) -c -o $@ $<
+
+$(B)/ch32/polarctl.elf: $(CH32_OBJ) ch32/ch32v203.ld
+	$(XCC) $(XLDFLAGS) -o $@ $(CH32_OBJ) -lgcc
+
+$(B)/ch32/polarctl.bin: $(B)/ch32/polarctl.elf
+	$(CROSS)objcopy -O binary $< $@
+
+$(B)/ch32/polarctl.hex: $(B)/ch32/polarctl.elf
+	$(CROSS)objcopy -O ihex $< $@
+
+# flash = code + read-only data + the initial values of .data; RAM = .data + .bss + stack.
+size: $(B)/ch32/polarctl.elf
+	@$(CROSS)size -A $< | awk -v fmax=$(FLASH_MAX) -v rmax=$(RAM_MAX) ' \
+	    $$1 ~ /^\.(init|vector|text|rodata|srodata)/ { flash += $$2 } \
+	    $$1 ~ /^\.(data|sdata)/ { flash += $$2; ram += $$2 } \
+	    $$1 ~ /^\.(bss|sbss|stack)/ { ram += $$2 } \
+	    END { printf "polarctl.elf: flash %d of %d bytes (%.1f%%), RAM %d of %d bytes (%.1f%%)\n", \
+	          flash, fmax, 100*flash/fmax, ram, rmax, 100*ram/rmax; \
+	          if (flash > fmax || ram > rmax) { print "firmware too big" > "/dev/stderr"; exit 1 } }'
+
+toolchain:
+	@command -v $(XCC) >/dev/null 2>&1 || sh ../.ci/system-deps gcc-riscv64-unknown-elf
+
+clean:
+	rm -rf $(B)
+
+.PHONY: size toolchain
