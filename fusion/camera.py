@@ -1,0 +1,240 @@
+"""Pinhole camera with OpenCV's distortion model.
+
+Model (OpenCV ``calib3d``): a point x_cam = (X, Y, Z) in the camera frame (x right, y down,
+z forward, metres) maps to normalised coordinates (x', y') = (X/Z, Y/Z), is distorted with
+r² = x'² + y'²::
+
+    x'' = x'·(1 + k1·r² + k2·r⁴ + k3·r⁶) + 2·p1·x'y' + p2·(r² + 2x'²)
+    y'' = y'·(1 + k1·r² + k2·r⁴ + k3·r⁶) + p1·(r² + 2y'²) + 2·p2·x'y'
+
+and lands at pixel u = fx·x'' + cx, v = fy·y'' + cy. Pixels follow OpenCV's convention: (0, 0) is
+the centre of the top-left pixel. The distortion vector is (k1, k2, p1, p2, k3).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Intrinsics of one camera.
+
+    K : ndarray (3, 3), float64, pixels — [[fx, s, cx], [0, fy, cy], [0, 0, 1]].
+    dist : ndarray (5,), float64 — (k1, k2, p1, p2, k3).
+    size : (width, height) in pixels, or None when unknown.
+    """
+
+    K: np.ndarray
+    dist: np.ndarray = field(default_factory=lambda: np.zeros(5))
+    size: tuple[int, int] | None = None
+
+    def __post_init__(self) -> None:
+        k = np.asarray(self.K, dtype=np.float64)
+        if k.shape != (3, 3) or not np.all(np.isfinite(k)):
+            raise ValueError(f"K must be a finite 3x3 matrix, got {np.shape(self.K)}")
+        if not (k[0, 0] > 0 and k[1, 1] > 0):
+            raise ValueError(f"K: focal lengths must be positive, got fx={k[0, 0]}, fy={k[1, 1]}")
+        d = np.zeros(5)
+        given = np.asarray(self.dist, dtype=np.float64).ravel()
+        if given.size > 5 or not np.all(np.isfinite(given)):
+            raise ValueError(f"dist must be up to 5 finite values (k1,k2,p1,p2,k3), got {given}")
+        d[: given.size] = given
+        object.__setattr__(self, "K", k)
+        object.__setattr__(self, "dist", d)
+
+    @property
+    def has_distortion(self) -> bool:
+        return bool(np.any(self.dist != 0))
+
+    def to_dict(self) -> dict[str, Any]:
+        """The K.json layout: ``{"K": 3×3, "dist": [k1,k2,p1,p2,k3], "size": [w, h]}``."""
+        out: dict[str, Any] = {"K": self.K.tolist(), "dist": self.dist.tolist()}
+        if self.size is not None:
+            out["size"] = list(self.size)
+        return out
+
+
+def read_camera_json(path: str | Path) -> Camera:
+    """A :class:`Camera` from a K.json file; ``ValueError`` naming the file and key when bad."""
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{p}: no such file") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{p}: line {exc.lineno}: not JSON ({exc.msg})") from None
+    if not isinstance(doc, dict) or "K" not in doc:
+        raise ValueError(f"{p}: expected an object with key 'K' (and 'dist', 'size')")
+    size = doc.get("size")
+    if size is not None:
+        if not (isinstance(size, list) and len(size) == 2
+                and all(isinstance(x, int) for x in size)):
+            raise ValueError(f"{p}: 'size' must be [width, height] in pixels, got {size!r}")
+        size = (int(size[0]), int(size[1]))
+    try:
+        return Camera(
+            K=np.asarray(doc["K"], dtype=np.float64),
+            dist=np.asarray(doc.get("dist", [0, 0, 0, 0, 0]), dtype=np.float64),
+            size=size,
+        )
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{p}: {exc}") from None
+
+
+def project(xyz_cam_m: np.ndarray, camera: Camera) -> np.ndarray:
+    """Pixels of camera-frame points (model in the module docstring).
+
+    Parameters
+    ----------
+    xyz_cam_m : ndarray (N, 3), metres, camera frame. Points with Z ≤ 0 give NaN.
+    camera : Camera
+
+    Returns
+    -------
+    ndarray (N, 2), float64, pixels (u, v).
+    """
+    p = np.asarray(xyz_cam_m, dtype=np.float64).reshape(-1, 3)
+    z = p[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = np.where(z > 0, p[:, 0] / z, np.nan)
+        y = np.where(z > 0, p[:, 1] / z, np.nan)
+    xd, yd = distort(x, y, camera.dist)
+    k = camera.K
+    u = k[0, 0] * xd + k[0, 1] * yd + k[0, 2]
+    v = k[1, 1] * yd + k[1, 2]
+    return np.column_stack([u, v])
+
+
+def distort(x: np.ndarray, y: np.ndarray, dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV's lens distortion of normalised coordinates (x', y') → (x'', y'') (module doc)."""
+    k1, k2, p1, p2, k3 = dist
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    return xd, yd
+
+
+def normalized(uv_px: np.ndarray, camera: Camera) -> np.ndarray:
+    """Undistorted normalised coordinates (x', y') = (X/Z, Y/Z) of pixels, shape (N, 2).
+
+    Inverts the distortion with OpenCV's iterative ``undistortPointsIter`` (to 1e-10).
+    """
+    import cv2
+
+    uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 1, 2)
+    if not camera.has_distortion:
+        k = camera.K
+        y = (uv[:, 0, 1] - k[1, 2]) / k[1, 1]
+        x = (uv[:, 0, 0] - k[0, 2] - k[0, 1] * y) / k[0, 0]
+        return np.column_stack([x, y])
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10)
+    out = cv2.undistortPointsIter(  # type: ignore[attr-defined]
+        uv, camera.K, camera.dist, None, None, crit
+    )
+    return out.reshape(-1, 2)
+
+
+def backproject(uv_px: np.ndarray, camera: Camera) -> np.ndarray:
+    """Unit rays (camera frame) through pixels: ``project(s·ray) == uv`` for every s > 0.
+
+    Returns
+    -------
+    ndarray (N, 3), float64, unit vectors with positive Z.
+    """
+    xy = normalized(uv_px, camera)
+    rays = np.column_stack([xy, np.ones(len(xy))])
+    return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+
+def undistort_points(uv_px: np.ndarray, camera: Camera) -> np.ndarray:
+    """Where pixels would be seen by the same camera without distortion, shape (N, 2)."""
+    xy = normalized(uv_px, camera)
+    k = camera.K
+    return np.column_stack(
+        [k[0, 0] * xy[:, 0] + k[0, 1] * xy[:, 1] + k[0, 2], k[1, 1] * xy[:, 1] + k[1, 2]]
+    )
+
+
+def undistort_image(image: np.ndarray, camera: Camera) -> np.ndarray:
+    """The image as the same K without distortion would have taken it (bilinear)."""
+    import cv2
+
+    return cv2.undistort(np.asarray(image), camera.K, camera.dist)
+
+
+@dataclass(frozen=True)
+class ChessboardCalibration:
+    """Result of :func:`calibrate_chessboard`.
+
+    camera : the estimated intrinsics.
+    rms_px : RMS reprojection error over all corners, pixels.
+    per_view_rms_px : ndarray (V,), RMS per image used, pixels.
+    used : indices of the input images in which the board was found.
+    """
+
+    camera: Camera
+    rms_px: float
+    per_view_rms_px: np.ndarray
+    used: list[int]
+
+
+def calibrate_chessboard(
+    images: Sequence[np.ndarray],
+    *,
+    pattern: tuple[int, int] = (9, 6),
+    square_m: float = 0.025,
+    fix_aspect_ratio: bool = False,
+) -> ChessboardCalibration:
+    """Intrinsics from views of a chessboard, through OpenCV.
+
+    Parameters
+    ----------
+    images : sequence of (H, W) uint8 arrays, all the same size.
+    pattern : inner corners (columns, rows).
+    square_m : side of one square, metres (scales only the extrinsics).
+    fix_aspect_ratio : hold fx/fy at 1 (``CALIB_FIX_ASPECT_RATIO``).
+
+    Raises ``ValueError`` naming the image when sizes differ or fewer than 3 views show the board.
+    """
+    import cv2
+
+    if not images:
+        raise ValueError("images: no chessboard images given")
+    size = (int(images[0].shape[1]), int(images[0].shape[0]))
+    board = np.zeros((pattern[0] * pattern[1], 3), np.float32)
+    board[:, :2] = np.mgrid[: pattern[0], : pattern[1]].T.reshape(-1, 2) * square_m
+    obj, img, used = [], [], []
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 30, 1e-3)
+    for i, im in enumerate(images):
+        if im.ndim != 2 or (im.shape[1], im.shape[0]) != size:
+            raise ValueError(f"images[{i}]: shape {im.shape}, expected grey {size[1]}x{size[0]}")
+        found, corners = cv2.findChessboardCorners(im, pattern)
+        if not found:
+            log.info("images[%d]: no %dx%d chessboard found", i, *pattern)
+            continue
+        corners = cv2.cornerSubPix(im, corners, (11, 11), (-1, -1), crit)
+        obj.append(board)
+        img.append(corners)
+        used.append(i)
+    if len(used) < 3:
+        raise ValueError(f"images: chessboard {pattern} found in {len(used)} images, need >= 3")
+    flags = cv2.CALIB_FIX_ASPECT_RATIO if fix_aspect_ratio else 0
+    k0 = np.eye(3)
+    rms, k, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, size, k0, None, flags=flags)
+    per_view = []
+    for o, c, r, t in zip(obj, img, rvecs, tvecs, strict=True):
+        proj, _ = cv2.projectPoints(o, r, t, k, dist)
+        per_view.append(float(np.sqrt(np.mean(np.sum((proj - c) ** 2, axis=2)))))
+    cam = Camera(K=k, dist=dist.ravel()[:5], size=size)
+    return ChessboardCalibration(cam, float(rms), np.asarray(per_view), used)
