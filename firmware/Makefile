@@ -39,7 +39,7 @@ $(B)/host/pf_tests: tests/test_main.c tests/test_core.c tests/test_motion.c test
                     $(wildcard core/*.h host/*.h) Makefile
 	@mkdir -p $(@D)
 	$(HOST_CC) $(HOST_CFLAGS) -Itests -o $@ tests/test_main.c tests/test_core.c \
-	    tests/test_motion.c tests/test_fuzz.c tests/host_io.c $(CORE_SRC) $(HOST_SRC)
+	    tests/test_motion.c tests/test_fuzz.c tests/host_io.c $(CORE_SRC) $(HOST_SRC) -lm
 
 unit: $(B)/host/pf_tests
 	$(B)/host/pf_tests
