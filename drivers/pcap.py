@@ -112,8 +112,9 @@ class PcapWriter:
     path : file to create (truncated if it exists).
 
     Each :meth:`write_udp` hands one complete record to the OS, so everything written survives
-    the process dying. :meth:`flush` additionally asks the OS to put it on the disk (``fsync``).
-    Use as a context manager or call :meth:`close`.
+    the process dying; :meth:`flush` is therefore cheap, and :meth:`sync` also asks the OS to put
+    it on the disk (``fsync``, against power loss). Use as a context manager or call
+    :meth:`close`.
     """
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
@@ -169,7 +170,12 @@ class PcapWriter:
         self.packets += 1
 
     def flush(self) -> None:
-        """Ask the OS to commit what was written to the disk."""
+        """Hand anything buffered to the OS (records already go out whole, one write each)."""
+        if self._f is not None:
+            self._f.flush()
+
+    def sync(self) -> None:
+        """Ask the OS to commit what was written to the disk (``fsync``)."""
         if self._f is not None:
             self._f.flush()
             os.fsync(self._f.fileno())

@@ -11,6 +11,8 @@ from drivers.ml30s.calibration import (
     save_calibration,
 )
 from drivers.ml30s.frames import FrameAssembler, decode_frame
+from drivers.ml30s.heartbeat import Heartbeat, discover, parse_heartbeat
+from drivers.ml30s.live import UdpSource, open_udp_socket
 from drivers.ml30s.packet import (
     PACKET_LEN,
     Layout,
@@ -21,20 +23,29 @@ from drivers.ml30s.packet import (
     layout_of,
     slot_tables,
 )
+from drivers.ml30s.source import LidarSource, PcapSource, open_source
 
 __all__ = [
     "PACKET_LEN",
     "Calibration",
     "FrameAssembler",
+    "Heartbeat",
     "Layout",
+    "LidarSource",
     "Packet",
+    "PcapSource",
+    "UdpSource",
     "check_packet",
     "decode_frame",
     "decode_headers",
     "decode_packet",
+    "discover",
     "layout_of",
     "load_calibration",
+    "open_source",
+    "open_udp_socket",
     "parse_cal_packets",
+    "parse_heartbeat",
     "read_calibration_tcp",
     "save_calibration",
     "slot_tables",

@@ -1,0 +1,127 @@
+"""Angle tables: .cal files of every variant, the TCP table read against the real tables."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.errors import DeviceError, DeviceTimeout, LinkLost
+from drivers.ml30s import layout_of, load_calibration, read_calibration_tcp, save_calibration
+from sim.ml30s_calserver import CalServer
+
+from .conftest import Capture
+
+
+def test_load_every_real_table(capture: Capture) -> None:
+    cal = load_calibration(capture.cal)
+    ref = capture.table()
+    assert cal.rows == len(ref) == capture.slots // 8
+    np.testing.assert_array_equal(cal.azimuth_deg, ref[:, 1::2])
+    np.testing.assert_array_equal(cal.elevation_deg, ref[:, 2::2])
+    headerless = capture.name == "ML30S_A1_Default"
+    assert (cal.mode is None) == headerless
+
+
+def test_directions_are_unit_vectors_along_plus_y_at_zero(a1: Capture) -> None:
+    cal = load_calibration(a1.cal)
+    d = cal.directions(layout_of(0x04, 0xFF, 1))
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-12)
+    assert cal.directions(layout_of(0x04, 0xFF, 1)) is d  # computed once per layout
+    # Spec §3.2 axes: azimuth 0, elevation 0 is +Y; positive azimuth toward +X; elevation to +Z.
+    from drivers.ml30s.calibration import unit_vectors_rad
+
+    np.testing.assert_allclose(unit_vectors_rad(np.array([0.0]), np.array([0.0])), [[0, 1, 0]])
+    np.testing.assert_allclose(
+        unit_vectors_rad(np.array([np.pi / 2]), np.array([0.0])), [[1, 0, 0]], atol=1e-15
+    )
+    np.testing.assert_allclose(
+        unit_vectors_rad(np.array([0.0]), np.array([np.pi / 2])), [[0, 0, 1]], atol=1e-15
+    )
+
+
+def test_wrong_table_for_the_mode_names_the_file(shared_data: Path) -> None:
+    cal = load_calibration(shared_data / "ml30s" / "ML30S_A1_downsample_1_2.cal")
+    with pytest.raises(ValueError, match=r"downsample_1_2\.cal: table has 3200 rows"):
+        cal.directions(layout_of(0x04, 0xFF, 1))
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("1 " + "0 " * 15 + "\n", r"bad\.cal:1: 16 columns"),
+        ("# c\nVERSION 0.1\n1 " + "0 " * 16 + "\n3 " + "0 " * 16 + "\n", r"bad\.cal:4: row index"),
+        ("1 " + "x " * 16 + "\n", r"bad\.cal:1: not a number"),
+        ("Mode ML30S_160_1_2\n1 " + "0 " * 16 + "\n", r"needs 3200"),
+        ("# only a comment\n", r"no calibration rows"),
+    ],
+)
+def test_bad_cal_files(tmp_path: Path, text: str, match: str) -> None:
+    path = tmp_path / "bad.cal"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=match):
+        load_calibration(path)
+
+
+def test_save_and_load_round_trip(capture: Capture, tmp_path: Path) -> None:
+    cal = load_calibration(capture.cal)
+    out = tmp_path / "copy.cal"
+    save_calibration(cal, out)
+    back = load_calibration(out)
+    assert back.mode == cal.mode
+    np.testing.assert_array_equal(back.azimuth_deg, cal.azimuth_deg)
+    np.testing.assert_array_equal(back.elevation_deg, cal.elevation_deg)
+
+
+def _read_served(cal_path: Path, model: str):
+    with CalServer(cal_path) as server:
+        host, port = server.address
+        return read_calibration_tcp(host, port=port, model=model, timeout_s=5)
+
+
+def _assert_same_table(got, want) -> None:
+    assert got.rows == want.rows
+    # The wire carries float32; 3-decimal degrees survive it to within half a float32 ulp.
+    np.testing.assert_allclose(got.azimuth_deg, want.azimuth_deg, atol=1e-5)
+    np.testing.assert_allclose(got.elevation_deg, want.elevation_deg, atol=1e-5)
+
+
+def test_tcp_read_gives_the_served_table(capture: Capture) -> None:
+    want = load_calibration(capture.cal)
+    got = _read_served(capture.cal, "ML30S")
+    _assert_same_table(got, want)
+    if capture.slots < 51200:  # the mode byte of the CAL packets says 1/2 or 1/4
+        assert got.mode == want.mode
+
+
+def test_tcp_read_with_the_ml30s_plus_command(shared_data: Path) -> None:
+    path = shared_data / "ml30s" / "ML30SPlus_Default.cal"
+    _assert_same_table(_read_served(path, "ML30S+"), load_calibration(path))
+
+
+@pytest.mark.parametrize(
+    ("fault", "error", "match"),
+    [
+        ("nack", DeviceError, "refused"),
+        ("hangup", LinkLost, "closed after"),
+        ("silent", DeviceTimeout, "no answer"),
+    ],
+)
+def test_tcp_faults_raise_named_errors(a1: Capture, fault: str, error: type, match: str) -> None:
+    with CalServer(a1.cal, fault=fault) as server:
+        host, port = server.address
+        with pytest.raises(error, match=match) as info:
+            read_calibration_tcp(host, port=port, timeout_s=0.5)
+    assert f"tcp://{host}:{port}" in str(info.value)
+
+
+def test_tcp_nobody_listening_is_link_lost() -> None:
+    import socket
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    with pytest.raises(LinkLost, match=str(port)):
+        read_calibration_tcp("127.0.0.1", port=port, timeout_s=0.5)

@@ -1,0 +1,168 @@
+"""Frame assembly under loss, repeats, reordering and garbage, against the clean decode."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drivers.ml30s import FrameAssembler, load_calibration
+from drivers.types import LidarFrame
+
+from .conftest import Capture
+
+
+def _run(cal, arrivals: list[tuple[int, bytes]], **kw) -> tuple[list[LidarFrame], FrameAssembler]:
+    asm = FrameAssembler(cal, **kw)
+    out: list[LidarFrame] = []
+    for t, payload in arrivals:
+        out += asm.push(payload, t)
+    return out + asm.finish(), asm
+
+
+def _frame_of(payloads: list[tuple[int, bytes]]) -> tuple[np.ndarray, np.ndarray]:
+    """Frame number and seq of each packet of a clean capture: a frame starts where seq drops."""
+    seq = np.array([((p[2] & 0x0F) << 8) | p[3] for _, p in payloads])
+    frame = np.concatenate([[0], np.cumsum(np.diff(seq) <= 0)])
+    return frame, seq
+
+
+def test_faults_are_counted_exactly_and_good_points_unchanged(capture: Capture, rng) -> None:
+    cal = load_calibration(capture.cal)
+    clean = capture.payloads()
+    ref, ref_asm = _run(cal, clean)
+    frame_no, seq = _frame_of(clean)
+    n = len(clean)
+    ppf = capture.slots // 320
+
+    # Choose disjoint sets, keeping the first and last packet (so every drop is interior) and
+    # spacing the moved packets so that no two reorder windows overlap.
+    candidates = rng.permutation(np.arange(1, n - 8))
+    drops = set(candidates[: n // 20].tolist())  # 5 %
+    rest = candidates[n // 20 :]
+    dups = set(rest[: n // 100].tolist())  # 1 %
+    moved: dict[int, int] = {}
+    for i in rest[n // 100 :].tolist():
+        if len(moved) == n // 100:
+            break
+        if all(abs(i - j) > 6 for j in moved):
+            moved[i] = int(rng.integers(1, 6))  # delivered 1–5 places later
+    jumped = {j for i, k in moved.items() for j in range(i + 1, i + k + 1)}
+    moved = {i: k for i, k in moved.items() if i not in jumped}
+
+    order: list[int] = [i for i in range(n) if i not in moved]
+    for i, k in moved.items():
+        order.insert(order.index(i + 1) + k, i)
+    arrivals: list[tuple[int, bytes]] = []
+    for i in order:
+        if i in drops:
+            continue
+        arrivals.append(clean[i])
+    # Duplicates arrive 1–10 places after their original.
+    for i in sorted(dups, reverse=True):
+        pos = next(p for p, a in enumerate(arrivals) if a is clean[i])
+        arrivals.insert(pos + 1 + int(rng.integers(0, 10)), clean[i])
+    # Garbage: random lengths, 1304 random bytes with a bad flag, truncated and re-typed packets.
+    garbage: list[bytes] = []
+    for _ in range(n // 50):
+        kind = int(rng.integers(4))
+        real = clean[int(rng.integers(n))][1]
+        if kind == 0:
+            size = int(rng.choice([1, 60, 1303, 1305, 1500]))
+            garbage.append(rng.integers(0, 256, size, dtype=np.uint8).tobytes())
+        elif kind == 1:
+            garbage.append(b"\x00\x00" + rng.integers(0, 256, 1302, dtype=np.uint8).tobytes())
+        elif kind == 2:
+            garbage.append(real[: int(rng.integers(1, 1304))])
+        else:
+            garbage.append(real[:-1] + b"\x05")  # an MLX packet: not this family
+    for g in garbage:
+        arrivals.insert(int(rng.integers(0, len(arrivals) + 1)), (0, g))
+
+    # The expected out-of-order count: a moved packet is late only if something it jumped over
+    # was actually delivered.
+    late = sum(any(j not in drops for j in range(i + 1, i + k + 1)) for i, k in moved.items())
+
+    got, asm = _run(cal, arrivals)
+    assert len(got) == len(ref) == capture.frames
+    dropped_in = np.bincount(frame_no[sorted(drops)], minlength=len(ref))
+    assert asm.totals.as_dict() == {
+        "received": n - len(drops),
+        "missing": len(drops),
+        "duplicated": len(dups),
+        "out_of_order": late,
+        "malformed": len(garbage),
+    }
+    assert late >= n // 200  # the check exercised reordering at all
+    assert [f.stats.missing for f in got] == dropped_in.tolist()
+    assert asm.complete_frames == sum(f.complete and dropped_in[k] == 0 for k, f in enumerate(ref))
+    for k, (g, r) in enumerate(zip(got, ref, strict=True)):
+        lost = np.zeros(ppf, dtype=bool)
+        lost[seq[[i for i in drops if frame_no[i] == k]]] = True
+        np.testing.assert_array_equal(g.missing, r.missing | np.repeat(lost, 320))
+        keep = ~g.missing
+        for name in ("xyz", "distance", "flags", "reflectivity", "t_ns", "valid"):
+            np.testing.assert_array_equal(getattr(g, name)[keep], getattr(r, name)[keep], name)
+        assert not g.valid[g.missing].any() and (g.distance[g.missing] == 0).all()
+    assert ref_asm.totals.missing == 0
+
+
+def test_duplicate_packet_counted_once(a1: Capture) -> None:
+    clean = a1.payloads()[:320]
+    arrivals = [*clean[:10], clean[5], *clean[10:]]
+    frames, asm = _run(None, arrivals)
+    assert asm.totals.duplicated == 1 and asm.totals.received == 320
+    assert [f.stats.duplicated for f in frames] == [1, 0]
+
+
+def test_packet_reordered_across_the_frame_boundary_lands_in_its_frame(a1: Capture) -> None:
+    clean = a1.payloads()[:480]
+    cal = load_calibration(a1.cal)
+    ref, _ = _run(cal, clean)
+    # seq 159 of frame 0 comes after seq 0 and 1 of frame 1.
+    arrivals = clean[:159] + clean[160:162] + [clean[159]] + clean[162:]
+    got, asm = _run(cal, arrivals)
+    assert [f.complete for f in got] == [True, True, True]
+    assert asm.totals.out_of_order == 1 and asm.totals.missing == 0
+    np.testing.assert_array_equal(got[0].xyz, ref[0].xyz)
+
+
+def test_lost_frame_start_still_splits_frames(a1: Capture) -> None:
+    clean = a1.payloads()[:480]
+    arrivals = clean[:160] + clean[161:]  # seq 0 (0xAAAA) of frame 1 lost
+    frames, _asm = _run(None, arrivals)
+    assert len(frames) == 3 and [f.stats.missing for f in frames] == [0, 1, 0]
+    assert frames[1].missing[:320].all() and not frames[1].missing[320:].any()
+
+
+def test_tail_and_head_lost_across_a_boundary_still_two_frames(a1: Capture) -> None:
+    clean = a1.payloads()[:480]
+    # Frame 0 loses seq 100–159 and frame 1 loses seq 0–50: seq still rises (99 → 51), so only
+    # the device time (more than a frame period apart) can split them.
+    arrivals = clean[:100] + clean[211:]
+    frames, asm = _run(None, arrivals)
+    assert len(frames) == 3
+    assert [f.stats.missing for f in frames] == [60, 51, 0]
+    assert asm.totals.missing == 111
+
+
+def test_capture_starting_and_ending_mid_frame_is_partial_not_missing(a1: Capture) -> None:
+    clean = a1.payloads()[11:330]  # seq 11 of frame 0 … seq 9 of frame 2
+    frames, asm = _run(None, clean)
+    assert len(frames) == 3 and asm.totals.missing == 0
+    assert [f.complete for f in frames] == [False, True, False]
+    assert frames[0].meta["partial"] and frames[2].meta["partial"]
+    assert frames[0].missing[: 11 * 320].all() and not frames[0].missing[11 * 320 :].any()
+
+
+def test_empty_and_garbage_only_streams_do_not_crash(rng) -> None:
+    frames, asm = _run(None, [])
+    assert frames == [] and asm.totals.received == 0
+    junk = [(0, rng.integers(0, 256, int(rng.integers(0, 2000)), dtype=np.uint8).tobytes())
+            for _ in range(200)]  # fmt: skip
+    frames, asm = _run(None, junk)
+    assert frames == [] and asm.totals.malformed == 200
+
+
+def test_hold_packets_must_be_positive() -> None:
+    with pytest.raises(ValueError, match="hold_packets"):
+        FrameAssembler(None, hold_packets=0)
