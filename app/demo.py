@@ -76,11 +76,12 @@ def make_scene(
 ) -> Scene:
     """Pairs from a known camera and LiDAR pose, with the errors of the module docstring.
 
-    Each point is drawn at a uniform pixel and a uniform camera depth in ``depth_m``, put into
-    the LiDAR frame with the true pose, then moved along its LiDAR ray by the range error
-    (Gaussian ``range_sigma_m`` plus a time-walk of ``walk_m_per_decade`` per decade of the
-    reflectivity byte). Labelled pixels are the true projections (OpenCV's ``projectPoints``)
-    plus Gaussian ``pixel_sigma_px`` per axis; outliers get a uniform pixel at least 20 px away.
+    Each point is drawn in a direction that lands in the image and at a uniform camera depth in
+    ``depth_m``, put into the LiDAR frame with the true pose, then moved along its LiDAR ray by
+    the range error (Gaussian ``range_sigma_m`` plus a time-walk of ``walk_m_per_decade`` per
+    decade of the reflectivity byte). Labelled pixels are the true projections (OpenCV's
+    ``projectPoints``) plus Gaussian ``pixel_sigma_px`` per axis; outliers get a uniform pixel
+    at least 20 px away.
     DoP, AoP and intensity are drawn uniformly (DoP ≤ 0.6).
     """
     import cv2
@@ -90,10 +91,19 @@ def make_scene(
     r_true = _small_rotation(rng, 3.0) @ R_AXES
     t_true = T_TRUE_M if t_m is None else np.asarray(t_m, dtype=np.float64)
     n = n_pairs
-    uv0 = np.column_stack([rng.uniform(0, w - 1, n), rng.uniform(0, h - 1, n)])
-    z = rng.uniform(*depth_m, n)
-    xy = cv2.undistortPoints(uv0.reshape(-1, 1, 2), cam.K, cam.dist).reshape(-1, 2)
-    x_cam = np.column_stack([xy * z[:, None], z])
+    # Directions over a cone wider than the view, kept where they land in the image: no
+    # undistortion needed, so the truth does not lean on the code under test.
+    x_cam = np.empty((0, 3))
+    while len(x_cam) < n:
+        z = rng.uniform(*depth_m, 4 * n)
+        xy = rng.uniform(-1.0, 1.0, (4 * n, 2)) * (np.array([w, h]) / np.diag(cam.K)[:2])
+        cand = np.column_stack([xy * z[:, None], z])
+        uvc, _ = cv2.projectPoints(cand.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), cam.K,
+                                   cam.dist)
+        uvc = uvc.reshape(-1, 2)
+        inside = (uvc[:, 0] >= 0) & (uvc[:, 0] <= w - 1) & (uvc[:, 1] >= 0) & (uvc[:, 1] <= h - 1)
+        x_cam = np.vstack([x_cam, cand[inside]])
+    x_cam = x_cam[:n]
     x_lidar = (x_cam - t_true) @ r_true  # Rᵀ·(x_cam − t), row-wise
     intensity = rng.integers(0, 256, n).astype(np.float64)
     dop = rng.uniform(0.0, 0.6, n)
@@ -112,7 +122,8 @@ def make_scene(
             if np.hypot(*(cand - uv_true[i, 0])) >= MIN_OUTLIER_OFFSET_PX:
                 uv[i] = cand
                 break
-    pairs = Pairs(uv, x_meas, sigma_px=np.full(n, pixel_sigma_px), dop=dop, aop_deg=aop,
+    sigma = np.full(n, pixel_sigma_px) if pixel_sigma_px > 0 else None
+    pairs = Pairs(uv, x_meas, sigma_px=sigma, dop=dop, aop_deg=aop,
                   intensity=intensity, source="demo")
     return Scene(pairs, cam, r_true, t_true, outlier)
 

@@ -53,7 +53,13 @@ from typing import Any
 import numpy as np
 
 from fusion.camera import Camera, distort, project, undistort_points
-from fusion.metrics import DEFAULT_TAU_PX, MatchMetrics, errors_mm, match_metrics
+from fusion.metrics import (
+    DEFAULT_TAU_PX,
+    MatchMetrics,
+    errors_mm,
+    match_metrics,
+    reprojection_errors,
+)
 from fusion.pairs import Pairs
 
 log = logging.getLogger(__name__)
@@ -431,7 +437,7 @@ def _refine(
 
 def _residuals_state(state: _State, pairs: Pairs) -> np.ndarray:
     uv = project(_to_cam(state.R, state.t, pairs, state.rc), Camera(K=state.K, dist=state.dist))
-    r = np.hypot(uv[:, 0] - pairs.uv_px[:, 0], uv[:, 1] - pairs.uv_px[:, 1])
+    r = reprojection_errors(pairs.uv_px, uv)
     return np.where(np.isfinite(r), r, np.inf)
 
 
@@ -571,10 +577,14 @@ def _result(
 
 def evaluate(calib: Calibration, pairs: Pairs, *, tau_px: float = DEFAULT_TAU_PX) -> MatchMetrics:
     """The paper's matching rate and errors (:mod:`fusion.metrics`) of ``calib`` on ``pairs``."""
-    uv = calib.project(pairs)
-    r = np.hypot(uv[:, 0] - pairs.uv_px[:, 0], uv[:, 1] - pairs.uv_px[:, 1])
+    return match_metrics(*pair_errors(calib, pairs), tau_px=tau_px)
+
+
+def pair_errors(calib: Calibration, pairs: Pairs) -> tuple[np.ndarray, np.ndarray]:
+    """Reprojection error (px) and metric error at the point's depth (mm) per pair, (N,) each."""
+    r = reprojection_errors(pairs.uv_px, calib.project(pairs))
     e = errors_mm(pairs.uv_px, calib.to_camera_frame(pairs), calib.camera)
-    return match_metrics(r, e, tau_px=tau_px)
+    return r, e
 
 
 def kfold(
@@ -606,10 +616,7 @@ def kfold(
     for test in np.array_split(order, folds):
         train = np.setdiff1d(order, test)
         cal = calibrate(pairs.subset(train), method=method, camera=camera, seed=seed, **options)
-        held = pairs.subset(test)
-        uv = cal.project(held)
-        r[test] = np.hypot(uv[:, 0] - held.uv_px[:, 0], uv[:, 1] - held.uv_px[:, 1])
-        e[test] = errors_mm(held.uv_px, cal.to_camera_frame(held), cal.camera)
+        r[test], e[test] = pair_errors(cal, pairs.subset(test))
     return match_metrics(r, e, tau_px=tau_px)
 
 

@@ -128,7 +128,7 @@ def distort(x: np.ndarray, y: np.ndarray, dist: np.ndarray) -> tuple[np.ndarray,
 def normalized(uv_px: np.ndarray, camera: Camera) -> np.ndarray:
     """Undistorted normalised coordinates (x', y') = (X/Z, Y/Z) of pixels, shape (N, 2).
 
-    Inverts the distortion with OpenCV's iterative ``undistortPointsIter`` (to 1e-10).
+    Inverts the distortion with OpenCV's iterative undistortion, run to 1e-10.
     """
     import cv2
 
@@ -138,10 +138,12 @@ def normalized(uv_px: np.ndarray, camera: Camera) -> np.ndarray:
         y = (uv[:, 0, 1] - k[1, 2]) / k[1, 1]
         x = (uv[:, 0, 0] - k[0, 2] - k[0, 1] * y) / k[0, 0]
         return np.column_stack([x, y])
+    # OpenCV's default is a fixed 5 iterations, visibly short of convergence at the corners.
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10)
-    out = cv2.undistortPointsIter(  # type: ignore[attr-defined]
-        uv, camera.K, camera.dist, None, None, crit
-    )
+    if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4.x spells the iterated form so
+        out = cv2.undistortPointsIter(uv, camera.K, camera.dist, None, None, crit)
+    else:
+        out = cv2.undistortPoints(uv, camera.K, camera.dist, None, None, None, crit)
     return out.reshape(-1, 2)
 
 

@@ -175,8 +175,9 @@ def stokes(
     # 24 bits, far more than a 16-bit DN needs.
     s = (pinv.astype(np.float32) @ flat.astype(np.float32, copy=False)).reshape(3, h, w)
     if saturation is not None:
-        saturated = (stack >= saturation).any(axis=0)
-        s[:, saturated] = np.nan
+        saturated = stack.max(axis=0) >= saturation
+        if saturated.any():
+            np.copyto(s, np.float32(np.nan), where=saturated[None])
     return s
 
 
@@ -202,22 +203,26 @@ def dop_aop(stokes: np.ndarray, *, s0_floor: float = 0.0) -> tuple[np.ndarray, n
         raise ValueError(f"stokes must have shape (3, H, W), got {s.shape}")
     s = s.astype(np.float32, copy=False)
     s0, s1, s2 = s[0], s[1], s[2]
+    import cv2  # its SIMD magnitude is one pass where numpy's hypot is several
+
+    dop = cv2.magnitude(s1, s2)
     with np.errstate(divide="ignore", invalid="ignore"):
-        dop = s1 * s1
-        dop += s2 * s2
-        np.sqrt(dop, out=dop)
         dop /= s0
     np.minimum(dop, np.float32(1.0), out=dop)
     # NaN Stokes propagate by themselves; only the floor needs a mask (NaN S0 compares False).
     unmeasured = s0 <= s0_floor
-    np.copyto(dop, np.float32(np.nan), where=unmeasured)
-    # ½·atan2(y, x) + 90° = ½·atan2(−y, −x) (mod 180°) lands in [0°, 180°] without a branch;
-    # only the rounding at exactly 180° needs folding back to 0°.
-    aop = np.arctan2(-s2, -s1)
-    aop *= np.float32(90.0 / np.pi)
+    any_unmeasured = bool(unmeasured.any())
+    if any_unmeasured:
+        np.copyto(dop, np.float32(np.nan), where=unmeasured)
+    # atan2(S2, −S1) = 180° − atan2(S2, S1) (mod 360°), so AoP = 90° − ½·atan2(S2, −S1), which
+    # lands in [0°, 180°] without a branch; only the rounding at exactly 180° folds back to 0°.
+    aop = np.negative(s1)
+    np.arctan2(s2, aop, out=aop)
+    aop *= np.float32(-90.0 / np.pi)
     aop += np.float32(90.0)
     np.copyto(aop, np.float32(0.0), where=aop >= 180.0)
-    np.copyto(aop, np.float32(np.nan), where=unmeasured)
+    if any_unmeasured:
+        np.copyto(aop, np.float32(np.nan), where=unmeasured)
     return dop, aop
 
 

@@ -1,0 +1,198 @@
+"""``polarfuse polar`` and ``polarfuse calibrate`` through the dispatcher, in process."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from app.demo import make_scene
+from fusion.calibration import rotation_angle_deg
+from fusion.pairs import write_pairs_csv
+from fusion.polarization import dop_aop, stokes
+
+
+def _write(path: Path, image: np.ndarray) -> str:
+    import cv2
+
+    assert cv2.imwrite(str(path), image)
+    return str(path)
+
+
+def _polarized_images(rng, dtype=np.uint8, scale=1.0):
+    h, w = 40, 50
+    s0 = rng.uniform(60, 160, (h, w)) * scale
+    dop = rng.uniform(0, 0.8, (h, w))
+    aop = np.deg2rad(rng.uniform(0, 180, (h, w)))
+    images = [0.5 * s0 * (1 + dop * np.cos(2 * (aop - np.deg2rad(a)))) for a in (0, 45, 90, 135)]
+    return [np.round(im).astype(dtype) for im in images]
+
+
+def test_polar_writes_stokes_dop_aop_and_pngs(tmp_path: Path, rng, capsys):
+    images = _polarized_images(rng)
+    images[1][5, 6] = 255  # saturated in one exposure
+    files = [_write(tmp_path / f"I{a:03d}.png", im) for a, im in zip((0, 45, 90, 135), images,
+                                                                       strict=True)]
+    out = tmp_path / "out"
+    assert main(["polar", *files, "--out", str(out), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["bias_corrected"] is False and report["filter"] == "none"
+    s = np.stack([np.load(out / f"S{i}.npy") for i in range(3)])
+    dop, aop = np.load(out / "dop.npy"), np.load(out / "aop.npy")
+    for arr in (s, dop, aop):
+        assert arr.dtype == np.float32
+    expected = stokes(np.stack(images).astype(np.float32), [0, 45, 90, 135])
+    expected[:, 5, 6] = np.nan
+    np.testing.assert_allclose(s, expected, atol=1e-3)
+    dop_ref, aop_ref = dop_aop(expected)
+    np.testing.assert_allclose(dop, dop_ref, atol=1e-6)
+    np.testing.assert_allclose(aop, aop_ref, atol=1e-4)  # same float32 path: rounding only
+    assert np.isnan(dop[5, 6]) and np.isnan(aop[5, 6])
+    assert np.isfinite(dop).sum() == dop.size - 1
+    for name in ("S0.png", "dop.png", "aop.png"):
+        assert (out / name).stat().st_size > 0
+
+
+def test_polar_reads_16_bit_png_and_float_tiff_at_given_angles(tmp_path: Path, rng):
+    import cv2
+
+    angles = [1.0, 44.8, 91.1, 134.7]
+    h, w = 20, 30
+    s_true = np.stack([np.full((h, w), 2000.0), np.full((h, w), 400.0), np.full((h, w), -300.0)])
+    imgs = [0.5 * (s_true[0] + s_true[1] * np.cos(np.deg2rad(2 * a))
+                   + s_true[2] * np.sin(np.deg2rad(2 * a))) for a in angles]
+    for kind, dtype in (("png", np.uint16), ("tiff", np.float32)):
+        files = [_write(tmp_path / f"{kind}{i}.{kind}", (np.round(im) if dtype == np.uint16
+                                                        else im).astype(dtype))
+                 for i, im in enumerate(imgs)]
+        assert cv2.imread(files[0], cv2.IMREAD_UNCHANGED).dtype == dtype
+        out = tmp_path / kind
+        args = ["polar", *files, "--angles", *map(str, angles), "--black-level", "0",
+                "--out", str(out)]
+        assert main(args) == 0
+        s0 = np.load(out / "S0.npy")
+        # Rounding to integer DN (uint16) moves S by at most ~1 DN; float TIFF is exact.
+        tol = 1.0 if dtype == np.uint16 else 1e-3
+        np.testing.assert_allclose(s0, s_true[0], atol=tol)
+        np.testing.assert_allclose(np.load(out / "S1.npy"), s_true[1], atol=tol)
+
+
+def test_polar_black_level_filter_and_debias_options(tmp_path: Path, rng, capsys):
+    images = _polarized_images(rng)
+    files = [_write(tmp_path / f"i{i}.png", im) for i, im in enumerate(images)]
+    out = tmp_path / "o"
+    args = ["polar", *files, "--black-level", "10", "--filter", "gaussian", "--noise-dn", "2",
+            "--out", str(out), "--json"]
+    assert main(args) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["bias_corrected"] is True and report["filter"] == "gaussian"
+    # Black level: S0 = ΣI/2 drops by 4·10/2 = 20 DN before smoothing; smoothing keeps the mean.
+    s0 = np.load(out / "S0.npy")
+    raw_s0 = np.stack(images).astype(np.float64).sum(axis=0) / 2
+    assert (raw_s0 - s0).mean() == pytest.approx(20.0, abs=0.5)
+
+
+@pytest.mark.parametrize("problem", ["shape", "dtype", "missing", "angles", "count"])
+def test_polar_bad_input_exits_2_naming_the_culprit(tmp_path: Path, rng, capsys, problem):
+    images = _polarized_images(rng)
+    files = [_write(tmp_path / f"i{i}.png", im) for i, im in enumerate(images)]
+    args = ["polar", *files, "--out", str(tmp_path / "o")]
+    expect = ""
+    if problem == "shape":
+        files[2] = _write(tmp_path / "small.png", images[2][:10])
+        args = ["polar", *files, "--out", str(tmp_path / "o")]
+        expect = "small.png: shape"
+    elif problem == "dtype":
+        files[3] = _write(tmp_path / "deep.png", images[3].astype(np.uint16))
+        args = ["polar", *files, "--out", str(tmp_path / "o")]
+        expect = "deep.png: pixel type uint16"
+    elif problem == "missing":
+        args[2] = str(tmp_path / "nothere.png")
+        expect = "nothere.png"
+    elif problem == "angles":
+        args += ["--angles", "0", "45", "90"]
+        expect = "--angles: 3 angles for 4 images"
+    else:
+        args = ["polar", *files[:3], "--out", str(tmp_path / "o")]
+        expect = "--angles"
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert expect in err and len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+def _calib_inputs(tmp_path: Path, rng, n=60):
+    scene = make_scene(rng, n_pairs=n)
+    csv = tmp_path / "pairs.csv"
+    write_pairs_csv(csv, scene.pairs)
+    kjson = tmp_path / "K.json"
+    kjson.write_text(json.dumps(scene.camera.to_dict()))
+    return scene, csv, kjson
+
+
+def test_calibrate_writes_the_contract_file(tmp_path: Path, rng, capsys):
+    scene, csv, kjson = _calib_inputs(tmp_path, rng)
+    out = tmp_path / "CALIB.json"
+    assert main(["calibrate", str(csv), "--K", str(kjson), "--out", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    doc = json.loads(out.read_text())
+    assert doc["method"] == "pnp-lm" and summary["tau_px"] == 3.0
+    assert len(doc["residuals_px"]) == 60 and len(doc["inliers"]) == 60
+    inliers = np.asarray(doc["inliers"])
+    assert inliers.dtype == bool and not inliers[scene.outlier].any()
+    assert inliers[~scene.outlier].mean() >= 0.95
+    r, t = np.asarray(doc["R"]), np.asarray(doc["t"])
+    assert rotation_angle_deg(r, scene.R) < 0.1 and np.linalg.norm(t - scene.t) < 0.02
+    m = np.asarray(doc["M"])
+    assert np.linalg.norm(m[2, :3]) == pytest.approx(1.0, abs=1e-9)
+    np.testing.assert_allclose(m, np.asarray(doc["K"]) @ np.column_stack([r, t]), atol=1e-9)
+    for block in (doc["metrics"], doc["metrics"]["heldout"]):
+        assert {"matching_rate", "tau_px", "e_avg_px", "e_max_px", "e_avg_mm",
+                "e_max_mm"} <= set(block)
+    assert doc["size"] == [720, 576]
+
+
+@pytest.mark.parametrize("method", ["dlt", "wls", "paper-polar"])
+def test_calibrate_other_methods_without_k(tmp_path: Path, rng, method):
+    _, csv, _ = _calib_inputs(tmp_path, rng)
+    out = tmp_path / "c.json"
+    assert main(["calibrate", str(csv), "--method", method, "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["method"] == method and doc["K_given"] is False
+    if method == "paper-polar":
+        assert np.asarray(doc["M_polar"]).shape == (3, 7)
+
+
+def test_calibrate_bad_inputs_exit_2_with_one_line(tmp_path: Path, rng, capsys):
+    _, csv, _ = _calib_inputs(tmp_path, rng, n=10)
+    lines = csv.read_text().splitlines()
+    cases = {
+        "malformed": ("\n".join([*lines[:4], "1,2,3", *lines[4:]]) + "\n", "line 5: 3 fields"),
+        "few": ("\n".join(lines[:6]) + "\n", "need at least 6 pairs, got 5"),
+        "coplanar": (
+            "u,v,x,y,z\n" + "".join(f"{u},{v},{u / 100},6,{v / 100}\n"
+                                    for u, v in rng.uniform(0, 500, (12, 2))),
+            "coplanar",
+        ),
+    }
+    for name, (text, expect) in cases.items():
+        path = tmp_path / f"{name}.csv"
+        path.write_text(text)
+        assert main(["calibrate", str(path), "--out", str(tmp_path / "x.json")]) == 2, name
+        err = capsys.readouterr().err.strip()
+        assert expect in err and f"{name}.csv" in err and len(err.splitlines()) == 1, err
+    assert main(["calibrate", str(tmp_path / "none.csv"), "--out", str(tmp_path / "x.json")]) == 2
+    assert "none.csv" in capsys.readouterr().err
+    assert not (tmp_path / "x.json").exists()
+
+
+def test_demo_prints_the_table(capsys):
+    from app import demo
+
+    assert demo.main(["--pairs", "120"]) == 0
+    out = capsys.readouterr().out
+    assert "τ = 3 px" in out
+    for label in ("dlt", "wls", "pnp-lm, K estimated (default)", "paper-polar", "paper: optimised"):
+        assert label in out
