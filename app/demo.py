@@ -134,8 +134,8 @@ def _rows(scene: Scene, tau_px: float) -> list[tuple[str, dict[str, float]]]:
     runs = [
         ("dlt", "dlt", None),
         ("wls (paper's IRLS)", "wls", None),
-        ("pnp-lm, K estimated (default)", "pnp-lm", None),
-        ("pnp-lm, K given", "pnp-lm", scene.camera),
+        ("pnp-lm (default), K estimated", "pnp-lm", None),
+        ("pnp-lm (default), K given", "pnp-lm", scene.camera),
         ("paper-polar, K estimated", "paper-polar", None),
     ]
     rows = []
@@ -146,11 +146,13 @@ def _rows(scene: Scene, tau_px: float) -> list[tuple[str, dict[str, float]]]:
         fit = evaluate(cal, scene.pairs, tau_px=tau_px)
         held = kfold(scene.pairs, method=method, camera=cam, tau_px=tau_px)
         clean = ~scene.outlier
+        on_clean = evaluate(cal, scene.pairs.subset(clean), tau_px=tau_px)
         rows.append((label, {
             "matching_rate": fit.matching_rate,
             "e_avg_px": fit.e_avg_px, "e_max_px": fit.e_max_px,
             "e_avg_mm": fit.e_avg_mm, "e_max_mm": fit.e_max_mm,
             "heldout_rate": held.matching_rate,
+            "clean_e_avg_px": on_clean.e_avg_px, "clean_e_avg_mm": on_clean.e_avg_mm,
             "clean_within_tau": float(np.mean(cal.residuals_px[clean] <= tau_px)),
             "outliers_rejected": float(np.mean(~cal.inliers[scene.outlier])),
             "rot_err_deg": rotation_angle_deg(cal.R, scene.R),
@@ -161,23 +163,29 @@ def _rows(scene: Scene, tau_px: float) -> list[tuple[str, dict[str, float]]]:
 
 
 def format_table(rows: list[tuple[str, dict[str, float]]], tau_px: float, n: int) -> str:
-    head = (f"{'method':<32} {'R(τ)':>7} {'held-out':>8} {'E_avg px/mm':>14} {'E_max px/mm':>15}"
-            f" {'rot°':>7} {'trans cm':>8} {'clean≤τ':>7} {'outl.rej':>8}")
-    lines = [f"matching rate R = share of all {n} pairs with reprojection error ≤ τ = "
-             f"{tau_px:g} px; held-out: 5-fold", head, "-" * len(head)]
+    """The Table-4-shaped text: one row per method, then the paper's rows."""
+    head = (f"{'method':<30} {'R(τ)':>6} {'held-out':>8} {'E_avg px/mm':>14} "
+            f"{'E_max px/mm':>15} {'clean E_avg':>13} {'rot°':>6} {'trans cm':>8} "
+            f"{'clean≤τ':>7} {'outl.rej':>8}")
+    lines = [f"R = share of all {n} pairs with reprojection error ≤ τ = {tau_px:g} px "
+             "(held-out: 5-fold); E over all pairs (the paper's definition),",
+             "clean E over the pairs that are not outliers; rot/trans: error against the true "
+             "pose; outl.rej: outliers the method marked as not inliers", head, "-" * len(head)]
     for label, r in rows:
         lines.append(
-            f"{label:<32} {r['matching_rate']:>7.1%} {r['heldout_rate']:>8.1%} "
+            f"{label:<30} {r['matching_rate']:>6.1%} {r['heldout_rate']:>8.1%} "
             f"{r['e_avg_px']:>6.2f}/{r['e_avg_mm']:>7.1f} "
-            f"{r['e_max_px']:>6.1f}/{r['e_max_mm']:>8.1f}"
-            f" {r['rot_err_deg']:>7.3f} {r['trans_err_cm']:>8.2f} {r['clean_within_tau']:>7.1%}"
+            f"{r['e_max_px']:>6.1f}/{r['e_max_mm']:>8.1f} "
+            f"{r['clean_e_avg_px']:>5.2f}/{r['clean_e_avg_mm']:>7.1f} "
+            f"{r['rot_err_deg']:>6.3f} {r['trans_err_cm']:>8.2f} {r['clean_within_tau']:>7.1%}"
             f" {r['outliers_rejected']:>8.0%}"
         )
     lines.append("-" * len(head))
     for label, rate, e_avg, e_max in PAPER_ROWS:
-        lines.append(f"{label:<32} {rate:>7.1%} {'—':>8} {'—':>6}/{e_avg:>7.1f} "
-                     f"{'—':>6}/{e_max:>8.1f} {'—':>7} {'—':>8}")
-    lines.append("(paper rows: their own scene and unstated τ; errors there in mm only)")
+        lines.append(f"{label:<30} {rate:>6.1%} {'—':>8} {'—':>6}/{e_avg:>7.1f} "
+                     f"{'—':>6}/{e_max:>8.1f}")
+    lines.append("(paper rows: their own scene and unstated τ, errors in mm only, evaluated on "
+                 "their fitting points)")
     return "\n".join(lines)
 
 

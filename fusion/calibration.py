@@ -236,7 +236,7 @@ def decompose(m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if np.linalg.det(m[:, :3]) < 0:
         # A mirrored M (det < 0) cannot be K·R with a proper rotation; flipping the sign of
         # the whole M puts the scene behind the camera, so this is refused upstream.
-        raise ValueError("M has a negative-determinant left 3x3: not a camera")
+        raise ValueError("M is mirrored (det M[:, :3] < 0): the pairs fit no real camera")
     k, r = rq(m[:, :3])
     d = np.diag(np.sign(np.diag(k)))
     k = k @ d
@@ -460,10 +460,18 @@ def _pnp_init(pairs: Pairs, camera: Camera, threshold_px: np.ndarray, seed: int)
     return _State(K=camera.K, dist=camera.dist, R=_rodrigues(rvec), t=np.ravel(tvec))
 
 
+def _decompose_for(pairs: Pairs, m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`decompose`, with a failure naming where the pairs came from."""
+    try:
+        return decompose(m)
+    except ValueError as exc:
+        raise ValueError(f"{pairs.source}: {exc}") from None
+
+
 def _dlt_init(pairs: Pairs, threshold_px: np.ndarray, seed: int) -> tuple[_State, np.ndarray]:
     inl = _ransac_dlt(pairs.uv_px, pairs.xyz_m, threshold_px, seed=seed)
     m = _wls_m(pairs.uv_px[inl], pairs.xyz_m[inl], pairs.sigma[inl])
-    k, r, t = decompose(m)
+    k, r, t = _decompose_for(pairs, m)
     # The robust refinement holds skew at 0: square pixels' rows and columns are orthogonal.
     k[0, 1] = 0.0
     return _State(K=k, dist=np.zeros(5), R=r, t=t), inl
@@ -506,7 +514,7 @@ def calibrate(
     if not robust:
         uv = pairs.uv_px if camera is None else undistort_points(pairs.uv_px, camera)
         m = dlt(uv, pairs.xyz_m) if method == "dlt" else _wls_m(uv, pairs.xyz_m, pairs.sigma)
-        k, r, t = decompose(m)
+        k, r, t = _decompose_for(pairs, m)
         dist = np.zeros(5) if camera is None else camera.dist
         state = _State(K=k, dist=dist, R=r, t=t)
         inliers = np.ones(n, bool)
@@ -626,13 +634,17 @@ def to_record(
     heldout: MatchMetrics | None,
     *,
     size: tuple[int, int] | None = None,
+    folds: int = 5,
 ) -> dict[str, Any]:
-    """The CALIB.json document (keys as the command-line contract states)."""
+    """The CALIB.json document (keys as the command-line contract states).
+
+    ``folds`` is recorded with the held-out block: the number :func:`kfold` was run with.
+    """
     keys = ("matching_rate", "tau_px", "e_avg_px", "e_max_px", "e_avg_mm", "e_max_mm")
     m = {k: getattr(metrics, k) for k in keys}
     m["n"] = metrics.n
     m["heldout"] = None if heldout is None else {
-        **{k: getattr(heldout, k) for k in keys}, "n": heldout.n, "folds": 5
+        **{k: getattr(heldout, k) for k in keys}, "n": heldout.n, "folds": folds
     }
     doc: dict[str, Any] = {
         "K": calib.K.tolist(),

@@ -194,5 +194,5 @@ def test_demo_prints_the_table(capsys):
     assert demo.main(["--pairs", "120"]) == 0
     out = capsys.readouterr().out
     assert "τ = 3 px" in out
-    for label in ("dlt", "wls", "pnp-lm, K estimated (default)", "paper-polar", "paper: optimised"):
+    for label in ("dlt", "wls", "pnp-lm (default), K given", "paper-polar", "paper: optimised"):
         assert label in out
