@@ -17,7 +17,7 @@ XCC      := $(CROSS)gcc
 # Compile with zicsr for the CSR instructions, link with plain rv32imac so that the rv32 multilib
 # (libgcc for 64-bit divides) is picked (ch32v203.md §1.1, pitfall 1).
 XCFLAGS  := -march=rv32imac_zicsr -mabi=ilp32 -Os -g -std=c11 -ffreestanding -ffunction-sections \
-            -fdata-sections -msmall-data-limit=8 -Wall -Wextra -Werror -Werror=attributes \
+            -fdata-sections -fno-tree-loop-distribute-patterns -msmall-data-limit=8 -Wall -Wextra -Werror -Werror=attributes \
             -Wshadow -Wimplicit-fallthrough -Icore -Ich32
 XLDFLAGS := -march=rv32imac -mabi=ilp32 -nostdlib -nostartfiles -T ch32/ch32v203.ld \
             -Wl,--gc-sections -Wl,-Map=$(B)/ch32/polarctl.map -Wl,--no-warn-rwx-segments

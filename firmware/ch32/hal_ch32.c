@@ -1,0 +1,255 @@
+/* CH32V203 HAL: clocks, GPIO, the step timer, device time, flash, UID, and main(). */
+#include "board.h"
+#include "ch32_regs.h"
+#include "hal.h"
+#include "pf_core.h"
+#include "pf_motion.h"
+
+/* Last 4 KB sector of the 64 KB: the settings page, then the boot counter. The linker script keeps
+ * code below it. */
+#define DATA_SECTOR 0x0800F000u /* through its own address, not the boot alias at 0 */
+#define DATA_SETTINGS_LEN 256u
+#define DATA_BOOT_OFF 256u
+#define HSE_TIMEOUT 0x10000u
+
+static uint32_t boot_count;
+
+static void clocks_96mhz(void)
+{
+    RCC_CTLR |= RCC_HSION;
+    RCC_CTLR |= RCC_HSEON;
+    uint32_t n = 0;
+    while (!(RCC_CTLR & RCC_HSERDY) && ++n < HSE_TIMEOUT) {
+    }
+    if (!(RCC_CTLR & RCC_HSERDY)) {
+        return; /* no crystal: stay on HSI 8 MHz; USB will not enumerate, motion still works */
+    }
+    /* AHB /1, APB2 /1, APB1 /2; PLL = HSE × 12; USB = PLL / 2 = 48 MHz */
+    uint32_t cfg = RCC_CFGR0;
+    cfg &= ~(RCC_PLLMUL_MASK | RCC_USBPRE_MASK | (1u << 17) | RCC_PLLSRC_HSE | 0x3FF0u);
+    cfg |= RCC_PPRE1_DIV2 | RCC_PLLSRC_HSE | (10u << RCC_PLLMUL_SHIFT) | (1u << RCC_USBPRE_SHIFT);
+    RCC_CFGR0 = cfg;
+    RCC_CTLR |= RCC_PLLON;
+    while (!(RCC_CTLR & RCC_PLLRDY)) {
+    }
+    RCC_CFGR0 = (RCC_CFGR0 & ~RCC_SW_MASK) | RCC_SW_PLL;
+    while ((RCC_CFGR0 & RCC_SWS_MASK) != RCC_SWS_PLL) {
+    }
+    RCC_INTR = 0x009F0000u; /* clear the ready flags */
+}
+
+static void pin_mode(uint32_t pin, uint32_t mode)
+{
+    volatile uint32_t *reg = pin < 8u ? &GPIO_CFGLR(GPIOA_BASE) : &GPIO_CFGHR(GPIOA_BASE);
+    uint32_t shift = (pin & 7u) * 4u;
+    *reg = (*reg & ~(0xFu << shift)) | (mode << shift);
+}
+
+static void gpio_init(void)
+{
+    RCC_APB2PCENR |= RCC_APB2_GPIOA | RCC_APB2_AFIO;
+    GPIO_BSHR(GPIOA_BASE) = (1u << PIN_HOME) | (1u << PIN_EN); /* pull-up; driver disabled */
+    pin_mode(PIN_HOME, GPIO_IN_PULL);
+    pin_mode(PIN_EN, GPIO_OUT_PP_50MHZ);
+    pin_mode(PIN_DIR, GPIO_OUT_PP_50MHZ);
+    pin_mode(PIN_STEP, GPIO_AF_PP_50MHZ);
+    GPIO_BCR(GPIOA_BASE) = 1u << PIN_EN; /* enable the driver: it holds the mount */
+}
+
+/* TIM3 counts µs. PWM mode 2 puts the STEP pulse at the end of each period, so the update
+ * interrupt comes just after a pulse: it counts that step and sets the next period. No preload:
+ * the new period applies to the one that has just begun. */
+static void step_timer_init(void)
+{
+    RCC_APB1PCENR |= RCC_APB1_TIM3;
+    TIM_CTLR1(TIM3_BASE) = TIM_URS; /* only overflows raise the interrupt, not UG */
+    TIM_PSC(TIM3_BASE) = TIM3_CLK_HZ / 1000000u - 1u;
+    TIM_CHCTLR1(TIM3_BASE) = TIM_OC1M_PWM2;
+    TIM_CCER(TIM3_BASE) = TIM_CC1E;
+    TIM_DMAINTENR(TIM3_BASE) = TIM_UIE;
+    PFIC_IENR(IRQ_TIM3 / 32) = 1u << (IRQ_TIM3 % 32);
+}
+
+static void set_period(uint32_t interval_us)
+{
+    if (interval_us > 65536u) {
+        interval_us = 65536u; /* the limits keep every interval under 45 ms; never wrap */
+    }
+    if (interval_us < STEP_PULSE_US + 2u) {
+        interval_us = STEP_PULSE_US + 2u;
+    }
+    TIM_ATRLR(TIM3_BASE) = interval_us - 1u;
+    TIM_CH1CVR(TIM3_BASE) = interval_us - STEP_PULSE_US;
+}
+
+void hal_motion_start(int8_t dir, uint32_t interval_us)
+{
+    if (dir > 0) {
+        GPIO_BSHR(GPIOA_BASE) = 1u << PIN_DIR;
+    } else {
+        GPIO_BCR(GPIOA_BASE) = 1u << PIN_DIR;
+    }
+    /* DIR settles long before the first pulse: it comes interval_us - 5 µs from now */
+    set_period(interval_us);
+    TIM_CNT(TIM3_BASE) = 0;
+    TIM_SWEVGR(TIM3_BASE) = TIM_UG;
+    TIM_INTFR(TIM3_BASE) = 0;
+    TIM_CTLR1(TIM3_BASE) |= TIM_CEN;
+}
+
+void hal_motion_stop(void)
+{
+    TIM_CTLR1(TIM3_BASE) &= ~TIM_CEN;
+    TIM_INTFR(TIM3_BASE) = 0;
+}
+
+void step_timer_isr(void)
+{
+    TIM_INTFR(TIM3_BASE) = 0;
+    uint32_t next = pf_motion_on_step();
+    if (next == 0) {
+        /* stopped below the compare value: the output stays low, no runt pulse */
+        TIM_CTLR1(TIM3_BASE) &= ~TIM_CEN;
+    } else {
+        set_period(next);
+    }
+}
+
+/* SysTick runs free at HCLK/8; device time is read from its 64-bit counter. */
+static void systick_init(void)
+{
+    STK_CTLR = 0;
+    STK_CNTL = 0;
+    STK_CNTH = 0;
+    STK_CTLR = STK_STE;
+}
+
+uint64_t hal_micros(void)
+{
+    uint32_t hi, lo;
+    do {
+        hi = STK_CNTH;
+        lo = STK_CNTL;
+    } while (hi != STK_CNTH);
+    return (((uint64_t)hi << 32) | lo) / (HCLK_HZ / 8u / 1000000u);
+}
+
+int hal_home_sensor(void)
+{
+    return !(GPIO_INDR(GPIOA_BASE) & (1u << PIN_HOME));
+}
+
+void hal_uid(uint32_t uid[3])
+{
+    uid[0] = ESIG_UID0;
+    uid[1] = ESIG_UID1;
+    uid[2] = ESIG_UID2;
+}
+
+uint32_t hal_boot_count(void)
+{
+    return boot_count;
+}
+
+uint32_t hal_irq_save(void)
+{
+    uint32_t m;
+    __asm__ volatile("csrrci %0, mstatus, 8" : "=r"(m));
+    return m & 8u;
+}
+
+void hal_irq_restore(uint32_t state)
+{
+    if (state) {
+        __asm__ volatile("csrsi mstatus, 8");
+    }
+}
+
+/* ---- flash --------------------------------------------------------------------------------- */
+
+static void flash_wait(void)
+{
+    while (FLASH_STATR & FLASH_BSY) {
+    }
+}
+
+/* Rewrite the data sector: settings (256 B) then the boot counter. Returns 0 on success. */
+static int data_sector_write(const uint8_t *settings, uint32_t boot)
+{
+    uint16_t image[(DATA_BOOT_OFF + 4u) / 2u];
+    uint8_t *bytes = (uint8_t *)image;
+    for (uint32_t i = 0; i < DATA_SETTINGS_LEN; i++) {
+        bytes[i] = settings[i];
+    }
+    for (uint32_t i = 0; i < 4u; i++) {
+        bytes[DATA_BOOT_OFF + i] = (uint8_t)(boot >> (8u * i));
+    }
+    uint32_t irq = hal_irq_save(); /* flash is stalled while erasing: nothing may run from it */
+    FLASH_KEYR = FLASH_KEY1;
+    FLASH_KEYR = FLASH_KEY2;
+    FLASH_STATR = FLASH_EOP | FLASH_PGERR | FLASH_WRPRTERR;
+    FLASH_CTLR |= FLASH_PER;
+    FLASH_ADDR = DATA_SECTOR;
+    FLASH_CTLR |= FLASH_STRT;
+    flash_wait();
+    FLASH_CTLR &= ~FLASH_PER;
+    FLASH_CTLR |= FLASH_PG;
+    for (uint32_t i = 0; i < sizeof(image) / 2u; i++) {
+        REG16(DATA_SECTOR + 2u * i) = image[i];
+        flash_wait();
+    }
+    FLASH_CTLR &= ~FLASH_PG;
+    uint32_t err = FLASH_STATR & (FLASH_PGERR | FLASH_WRPRTERR);
+    FLASH_CTLR |= FLASH_LOCK;
+    hal_irq_restore(irq);
+    int ok = err == 0;
+    for (uint32_t i = 0; ok && i < sizeof(image) / 2u; i++) {
+        ok = REG16(DATA_SECTOR + 2u * i) == image[i];
+    }
+    return ok ? 0 : -1;
+}
+
+void hal_flash_read(void *dst, size_t len)
+{
+    uint8_t *d = dst;
+    for (size_t i = 0; i < len && i < DATA_SETTINGS_LEN; i++) {
+        d[i] = *(volatile const uint8_t *)(uintptr_t)(DATA_SECTOR + i);
+    }
+}
+
+int hal_flash_write(const void *src, size_t len)
+{
+    uint8_t page[DATA_SETTINGS_LEN];
+    const uint8_t *s = src;
+    if (len > DATA_SETTINGS_LEN) {
+        return -1;
+    }
+    for (size_t i = 0; i < DATA_SETTINGS_LEN; i++) {
+        page[i] = i < len ? s[i] : 0xFFu;
+    }
+    return data_sector_write(page, boot_count);
+}
+
+static void count_boot(void)
+{
+    uint32_t stored = REG32(DATA_SECTOR + DATA_BOOT_OFF);
+    boot_count = stored == 0xFFFFFFFFu ? 1u : stored + 1u;
+    uint8_t page[DATA_SETTINGS_LEN];
+    hal_flash_read(page, sizeof(page));
+    (void)data_sector_write(page, boot_count);
+}
+
+int main(void)
+{
+    clocks_96mhz();
+    systick_init();
+    gpio_init();
+    step_timer_init();
+    count_boot();
+    pf_core_init();
+    usb_init();
+    for (;;) {
+        pf_core_poll();
+        usb_poll();
+    }
+}
