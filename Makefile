@@ -26,6 +26,7 @@ demo: $(STAMP)
 	$(PY) -m app.demo
 
 test: $(STAMP)
+	$(MAKE) -C firmware test
 	$(PY) -m pytest
 
 bench: $(STAMP)
