@@ -228,3 +228,45 @@ def test_record_has_the_contract_keys(rng):
     keys = {"matching_rate", "tau_px", "e_avg_px", "e_max_px", "e_avg_mm", "e_max_mm"}
     assert keys <= set(doc["metrics"]) and keys <= set(doc["metrics"]["heldout"])
     assert np.asarray(doc["M"]).shape == (3, 4) and np.asarray(doc["R"]).shape == (3, 3)
+
+
+def test_pnp_lm_with_distortion_on_opencalib_lidar_points(shared_data: Path, rng):
+    """A real roof LiDAR cloud and its camera (K, k1 k2 p1 p2, extrinsic) from OpenCalib."""
+    import cv2
+    import open3d as o3d
+
+    folder = shared_data / "opencalib-lidar2camera" / "ours1"
+    rows = {}
+    for line in (folder / "calib.txt").read_text().splitlines():
+        key, vals = line.split(":", 1)
+        rows[key.strip()] = np.array([float(x) for x in vals.split()])
+    camera = Camera(K=rows["K"].reshape(3, 3), dist=rows["D"], size=(1920, 1200))
+    t34 = rows["T"].reshape(3, 4)
+    # The reference rotation is printed to 6 digits; snap it to the nearest rotation.
+    u, _, vt = np.linalg.svd(t34[:, :3])
+    r_true, t_true = u @ vt, t34[:, 3]
+    cloud = o3d.t.io.read_point_cloud(str(folder / "calib.pcd"))
+    xyz = cloud.point.positions.numpy().astype(np.float64)
+    z = xyz @ r_true[2] + t_true[2]
+    near = np.flatnonzero((z > 3.0) & (z < 40.0))
+    uv, _ = cv2.projectPoints(xyz[near], cv2.Rodrigues(r_true)[0], t_true, camera.K, camera.dist)
+    uv = uv.reshape(-1, 2)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < 1920) & (uv[:, 1] >= 0) & (uv[:, 1] < 1200)
+    assert inside.sum() > 2000  # SOURCE.md: the reference aligns many points with the image
+    pick = rng.choice(np.flatnonzero(inside), 150, replace=False)
+    labelled = uv[pick] + rng.normal(0, 1.0, (150, 2))
+    bad = rng.choice(150, 15, replace=False)
+    labelled[bad] += rng.uniform(30, 300, (15, 2)) * rng.choice([-1, 1], (15, 2))
+    pairs = Pairs(labelled, xyz[near][pick])
+    cal = calibrate(pairs, camera=camera)
+    assert not cal.inliers[bad].any()
+    clean = np.ones(150, bool)
+    clean[bad] = False
+    assert np.mean(cal.residuals_px[clean] <= 3.0) >= 0.95
+    # f ≈ 2150 px: 1 px noise on 135 inliers pins the rotation to ~0.01°; the 3–40 m depth
+    # range couples the translation to it at the cm level.
+    assert rotation_angle_deg(cal.R, r_true) < 0.05
+    assert np.linalg.norm(cal.t - t_true) < 0.05
+    # Ignoring the distortion the camera has costs accuracy: the same pairs without it.
+    naive = calibrate(pairs, camera=Camera(K=camera.K))
+    assert np.median(naive.residuals_px[clean]) > np.median(cal.residuals_px[clean])

@@ -276,3 +276,24 @@ def test_angle_convention_on_the_real_imx250mzr_polarizer_image(shared_data: Pat
         # demosaic over a slightly different disc: 0.3° and 0.01 cover both.
         assert abs(_circ_diff_deg(aop_mean, aop_ref)) < 0.3
         assert np.median(dop[disc]) == pytest.approx(dop_ref, abs=0.01)
+
+
+def test_debias_with_noise_estimated_from_repeated_frames(rng):
+    """The whole low-light chain: F frames per angle → mean + variance → Stokes → MAS DoP."""
+    sigma_dn, s0, p_true, n_frames = 20.0, 100.0, 0.3, 8
+    angles = [0.0, 45.0, 90.0, 135.0]
+    shape = (150, 150)
+    clean = _render(np.full(shape, s0), np.full(shape, s0 * p_true * np.cos(1.0)),
+                    np.full(shape, s0 * p_true * np.sin(1.0)), angles)
+    frames = clean[:, None] + rng.normal(0, sigma_dn, (4, n_frames, *shape))
+    stats = [mean_frames(frames[i].astype(np.float32)) for i in range(4)]
+    s = stokes(np.stack([m for m, _ in stats]), angles)
+    var = stokes_variance(np.stack([v for _, v in stats]), angles)
+    raw, _ = dop_aop(s)
+    fixed = debias_dop(s, var)
+    # σ_p = √2·20/√8/100 = 0.1 against p = 0.3: the raw mean is biased by ≈ σ_p²/(2p) ≈ 0.017.
+    # A per-pixel variance from 8 frames is itself noisy (±50 %), which the estimator
+    # tolerates: the bias left must still be under a quarter of the raw one.
+    bias_raw = raw.mean() - p_true
+    assert bias_raw > 0.01
+    assert abs(fixed.mean() - p_true) < 0.25 * bias_raw
