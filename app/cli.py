@@ -24,6 +24,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "app.cmd_polar",
     "app.cmd_calibrate",
     "app.cmd_polarizer",
+    "app.cmd_lidar",
 )
 
 
