@@ -40,13 +40,20 @@ IP_PKTINFO = getattr(socket, "IP_PKTINFO", 8)
 _ANC_SIZE = socket.CMSG_SPACE(16) + socket.CMSG_SPACE(12)
 _POLL_S = 0.2  # how often a blocked receive wakes to see whether it should stop
 _IDLE_S = 1.0  # a silence this long ends the stream: open frames are delivered
-_END = object()
 
 
 def open_udp_socket(
-    port: int, *, host: str = "", group: str | None = None, rcvbuf_bytes: int = RCVBUF_BYTES
+    port: int,
+    *,
+    host: str = "",
+    group: str | None = None,
+    iface: str = "0.0.0.0",
+    rcvbuf_bytes: int = RCVBUF_BYTES,
 ) -> socket.socket:
     """A UDP socket bound to ``port`` for broadcast, unicast or (with ``group``) multicast.
+
+    ``iface`` is the local address of the interface to join ``group`` on (0.0.0.0: the one the
+    routing table picks). Port 0 binds a free port (``getsockname`` tells which).
 
     Raises
     ------
@@ -74,7 +81,7 @@ def open_udp_socket(
             g = ipaddress.IPv4Address(group)
             if not g.is_multicast:
                 raise ValueError(f"group={group!r}: not an IPv4 multicast address")
-            mreq = struct.pack("4s4s", g.packed, socket.inet_aton("0.0.0.0"))
+            mreq = struct.pack("4s4s", g.packed, socket.inet_aton(iface))
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
         sock.bind((host, port))
     except OSError as exc:
@@ -103,10 +110,10 @@ class UdpSource:
 
     Parameters
     ----------
-    port : the data port (2368 by default on the device).
+    port : the data port (2368 by default on the device; 0 picks a free one, see ``port``).
     cal : angle table (None: frames with NaN xyz).
     host : local address to bind ("" = all, which receives broadcasts).
-    group : a multicast group to join.
+    group : a multicast group to join (on interface ``iface``, a local address).
     device_ip : accept packets from this address only (others are counted and dropped).
     record : also write every datagram received on the port to this pcap file.
     max_frames : frames the queue holds; when the consumer lags the oldest is dropped (counted).
@@ -123,6 +130,7 @@ class UdpSource:
         cal: Calibration | None = None,
         host: str = "",
         group: str | None = None,
+        iface: str = "0.0.0.0",
         device_ip: str | None = None,
         record: str | os.PathLike[str] | None = None,
         max_frames: int = 16,
@@ -131,19 +139,22 @@ class UdpSource:
     ) -> None:
         if max_frames < 1:
             raise ValueError(f"max_frames={max_frames}: must be >= 1")
-        self.url = f"udp://{host or '0.0.0.0'}:{port}"
-        self.port = port
         self.device_ip = device_ip
         self.assembler = FrameAssembler(cal, **assembler)
         self.datagrams = 0
         self.bytes = 0
         self.foreign = 0
         self.frames_dropped = 0
-        self._q: queue.Queue[object] = queue.Queue(maxsize=max_frames + 1)
+        self._q: queue.Queue[LidarFrame] = queue.Queue(maxsize=max_frames)
         self._lock = threading.Lock()
         self._stop = threading.Event()
+        self._done = threading.Event()
         self._error: Exception | None = None
-        self._sock = open_udp_socket(port, host=host, group=group, rcvbuf_bytes=rcvbuf_bytes)
+        self._sock = open_udp_socket(
+            port, host=host, group=group, iface=iface, rcvbuf_bytes=rcvbuf_bytes
+        )
+        self.port: int = self._sock.getsockname()[1]
+        self.url = f"udp://{host or '0.0.0.0'}:{self.port}"
         self.rcvbuf_bytes = self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
         self._writer = PcapWriter(record) if record is not None else None
         self._thread = threading.Thread(target=self._run, name=f"ml30s {self.url}", daemon=True)
@@ -185,23 +196,20 @@ class UdpSource:
                 log.error("%s", self._error)
         finally:
             self._deliver(self.assembler.finish())
-            self._put(_END)
+            self._done.set()
 
     def _deliver(self, frames: list[LidarFrame]) -> None:
         for frame in frames:
-            self._put(frame)
-
-    def _put(self, item: object) -> None:
-        while True:
-            try:
-                self._q.put_nowait(item)
-                return
-            except queue.Full:
+            while True:
                 try:
-                    dropped = self._q.get_nowait()
-                except queue.Empty:
-                    continue
-                if dropped is not _END:
+                    self._q.put_nowait(frame)
+                    break
+                except queue.Full:
+                    # The consumer lags: the oldest frame goes, so what it gets next is fresh.
+                    try:
+                        self._q.get_nowait()
+                    except queue.Empty:
+                        continue
                     with self._lock:
                         self.frames_dropped += 1
 
@@ -215,15 +223,16 @@ class UdpSource:
         DeviceTimeout : none within ``timeout_s``.
         LinkLost : the source was closed or the socket failed.
         """
-        try:
-            item = self._q.get(timeout=timeout_s)
-        except queue.Empty as exc:
-            raise DeviceTimeout(f"{self.url}: no frame within {timeout_s} s") from exc
-        if item is _END:
-            self._q.put_nowait(_END)  # later reads see the end too
-            raise self._error or LinkLost(f"{self.url}: source closed")
-        assert isinstance(item, LidarFrame)
-        return item
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            wait = _POLL_S if deadline is None else min(_POLL_S, deadline - time.monotonic())
+            try:
+                return self._q.get(timeout=max(wait, 0.0))
+            except queue.Empty:
+                if self._done.is_set() and self._q.empty():
+                    raise self._error or LinkLost(f"{self.url}: source closed") from None
+                if deadline is not None and time.monotonic() >= deadline:
+                    raise DeviceTimeout(f"{self.url}: no frame within {timeout_s} s") from None
 
     def __iter__(self) -> Iterator[LidarFrame]:
         while True:

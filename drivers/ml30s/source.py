@@ -150,7 +150,7 @@ def open_source(
         return UdpSource(int(port), cal=table, host=host, **options)
     if isinstance(target, int) or (isinstance(target, str) and target.isdigit()):
         port_no = int(target)
-        if not 0 < port_no < 65536:
-            raise ValueError(f"port {port_no}: must be 1..65535")
+        if not 0 <= port_no < 65536:
+            raise ValueError(f"port {port_no}: must be 0..65535 (0 picks a free one)")
         return UdpSource(port_no, cal=table, **options)
     return PcapSource(target, cal=table, realtime=realtime, **options)

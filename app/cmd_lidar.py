@@ -1,0 +1,243 @@
+"""``polarfuse lidar info|export|listen|discover|calibration``: the ML-30S from the command line.
+
+Thin over ``drivers.ml30s``. ``info`` and ``export`` read a recording (pcap or pcapng); ``listen``
+opens the data port and prints live counters; ``discover`` lists devices heard on the heartbeat
+port; ``calibration`` reads a device's angle table over TCP into a ``.cal`` file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from typing import Any
+
+from app.common import UsageError, emit, group
+
+log = logging.getLogger(__name__)
+
+
+def _frame_range(text: str) -> slice:
+    """``A:B`` (B exclusive), ``A:``, ``:B`` or ``A``: which frames, 0-based."""
+    try:
+        if ":" in text:
+            a, b = text.split(":", 1)
+            return slice(int(a) if a else 0, int(b) if b else None)
+        n = int(text)
+        return slice(n, n + 1)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--frames {text!r}: expected A:B, A:, :B or A") from None
+
+
+def _port(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r} is not in 0..65535")
+    return port
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    verbs = group(sub, "lidar", help="the ZVISION ML-30S LiDAR (UDP, pcap)", common=common)
+    data_port = argparse.ArgumentParser(add_help=False)
+    data_port.add_argument("--port", type=_port, default=2368, help="data port (default 2368)")
+    parents = [common, data_port]
+
+    p = verbs.add_parser(
+        "info", help="frames and packet accounting of a recording", parents=parents
+    )
+    p.add_argument("file", metavar="FILE.pcap", help="a pcap or pcapng recording")
+    p.set_defaults(func=_info)
+
+    p = verbs.add_parser(
+        "export", help="points of a recording to .ply, .pcd or .npz", parents=parents
+    )
+    p.add_argument("file", metavar="FILE.pcap", help="a pcap or pcapng recording")
+    p.add_argument("--cal", required=True, metavar="FILE.cal", help="the device's angle table")
+    p.add_argument(
+        "--frames",
+        type=_frame_range,
+        default=slice(0, None),
+        metavar="A:B",
+        help="frames A to B-1, 0-based (default: all)",
+    )
+    p.add_argument("--out", required=True, metavar="OUT", help="OUT.ply, OUT.pcd or OUT.npz")
+    p.add_argument(
+        "--plus-correction",
+        action="store_true",
+        help="apply the vendor SDK's ML30S+ far-range angle correction",
+    )
+    p.set_defaults(func=_export)
+
+    p = verbs.add_parser("listen", help="receive live packets and print counters", parents=parents)
+    p.add_argument("--host", default="", help="local address to bind (default: all)")
+    p.add_argument("--group", default=None, help="multicast group to join")
+    p.add_argument("--record", default=None, metavar="OUT.pcap", help="also record to a pcap")
+    p.add_argument("--cal", default=None, metavar="FILE.cal", help="angle table (for XYZ)")
+    p.add_argument(
+        "--seconds",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after S seconds (default: until Ctrl-C)",
+    )
+    p.set_defaults(func=_listen)
+
+    p = verbs.add_parser("discover", help="devices heard on the heartbeat port", parents=[common])
+    p.add_argument(
+        "--seconds",
+        type=float,
+        default=2.5,
+        metavar="S",
+        help="how long to listen (default 2.5; devices beat about once a second)",
+    )
+    p.add_argument("--port", type=_port, default=55000, help="heartbeat port (default 55000)")
+    p.set_defaults(func=_discover)
+
+    p = verbs.add_parser("calibration", help="read a device's angle table over TCP",
+                         parents=[common])  # fmt: skip
+    p.add_argument("host", help="the device's address (e.g. 192.168.10.108)")
+    p.add_argument("--tcp-port", type=_port, default=3000, help="control port (default 3000)")
+    p.add_argument("--model", choices=["ML30S", "ML30S+"], default="ML30S")
+    p.add_argument("--out", required=True, metavar="OUT.cal", help="where to write the table")
+    p.add_argument("--timeout", type=float, default=5.0, metavar="S")
+    p.set_defaults(func=_calibration)
+
+
+def _info(args: argparse.Namespace) -> int:
+    from drivers.ml30s import PcapSource
+
+    layouts: dict[str, int] = {}
+    frames = complete = 0
+    with PcapSource(args.file, port=args.port) as src:
+        for f in src:
+            frames += 1
+            complete += f.complete
+            name = f.meta["layout"].name
+            layouts[name] = layouts.get(name, 0) + 1
+        asm = src.assembler
+        serials = sorted({h.serial for h in src.heartbeats if h.serial})
+    layout = asm.layout
+    payload: dict[str, Any] = {
+        "device": layout.model if layout else "",
+        "frames": frames,
+        "complete_frames": complete,
+        "points_per_frame": layout.n_slots if layout else 0,
+        "packets": asm.totals.as_dict(),
+        "modes": layouts,
+        "serials": serials,
+    }
+    pk = payload["packets"]
+    text = (
+        f"{args.file}: {payload['device'] or 'no ML-30S packets'}"
+        + (f" ({', '.join(serials)})" if serials else "")
+        + f"\nframes: {frames} ({complete} complete), {payload['points_per_frame']} points each"
+        + "\npackets: " + ", ".join(f"{k} {v}" for k, v in pk.items())
+    )  # fmt: skip
+    emit(args, payload, text)
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from drivers.ml30s import PcapSource, load_calibration
+    from drivers.ml30s.export import FORMATS, export_frames
+
+    out = Path(args.out)
+    if out.suffix.lower() not in FORMATS:
+        raise UsageError(f"--out {args.out}: expected a .ply, .pcd or .npz file")
+    cal = load_calibration(args.cal)
+    sel: slice = args.frames
+    with PcapSource(
+        args.file, cal=cal, port=args.port, plus_correction=args.plus_correction
+    ) as src:
+        frames = list(src)
+    chosen = frames[sel]
+    if not chosen:
+        raise UsageError(
+            f"--frames {sel.start}:{'' if sel.stop is None else sel.stop} selects no frame "
+            f"of {args.file} (it has {len(frames)})"
+        )
+    n = export_frames(chosen, out)
+    payload = {"out": str(out), "frames": len(chosen), "points": n,
+               "first_frame": chosen[0].frame_id, "last_frame": chosen[-1].frame_id}  # fmt: skip
+    emit(args, payload, f"{out}: {n} points from {len(chosen)} frames")
+    return 0
+
+
+def _listen(args: argparse.Namespace) -> int:
+    from drivers.errors import DeviceTimeout
+    from drivers.ml30s import UdpSource, load_calibration
+
+    cal = load_calibration(args.cal) if args.cal else None
+    if args.seconds is not None and not args.seconds > 0:
+        raise UsageError(f"--seconds {args.seconds}: must be > 0")
+    t0 = time.monotonic()
+    with UdpSource(args.port, cal=cal, host=args.host, group=args.group, record=args.record) as src:
+        try:
+            while args.seconds is None or time.monotonic() - t0 < args.seconds:
+                time.sleep(
+                    min(1.0, args.seconds - (time.monotonic() - t0)) if args.seconds else 1.0
+                )
+                c = src.counters()
+                if not args.json:
+                    sys.stdout.write(f"{time.monotonic() - t0:6.1f} s  {_counter_line(c)}\n")
+                    sys.stdout.flush()
+        except KeyboardInterrupt:
+            pass
+        # Drain what the receiver queued so the frame counts are final.
+        while True:
+            try:
+                src.read(timeout_s=0)
+            except DeviceTimeout:
+                break
+        counters = src.counters()
+    if counters["datagrams"] == 0:
+        raise DeviceTimeout(f"udp port {args.port}: no packets in {time.monotonic() - t0:.1f} s")
+    counters["seconds"] = round(time.monotonic() - t0, 3)
+    if args.record:
+        counters["record"] = args.record
+    text = f"total: {_counter_line(counters)}" + (
+        f"\nrecorded to {args.record}" if args.record else ""
+    )
+    emit(args, counters, text)
+    return 0
+
+
+def _counter_line(c: dict[str, Any]) -> str:
+    pk = c["packets"]
+    return (
+        f"datagrams {c['datagrams']}  frames {c['frames']} ({c['complete_frames']} complete)  "
+        f"missing {pk['missing']}  dup {pk['duplicated']}  late {pk['out_of_order']}  "
+        f"malformed {pk['malformed']}  frames dropped {c['frames_dropped']}"
+    )
+
+
+def _discover(args: argparse.Namespace) -> int:
+    from drivers.ml30s import discover
+
+    if not args.seconds > 0:
+        raise UsageError(f"--seconds {args.seconds}: must be > 0")
+    found = discover(timeout_s=args.seconds, port=args.port)
+    payload = {"devices": [h.as_dict() for h in found]}
+    lines = [
+        f"{h.model:8s} {h.serial or '-':20s} {h.ip:15s} data port {h.data_port}" for h in found
+    ] or [f"no devices heard on udp port {args.port} in {args.seconds} s"]
+    emit(args, payload, "\n".join(lines))
+    return 0
+
+
+def _calibration(args: argparse.Namespace) -> int:
+    from drivers.ml30s import read_calibration_tcp, save_calibration
+
+    cal = read_calibration_tcp(
+        args.host, port=args.tcp_port, model=args.model, timeout_s=args.timeout
+    )
+    save_calibration(cal, args.out)
+    payload = {"out": args.out, "rows": cal.rows, "mode": cal.mode, "source": cal.source}
+    emit(args, payload, f"{args.out}: {cal.rows} rows from {cal.source}")
+    return 0
