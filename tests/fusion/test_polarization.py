@@ -297,3 +297,23 @@ def test_debias_with_noise_estimated_from_repeated_frames(rng):
     bias_raw = raw.mean() - p_true
     assert bias_raw > 0.01
     assert abs(fixed.mean() - p_true) < 0.25 * bias_raw
+
+
+@pytest.mark.parametrize(
+    ("name", "median_ref", "p90_ref"),
+    [("fruits", 0.079, 0.19), ("carps", None, 0.80)],
+)
+def test_dolp_statistics_of_real_scenes(shared_data: Path, name, median_ref, p90_ref):
+    """physics.md §6.2: diffuse fruits stay ≲ 0.1; the water reflection of the carps is strong."""
+    from fusion.imageio import read_gray
+
+    raw = read_gray(shared_data / "pola-imx250mzr" / f"{name}_IMX250MZR.png")
+    i90, i45, i135, i0 = raw[0::2, 0::2], raw[0::2, 1::2], raw[1::2, 0::2], raw[1::2, 1::2]
+    dop, _ = dop_aop(stokes([i0, i45, i90, i135], [0, 45, 90, 135]))
+    measured = dop[np.isfinite(dop)]
+    # References are two-digit figures from a bilinear demosaic; the sub-lattice used here
+    # sees the same cells, so agreement to the references' rounding (±0.005 / ±0.01) is
+    # expected. The carps' median is left out: the two references disagree (0.53 vs 0.553).
+    if median_ref is not None:
+        assert np.median(measured) == pytest.approx(median_ref, abs=0.005)
+    assert np.percentile(measured, 90) == pytest.approx(p90_ref, abs=0.01)
