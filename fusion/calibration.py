@@ -52,7 +52,7 @@ from typing import Any
 
 import numpy as np
 
-from fusion.camera import Camera, distort, project, undistort_points
+from fusion.camera import Camera, project, to_pixels, undistort_points
 from fusion.metrics import (
     DEFAULT_TAU_PX,
     MatchMetrics,
@@ -377,7 +377,6 @@ def _refine(
     refine_k: bool,
     refine_range: bool,
     f_scale: float = 2.0,
-    loss: str = "soft_l1",
 ) -> _State:
     """Robust Levenberg–Marquardt-type refinement (trust-region, soft-L1 loss) on ``pairs``.
 
@@ -418,17 +417,15 @@ def _refine(
             xyz = xyz + unit * (feats @ c)[:, None]
         pc = xyz @ r.T + t
         z = np.where(pc[:, 2] > 1e-6, pc[:, 2], 1e-6)
-        xn, yn = pc[:, 0] / z, pc[:, 1] / z
-        if np.any(dist):
-            xn, yn = distort(xn, yn, dist)
-        u = k[0, 0] * xn + k[0, 1] * yn + k[0, 2]
-        v = k[1, 1] * yn + k[1, 2]
-        res = np.concatenate([(u - uv[:, 0]) / sigma, (v - uv[:, 1]) / sigma])
+        # Clamping Z keeps the residual finite (and large) for a point the iterate puts behind
+        # the camera, where project() would give NaN.
+        px = to_pixels(pc[:, 0] / z, pc[:, 1] / z, k, dist)
+        res = ((px - uv) / sigma[:, None]).ravel(order="F")
         if c is not None:
             res = np.concatenate([res, c / RANGE_PRIOR_M])
         return res
 
-    sol = least_squares(fun, x0_arr, loss=loss, f_scale=f_scale, x_scale="jac",
+    sol = least_squares(fun, x0_arr, loss="soft_l1", f_scale=f_scale, x_scale="jac",
                         method="trf", max_nfev=200)
     r, t, k, c = unpack(sol.x)
     rc = None if c is None else RangeCorrection(*(float(v) for v in c))

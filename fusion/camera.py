@@ -108,10 +108,19 @@ def project(xyz_cam_m: np.ndarray, camera: Camera) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         x = np.where(z > 0, p[:, 0] / z, np.nan)
         y = np.where(z > 0, p[:, 1] / z, np.nan)
-    xd, yd = distort(x, y, camera.dist)
-    k = camera.K
-    u = k[0, 0] * xd + k[0, 1] * yd + k[0, 2]
-    v = k[1, 1] * yd + k[1, 2]
+    return to_pixels(x, y, camera.K, camera.dist)
+
+
+def to_pixels(x: np.ndarray, y: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) of undistorted normalised coordinates x = X/Z, y = Y/Z, each (N,).
+
+    Distortion, then the intrinsic matrix (module docstring); the raw arrays rather than a
+    :class:`Camera`, so that solvers can vary K without building cameras.
+    """
+    if np.any(dist):
+        x, y = distort(x, y, dist)
+    u = K[0, 0] * x + K[0, 1] * y + K[0, 2]
+    v = K[1, 1] * y + K[1, 2]
     return np.column_stack([u, v])
 
 
