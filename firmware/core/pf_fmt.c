@@ -93,6 +93,22 @@ static int is_digit(char c)
     return c >= '0' && c <= '9';
 }
 
+/* A run of at most max decimal digits at *s, advancing *s. Returns how many (0: none), or -1 when
+ * the run is longer than max. */
+static int digit_run(const char **s, int max, uint32_t *v)
+{
+    uint32_t acc = 0;
+    int n = 0;
+    while (is_digit(**s)) {
+        if (++n > max) {
+            return -1;
+        }
+        acc = acc * 10u + (uint32_t)(*(*s)++ - '0');
+    }
+    *v = acc;
+    return n;
+}
+
 int pf_parse_mdeg(const char *s, int32_t *mdeg)
 {
     int neg = 0;
@@ -100,28 +116,15 @@ int pf_parse_mdeg(const char *s, int32_t *mdeg)
         neg = *s == '-';
         s++;
     }
-    int32_t whole = 0;
-    int n = 0;
-    while (is_digit(*s)) {
-        if (++n > 3) {
-            return PF_ERR_BAD_NUMBER;
-        }
-        whole = whole * 10 + (*s++ - '0');
-    }
-    if (n == 0) {
+    uint32_t whole, frac = 0;
+    if (digit_run(&s, 3, &whole) <= 0) {
         return PF_ERR_BAD_NUMBER;
     }
-    int32_t frac = 0;
     int nf = 0;
     if (*s == '.') {
         s++;
-        while (is_digit(*s)) {
-            if (++nf > 3) {
-                return PF_ERR_BAD_NUMBER;
-            }
-            frac = frac * 10 + (*s++ - '0');
-        }
-        if (nf == 0) {
+        nf = digit_run(&s, 3, &frac);
+        if (nf <= 0) {
             return PF_ERR_BAD_NUMBER;
         }
     }
@@ -129,24 +132,17 @@ int pf_parse_mdeg(const char *s, int32_t *mdeg)
         return PF_ERR_BAD_NUMBER;
     }
     for (; nf < 3; nf++) {
-        frac *= 10;
+        frac *= 10u;
     }
-    int32_t v = whole * 1000 + frac;
+    int32_t v = (int32_t)(whole * 1000u + frac);
     *mdeg = neg ? -v : v;
     return PF_OK;
 }
 
 int pf_parse_u32(const char *s, uint32_t *v)
 {
-    uint32_t acc = 0;
-    int n = 0;
-    while (is_digit(*s)) {
-        if (++n > 9) {
-            return PF_ERR_BAD_NUMBER;
-        }
-        acc = acc * 10u + (uint32_t)(*s++ - '0');
-    }
-    if (n == 0 || *s != '\0') {
+    uint32_t acc;
+    if (digit_run(&s, 9, &acc) <= 0 || *s != '\0') {
         return PF_ERR_BAD_NUMBER;
     }
     *v = acc;
