@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
-import tempfile
 from pathlib import Path
 
 from app.common import UsageError, emit, to_json
@@ -42,19 +40,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.set_defaults(func=run)
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def run(args: argparse.Namespace) -> int:
+    from drivers.session import atomic_write
     from fusion import calibration
     from fusion.camera import read_camera_json
     from fusion.pairs import read_pairs_csv
@@ -77,7 +64,8 @@ def run(args: argparse.Namespace) -> int:
         heldout = None
     doc = calibration.to_record(cal, metrics, heldout,
                                 size=None if camera is None else camera.size)
-    _write_atomic(args.out, to_json(doc) + "\n")
+    body = (to_json(doc) + "\n").encode()
+    atomic_write(args.out, lambda f: f.write(body))
 
     held = "n/a" if heldout is None else f"{heldout.matching_rate:.1%}"
     text = (
