@@ -133,3 +133,18 @@ def test_metric_error_is_pixel_error_scaled_at_the_points_depth():
 def test_tau_must_be_positive():
     with pytest.raises(ValueError, match="tau_px"):
         match_metrics(np.ones(3), np.ones(3), tau_px=0)
+
+
+def test_undistort_image_moves_content_to_the_ideal_pixels():
+    from fusion.camera import undistort_image
+
+    w, h = CAM.size or (640, 480)
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    # Each distorted pixel holds the column it would have without distortion; undistorting
+    # the image must then leave every pixel holding its own column.
+    ideal = undistort_points(np.column_stack([uu.ravel(), vv.ravel()]), CAM)
+    image = ideal[:, 0].reshape(h, w).astype(np.float32)
+    out = undistort_image(image, CAM)
+    inner = (slice(60, h - 60), slice(80, w - 80))  # away from where the map leaves the frame
+    # Bilinear sampling of a smooth field, and OpenCV's fixed-point map (1/32 px): 0.05 px.
+    np.testing.assert_allclose(out[inner], uu[inner], atol=0.05)
