@@ -383,7 +383,55 @@ static void test_device_time_is_the_callers(void)
     CHECK(pf_host_time_us() == 1234000);
 }
 
+static void test_line_length_limit_is_64(void)
+{
+    fresh();
+    char line[80];
+    /* "@1 GET vmax" padded with blanks to exactly 64 bytes: accepted */
+    snprintf(line, sizeof(line), "%-64s\n", "@1 GET vmax");
+    const char *l = ask(line, "");
+    CHECK(l && strcmp(l, "ok@1 vmax=3200") == 0);
+    snprintf(line, sizeof(line), "%-65s\n", "@2 GET vmax");
+    l = ask(line, "");
+    CHECK(l && strcmp(l, "err@2:5 line too long") == 0);
+    l = ask("@3 GET vmax\n", ""); /* resynchronised at the line end */
+    CHECK(l && strcmp(l, "ok@3 vmax=3200") == 0);
+}
+
+static void test_full_tx_drops_frames_not_replies(void)
+{
+    fresh();
+    hio_send("STREAM 50\n");
+    /* nobody reads for 10 s: 500 frames would be 45 kB, the ring holds 1 kB */
+    for (int i = 0; i < 10000; i++) {
+        hio_now_us += 1000u;
+        pf_host_step(hio_now_us);
+    }
+    hio_send("@4 STATUS\n");
+    const char *l = hio_wait("ok@4", 0);
+    CHECK(l != NULL);
+    CHECK(l && (strtol(hio_field(l, "flags"), NULL, 16) & 0x02) != 0);
+    hio_send("STREAM 0\n");
+}
+
+static void test_crlf_and_case(void)
+{
+    fresh();
+    hio_flush();
+    hio_send("@1 get VMAX\r\n@2 Get Vhome\r@3 status\n");
+    const char *l = hio_line();
+    CHECK(l && strcmp(l, "ok@1 vmax=3200") == 0);
+    l = hio_line();
+    CHECK(l && strcmp(l, "ok@2 vhome=1600") == 0);
+    l = hio_line();
+    CHECK(l && strncmp(l, "ok@3 <IDLE|", 11) == 0);
+    CHECK(hio_line() == NULL); /* CR LF is one line end: no reply for an empty line */
+}
+
 const ptest_case tests_core[] = {
+    {"line_length_limit_is_64", test_line_length_limit_is_64},
+    {"full_tx_drops_frames_not_replies", test_full_tx_drops_frames_not_replies},
+    {"crlf_and_case", test_crlf_and_case},
     {"banner_on_reset", test_banner_on_reset},
     {"hello_banner_then_ok", test_hello_banner_then_ok},
     {"unhomed_claims_no_position", test_unhomed_claims_no_position},
