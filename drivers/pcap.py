@@ -20,6 +20,7 @@ from __future__ import annotations
 import ipaddress
 import logging
 import os
+import socket
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -197,6 +198,8 @@ class PcapWriter:
 
 def _ip_offset(linktype: int, frame: bytes) -> int | None:
     """Offset of the IPv4 header in a link-layer frame, or None when it carries no IPv4."""
+    if linktype == LINKTYPE_ETHERNET and frame[12:14] == b"\x08\x00":
+        return _ETH_HDR  # the common case first: untagged IPv4
     if linktype == LINKTYPE_ETHERNET:
         off, etype = 12, -1
         while len(frame) >= off + 2:
@@ -233,8 +236,7 @@ def _udp_from_frame(linktype: int, frame: bytes, t_ns: int, port: int | None) ->
     ihl = (vihl & 0x0F) * 4
     if vihl >> 4 != 4 or ihl < _IP_HDR or frame[off + 9] != IPPROTO_UDP:
         return None
-    frag = int.from_bytes(frame[off + 6 : off + 8], "big")
-    if frag & 0x3FFF:
+    if (frame[off + 6] & 0x3F) or frame[off + 7]:
         # A fragment (more-fragments set or non-zero offset): ML-30S datagrams are never
         # fragmented, and reassembly is not worth its weight here.
         return None
@@ -245,8 +247,8 @@ def _udp_from_frame(linktype: int, frame: bytes, t_ns: int, port: int | None) ->
     if port is not None and dport != port:
         return None
     end = u + ulen if ulen >= _UDP_HDR else len(frame)
-    src = (str(ipaddress.IPv4Address(frame[off + 12 : off + 16])), sport)
-    dst = (str(ipaddress.IPv4Address(frame[off + 16 : off + 20])), dport)
+    src = (socket.inet_ntoa(frame[off + 12 : off + 16]), sport)
+    dst = (socket.inet_ntoa(frame[off + 16 : off + 20]), dport)
     # Keep only what the capture holds (snaplen may have cut it); Ethernet padding is dropped.
     return UdpDatagram(t_ns, src, dst, bytes(frame[u + _UDP_HDR : end]))
 

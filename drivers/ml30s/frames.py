@@ -41,7 +41,7 @@ from drivers.ml30s.packet import (
     Layout,
     SlotTables,
     check_packet,
-    device_time_ns,
+    packet_time_ns,
     point_words,
     slot_tables,
 )
@@ -68,13 +68,6 @@ class _Open:
     last_seq: int
     first_of_stream: bool
     stats: LidarStats = field(default_factory=LidarStats)
-
-
-def _packet_time(buf: bytes, gps_year_base: int) -> int:
-    tail = np.frombuffer(buf, dtype=np.uint8, count=10, offset=1284).reshape(1, 10)
-    return int(
-        device_time_ns(tail, np.array([bool(buf[2] & 0x20)]), gps_year_base=gps_year_base)[0]
-    )
 
 
 class FrameAssembler:
@@ -121,12 +114,14 @@ class FrameAssembler:
         self._pending_malformed = 0
         self._max_key = (-1, -1)
         self._tables: dict[Layout, tuple[SlotTables, np.ndarray]] = {}
+        self._layouts: dict[tuple[int, int, int], Layout] = {}
+        self._last_t_min: int | None = None  # device time of the last frame delivered
 
     # ------------------------------------------------------------------ intake
 
     def push(self, payload: bytes, t_host_ns: int) -> list[LidarFrame]:
         """Take one datagram of the data port; return the frames it completes (often none)."""
-        why, layout = check_packet(payload, ep1=self.ep1)
+        why, layout = check_packet(payload, ep1=self.ep1, layouts=self._layouts)
         if why is not None or layout is None:
             if payload.startswith(MARK_TAG) or (
                 payload.startswith(CAL_TAG) and len(payload) == 1040
@@ -143,7 +138,7 @@ class FrameAssembler:
                 target.stats.malformed += 1
             return []
         seq = ((payload[2] & 0x0F) << 8) | payload[3]
-        t = _packet_time(payload, self.gps_year_base)
+        t = packet_time_ns(payload, gps_year_base=self.gps_year_base)
         out: list[LidarFrame] = []
         for frame in (self._prev, self._cur):
             if (
@@ -162,8 +157,14 @@ class FrameAssembler:
         cur = self._cur
         if cur is not None and cur.t_min <= t <= cur.t_max and cur.layout == layout:
             log.debug("seq %d at device time %d fits neither open frame; new frame", seq, t)
-        elif cur is not None and t < cur.t_min and t > cur.t_min - 10 * FRAME_PERIOD_NS:
-            # A packet of a frame already delivered: too late to place.
+        elif (
+            cur is not None
+            and t < cur.t_min
+            and self._last_t_min is not None
+            and t >= self._last_t_min - FRAME_PERIOD_NS
+        ):
+            # A packet of a frame already delivered: too late to place. (Anything older is a
+            # device clock stepping back, and starts a new frame below.)
             log.warning("packet seq %d arrived too late for its frame; dropped", seq)
             cur.stats.out_of_order += 1
             self.totals.out_of_order += 1
@@ -267,6 +268,7 @@ class FrameAssembler:
             host_t_ns=int(frame.t_host[idx].min()),
             partial=bool(lo > 0 or hi < len(filled) - 1),
         )
+        self._last_t_min = frame.t_min
         self.frames_delivered += 1
         if lf.complete:
             self.complete_frames += 1

@@ -26,6 +26,7 @@ to a calibration row and field of view (FOV 0–7) by the model's table (§2.7, 
 
 from __future__ import annotations
 
+import calendar
 import logging
 from dataclasses import dataclass
 
@@ -195,41 +196,21 @@ def slot_tables(layout: Layout) -> SlotTables:
 # ------------------------------------------------------------------------------------ headers
 
 
-def _days_from_civil(y: np.ndarray, m: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """Days since 1970-01-01 of a proleptic Gregorian date (vectorised; H. Hinnant's formula)."""
-    y = y - (m <= 2)
-    era = np.floor_divide(y, 400)
-    yoe = y - era * 400
-    mp = (m + 9) % 12
-    doy = (153 * mp + 2) // 5 + d - 1
-    doe = yoe * 365 + yoe // 4 - yoe // 100 + doy
-    return era * 146097 + doe - 719468
+def packet_time_ns(buf: bytes, *, gps_year_base: int = 2000) -> int:
+    """Device time of one packet from its timestamp bytes 1284–1293, ns.
 
-
-def device_time_ns(tail: np.ndarray, ptp: np.ndarray, *, gps_year_base: int = 2000) -> np.ndarray:
-    """Device time of packets from their 10 timestamp bytes.
-
-    Parameters
-    ----------
-    tail : (P, 10) uint8, bytes 1284–1293 of each packet.
-    ptp : (P,) bool, byte 2 bit 5 (PTP seconds format; else GPS calendar format).
-    gps_year_base : added to the GPS year byte. The vendor's ROS driver reads it as years since
-        2000, its SDK as years since 1900 (spec §2.5); no capture settles it.
-
-    Returns
-    -------
-    (P,) int64, ns since the device clock's epoch (PTP) or the Unix epoch (GPS, UTC).
+    PTP format (byte 2 bit 5 set): 48-bit seconds, ms, µs — ns since the device clock's epoch.
+    GPS format: year, month, day, hour, minute, second, ms, µs — ns since the Unix epoch (UTC).
+    ``gps_year_base`` is added to the year byte: the vendor's ROS driver reads it as years since
+    2000, its SDK as years since 1900 (spec §2.5); no capture settles it.
     """
-    t = tail.astype(np.int64)
-    ms = (t[:, 6] << 8) | t[:, 7]
-    us = (t[:, 8] << 8) | t[:, 9]
-    sub_ns = ms * 1_000_000 + us * 1_000
-    sec_ptp = np.zeros(len(t), dtype=np.int64)
-    for i in range(6):
-        sec_ptp = (sec_ptp << 8) | t[:, i]
-    days = _days_from_civil(t[:, 0] + gps_year_base, np.clip(t[:, 1], 1, 12), t[:, 2])
-    sec_gps = days * 86400 + t[:, 3] * 3600 + t[:, 4] * 60 + t[:, 5]
-    return np.where(ptp, sec_ptp, sec_gps) * 1_000_000_000 + sub_ns
+    sub_ns = ((buf[1290] << 8 | buf[1291]) * 1000 + (buf[1292] << 8 | buf[1293])) * 1000
+    if buf[2] & 0x20:
+        sec = int.from_bytes(buf[1284:1290], "big")
+    else:
+        y, mo, d, h, mi, se = buf[1284:1290]
+        sec = calendar.timegm((y + gps_year_base, min(max(mo, 1), 12), max(d, 1), h, mi, se))
+    return sec * 1_000_000_000 + sub_ns
 
 
 @dataclass(frozen=True)
@@ -260,13 +241,13 @@ def decode_headers(packets: np.ndarray, *, gps_year_base: int = 2000) -> Headers
     if p.ndim != 2 or p.shape[1] != PACKET_LEN:
         raise ValueError(f"packets of shape {p.shape}: expected (P, {PACKET_LEN})")
     b2 = p[:, 2]
-    ptp = (b2 & 0x20) != 0
+    t_ns = [packet_time_ns(row.tobytes(), gps_year_base=gps_year_base) for row in p]
     return Headers(
         flag=(p[:, 0].astype(np.uint16) << 8) | p[:, 1],
         seq=((b2.astype(np.int32) & 0x0F) << 8) | p[:, 3],
         echo=(b2 >> 6).astype(np.int8),
-        ptp=ptp,
-        t_ns=device_time_ns(p[:, 1284:1294], ptp, gps_year_base=gps_year_base),
+        ptp=(b2 & 0x20) != 0,
+        t_ns=np.array(t_ns, dtype=np.int64),
         mode_byte=p[:, 1302].copy(),
         type_byte=p[:, 1303].copy(),
     )
@@ -312,12 +293,15 @@ class Packet:
         return (self.flags & 0xFF).astype(np.uint8)
 
 
-def check_packet(buf: bytes, *, ep1: bool = False) -> tuple[str | None, Layout | None]:
+def check_packet(
+    buf: bytes, *, ep1: bool = False, layouts: dict[tuple[int, int, int], Layout] | None = None
+) -> tuple[str | None, Layout | None]:
     """Why ``buf`` is not a valid point packet (None when it is), and its layout.
 
     A valid packet is 1304 bytes, starts with a known frame flag that agrees with its seq
     (0xAAAA exactly on seq 0), names a known model and echo count, and has a seq below the
-    layout's packets per frame.
+    layout's packets per frame. ``layouts`` is a caller's dict that keeps the layouts met so
+    far (a stream meets one or two), sparing their construction per packet.
     """
     if len(buf) != PACKET_LEN:
         return f"length {len(buf)} B, not {PACKET_LEN}", None
@@ -327,10 +311,15 @@ def check_packet(buf: bytes, *, ep1: bool = False) -> tuple[str | None, Layout |
     seq = ((buf[2] & 0x0F) << 8) | buf[3]
     if (flag == FLAG_START) != (seq == 0):
         return f"frame flag 0x{flag:04x} on seq {seq}", None
-    try:
-        layout = layout_of(buf[1303], buf[1302], buf[2] >> 6, ep1=ep1)
-    except ValueError as exc:
-        return str(exc), None
+    key = (buf[1303], buf[1302], buf[2] >> 6)
+    layout = layouts.get(key) if layouts is not None else None
+    if layout is None:
+        try:
+            layout = layout_of(*key, ep1=ep1)
+        except ValueError as exc:
+            return str(exc), None
+        if layouts is not None:
+            layouts[key] = layout
     if seq >= layout.packets:
         return f"seq {seq} beyond the {layout.packets} packets of {layout.name}", None
     return None, layout

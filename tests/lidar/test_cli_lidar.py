@@ -1,0 +1,137 @@
+"""``polarfuse lidar …`` against the real captures, a loopback sender and the table server."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from drivers.ml30s import PcapSource, load_calibration
+from sim.ml30s_calserver import CalServer
+
+from .conftest import Capture
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _json(capsys: pytest.CaptureFixture[str], argv: list[str], rc: int = 0):
+    assert main(argv) == rc
+    out = capsys.readouterr().out
+    return json.loads(out) if rc == 0 else out
+
+
+def test_info_contract(capture: Capture, capsys: pytest.CaptureFixture[str]) -> None:
+    got = _json(capsys, ["lidar", "info", str(capture.pcap), "--json"])
+    assert got["device"] == ("ML30S+" if "Plus" in capture.name else "ML30S")
+    assert (got["frames"], got["complete_frames"], got["points_per_frame"]) == (
+        capture.frames, capture.complete, capture.slots,
+    )  # fmt: skip
+    assert got["packets"] == {
+        "received": len(capture.payloads()), "missing": 0, "duplicated": 0,
+        "out_of_order": 0, "malformed": 0,
+    }  # fmt: skip
+
+
+def test_export_npz_keeps_every_slot(a1: Capture, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "f.npz"
+    argv = ["lidar", "export", str(a1.pcap), "--cal", str(a1.cal), "--frames", "2:5"]
+    got = _json(capsys, [*argv, "--out", str(out), "--json"])
+    assert (got["frames"], got["points"]) == (3, 3 * 51200)
+    with np.load(out) as z:
+        assert {"xyz", "distance", "reflectivity", "point_index", "frame", "t_ns"} <= set(z)
+        assert z["xyz"].dtype == np.float32 and z["xyz"].shape == (3 * 51200, 3)
+        assert z["frame"].tolist()[::51200] == [2, 3, 4]
+        ref = list(PcapSource(a1.pcap, cal=load_calibration(a1.cal)))[2:5]
+        np.testing.assert_array_equal(z["xyz"], np.concatenate([f.xyz for f in ref]))
+        np.testing.assert_array_equal(z["t_ns"], np.concatenate([f.t_ns for f in ref]))
+        assert (z["distance"] == 0).sum() == sum(int((f.distance == 0).sum()) for f in ref)
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".pcd"])
+def test_export_clouds_read_back_in_open3d(a1: Capture, tmp_path: Path, capsys, suffix) -> None:
+    import open3d as o3d
+
+    out = tmp_path / f"f{suffix}"
+    argv = ["lidar", "export", str(a1.pcap), "--cal", str(a1.cal), "--frames", "1", "--out"]
+    got = _json(capsys, [*argv, str(out), "--json"])
+    ref = list(PcapSource(a1.pcap, cal=load_calibration(a1.cal)))[1]
+    keep = ref.valid
+    assert got["points"] == int(keep.sum())
+    pc = o3d.t.io.read_point_cloud(str(out))
+    np.testing.assert_array_equal(pc.point.positions.numpy(), ref.xyz[keep])
+    np.testing.assert_array_equal(pc.point.intensity.numpy()[:, 0], ref.reflectivity[keep])
+
+
+def test_usage_errors_exit_2_with_one_line(a1: Capture, tmp_path: Path, capsys) -> None:
+    bad = [
+        (["lidar", "info", str(tmp_path / "none.pcap")], "none.pcap"),
+        (["lidar", "info", str(a1.cal)], "not a pcap"),
+        (["lidar", "export", str(a1.pcap), "--cal", str(a1.cal), "--out", "x.txt"], "--out"),
+        (["lidar", "export", str(a1.pcap), "--cal", str(a1.cal), "--frames", "11:",
+          "--out", str(tmp_path / "x.npz")], "selects no frame"),
+    ]  # fmt: skip
+    for argv, words in bad:
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert words in err and len(err.splitlines()) == 1, err
+
+
+def test_listen_counts_and_records(a1: Capture, tmp_path: Path, capsys) -> None:
+    import socket
+
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    rec = tmp_path / "rec.pcap"
+
+    def send() -> None:
+        # Give the listener a moment to bind before the first packet.
+        threading.Event().wait(0.5)
+        subprocess.run(
+            [sys.executable, "-m", "tests.lidar.sender", str(a1.pcap), "127.0.0.1", str(port),
+             "--rate", "8000"],
+            cwd=REPO, check=True, capture_output=True,
+        )  # fmt: skip
+
+    t = threading.Thread(target=send)
+    t.start()
+    argv = ["lidar", "listen", "--host", "127.0.0.1", "--port", str(port), "--seconds", "3"]
+    got = _json(capsys, [*argv, "--record", str(rec), "--json"])
+    t.join()
+    assert got["datagrams"] == 1600 and got["packets"]["received"] == 1600
+    assert got["packets"]["missing"] == 0 and got["complete_frames"] >= 9
+    info = _json(capsys, ["lidar", "info", str(rec), "--port", str(port), "--json"])
+    assert (info["frames"], info["complete_frames"]) == (10, 10)
+
+
+def test_listen_hearing_nothing_is_a_device_error(capsys) -> None:
+    assert main(["lidar", "listen", "--host", "127.0.0.1", "--port", "0", "--seconds", "0.3"]) == 3
+    assert "no packets" in capsys.readouterr().err
+
+
+def test_discover_nothing_heard(capsys) -> None:
+    got = _json(capsys, ["lidar", "discover", "--seconds", "0.3", "--port", "0", "--json"])
+    assert got == {"devices": []}
+
+
+def test_calibration_read_over_tcp(a1: Capture, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "dev.cal"
+    with CalServer(a1.cal) as server:
+        host, port = server.address
+        got = _json(capsys, ["lidar", "calibration", host, "--tcp-port", str(port),
+                             "--out", str(out), "--json"])  # fmt: skip
+    assert got["rows"] == 6400
+    np.testing.assert_array_equal(load_calibration(out).azimuth_deg,
+                                  load_calibration(a1.cal).azimuth_deg)  # fmt: skip
+    with CalServer(a1.cal, fault="nack") as server:
+        host, port = server.address
+        argv = ["lidar", "calibration", host, "--tcp-port", str(port), "--out", str(out)]
+        assert main(argv) == 3
+    assert "refused" in capsys.readouterr().err
