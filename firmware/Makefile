@@ -1,7 +1,7 @@
 # polarfuse polarizer controller firmware.
 #   make            cross-build build/ch32/polarctl.{elf,bin,hex} and print flash/RAM use
 #   make host       build/host/libpolarcore.so, the core for the simulated controller
-#   make test       C unit tests + fuzz against the host HAL, then the cross build
+#   make test       C unit tests + fuzz against the host HAL (plain and sanitized), then the cross build
 CORE_SRC := core/pf_core.c core/pf_cmds.c core/pf_motion.c core/pf_cal.c core/pf_fmt.c core/pf_ring.c
 HOST_SRC := host/hal_host.c
 CH32_SRC := ch32/hal_ch32.c ch32/usb_cdc.c ch32/vectors.c ch32/libc_min.c
@@ -24,7 +24,7 @@ XLDFLAGS := -march=rv32imac -mabi=ilp32 -nostdlib -nostartfiles -T ch32/ch32v203
 FLASH_MAX := 65536
 RAM_MAX   := 20480
 
-.PHONY: all host test unit clean
+.PHONY: all host test unit unit-san clean
 
 all: $(B)/ch32/polarctl.bin $(B)/ch32/polarctl.hex size
 
@@ -34,17 +34,28 @@ $(B)/host/libpolarcore.so: $(CORE_SRC) $(HOST_SRC) $(wildcard core/*.h host/*.h)
 	@mkdir -p $(@D)
 	$(HOST_CC) $(HOST_CFLAGS) -fPIC -shared -o $@ $(CORE_SRC) $(HOST_SRC)
 
-$(B)/host/pf_tests: tests/test_main.c tests/test_core.c tests/test_motion.c tests/test_fuzz.c \
-                    tests/ptest.h tests/host_io.c tests/host_io.h $(CORE_SRC) $(HOST_SRC) \
-                    $(wildcard core/*.h host/*.h) Makefile
+TEST_SRC := tests/test_main.c tests/test_core.c tests/test_motion.c tests/test_fuzz.c tests/host_io.c
+TEST_DEPS := $(TEST_SRC) tests/ptest.h tests/host_io.h $(CORE_SRC) $(HOST_SRC) \
+             $(wildcard core/*.h host/*.h) Makefile
+
+$(B)/host/pf_tests: $(TEST_DEPS)
 	@mkdir -p $(@D)
-	$(HOST_CC) $(HOST_CFLAGS) -Itests -o $@ tests/test_main.c tests/test_core.c \
-	    tests/test_motion.c tests/test_fuzz.c tests/host_io.c $(CORE_SRC) $(HOST_SRC) -lm
+	$(HOST_CC) $(HOST_CFLAGS) -Itests -o $@ $(TEST_SRC) $(CORE_SRC) $(HOST_SRC) -lm
+
+# The same tests under AddressSanitizer and UndefinedBehaviorSanitizer: the fuzz test then also
+# proves no out-of-bounds access or overflow, not only no crash.
+$(B)/host/pf_tests_san: $(TEST_DEPS)
+	@mkdir -p $(@D)
+	$(HOST_CC) $(HOST_CFLAGS) -O1 -fsanitize=address,undefined -fno-sanitize-recover=all \
+	    -fno-omit-frame-pointer -Itests -o $@ $(TEST_SRC) $(CORE_SRC) $(HOST_SRC) -lm
 
 unit: $(B)/host/pf_tests
 	$(B)/host/pf_tests
 
-test: unit all
+unit-san: $(B)/host/pf_tests_san
+	$(B)/host/pf_tests_san
+
+test: unit unit-san all
 
 # ---- CH32V203 ----------------------------------------------------------------------------------
 CH32_OBJ := $(patsubst %.c,$(B)/ch32/%.o,$(notdir $(CORE_SRC) $(CH32_SRC))) \

@@ -14,7 +14,7 @@ pf_state pf_st;
 #define HOME_BACKOFF_USTEPS 320u /* 9°: clear of the flag before the slow approach */
 #define HOME_APPROACH_USTEPS (2u * HOME_BACKOFF_USTEPS)
 
-enum home_phase { HP_SEARCH = 0, HP_BACKOFF, HP_APPROACH, HP_GOTO_ZERO };
+enum home_phase { HP_CLEAR = 0, HP_SEARCH, HP_BACKOFF, HP_APPROACH, HP_GOTO_ZERO };
 
 const char *pf_err_text(int code)
 {
@@ -199,8 +199,15 @@ void pf_start_homing(void)
     pf_mot.check_index = 0;
     pf_st.stopping = 0;
     pf_st.mode = PF_HOMING;
-    pf_st.home_phase = HP_SEARCH;
     pf_st.home_start_us = hal_micros();
+    if (hal_home_sensor()) {
+        /* on the flag already: step back off it first, or the search would need a whole turn */
+        pf_st.home_phase = HP_CLEAR;
+        pf_motion_start(-1, HOME_BACKOFF_USTEPS, pf_st.set.vhome, pf_st.set.amax,
+                        PF_EDGE_IGNORE);
+        return;
+    }
+    pf_st.home_phase = HP_SEARCH;
     pf_motion_start(1, HOME_SEARCH_USTEPS, pf_st.set.vhome, pf_st.set.amax, PF_EDGE_DECEL);
 }
 
@@ -222,6 +229,10 @@ static void homing_failed(void)
 static void homing_step(void)
 {
     switch (pf_st.home_phase) {
+    case HP_CLEAR:
+        pf_st.home_phase = HP_SEARCH;
+        pf_motion_start(1, HOME_SEARCH_USTEPS, pf_st.set.vhome, pf_st.set.amax, PF_EDGE_DECEL);
+        return;
     case HP_SEARCH: {
         if (!pf_mot.edge_seen) {
             homing_failed();

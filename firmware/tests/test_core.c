@@ -82,6 +82,16 @@ static void test_home_finds_the_flag(void)
     CHECK(l && strcmp(hio_field(l, "homed"), "1") == 0 && strcmp(hio_field(l, "pos"), "0") == 0);
 }
 
+static void test_home_starting_on_the_flag(void)
+{
+    fresh();
+    pf_host_set_position_usteps(HOME_AT + 10); /* inside the 64-µstep flag */
+    hio_boot(42, 1);
+    home();
+    /* it backed off and came back to the same edge, not one turn further */
+    CHECK(pf_host_position_usteps() == HOME_AT);
+}
+
 static void test_home_without_sensor_fails(void)
 {
     fresh();
@@ -436,6 +446,7 @@ const ptest_case tests_core[] = {
     {"hello_banner_then_ok", test_hello_banner_then_ok},
     {"unhomed_claims_no_position", test_unhomed_claims_no_position},
     {"home_finds_the_flag", test_home_finds_the_flag},
+    {"home_starting_on_the_flag", test_home_starting_on_the_flag},
     {"home_without_sensor_fails", test_home_without_sensor_fails},
     {"moves_to_the_four_angles", test_moves_to_the_four_angles},
     {"retried_move_runs_once", test_retried_move_runs_once},

@@ -45,12 +45,13 @@ def _tool(name: str, *args: str) -> str:
     ).stdout
 
 
-def test_c_unit_and_fuzz_tests_pass() -> None:
-    out = _make("unit")
+@pytest.mark.parametrize("target", ["unit", "unit-san"])
+def test_c_unit_and_fuzz_tests_pass(target: str) -> None:
+    out = _make(target)
     lines = out.stdout.strip().splitlines()
     closing = re.fullmatch(r"(\d+) passed, (\d+) failed", lines[-1])
     assert closing, f"no closing line in:\n{out.stdout}"
-    assert closing.group(2) == "0"
+    assert closing.group(2) == "0", out.stdout + out.stderr
     # Every case in the three tables ran (a table dropped from the runner would pass silently).
     names = {line.split()[1] for line in lines if line.startswith(("ok ", "FAIL "))}
     assert {"fuzz_random_strings", "profile_matches_closed_form", "retried_move_runs_once"} <= names
