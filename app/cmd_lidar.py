@@ -127,6 +127,7 @@ def _info(args: argparse.Namespace) -> int:
         "complete_frames": complete,
         "points_per_frame": layout.n_slots if layout else 0,
         "packets": asm.totals.as_dict(),
+        "frames_lost": asm.frames_lost,
         "modes": layouts,
         "serials": serials,
     }
@@ -134,7 +135,8 @@ def _info(args: argparse.Namespace) -> int:
     text = (
         f"{args.file}: {payload['device'] or 'no ML-30S packets'}"
         + (f" ({', '.join(serials)})" if serials else "")
-        + f"\nframes: {frames} ({complete} complete), {payload['points_per_frame']} points each"
+        + f"\nframes: {frames} ({complete} complete, {asm.frames_lost} lost whole), "
+        + f"{payload['points_per_frame']} points each"
         + "\npackets: " + ", ".join(f"{k} {v}" for k, v in pk.items())
     )  # fmt: skip
     emit(args, payload, text)

@@ -15,7 +15,10 @@ Accounting (DESIGN.md; counts per frame in ``LidarFrame.stats``, for the stream 
 * out_of_order — a packet that arrived after a packet its device sent later (counted once for
   the packet that came late, also across a frame boundary);
 * missing — an empty slot between the first and the last packet of the stream; the stream's
-  first frame may start and its last frame may end mid-frame (partial, not missing);
+  first frame may start and its last frame may end mid-frame (partial, not missing). Frames
+  lost whole are found from the device time (frames come every 100 ms) and their packets
+  counted in ``totals.missing`` and ``frames_lost`` (up to 10 s of them: a longer jump is a
+  clock step);
 * malformed — a datagram that is not a valid point packet (wrong length, unknown flag or model,
   flag and seq that disagree); counted on the frame open when it arrived.
 
@@ -51,6 +54,9 @@ log = logging.getLogger(__name__)
 
 MARK_TAG = b"zvision-lidar-mark-tag"  # a user's frame marker in recordings (spec §7.4)
 CAL_TAG = b"CAL"  # an angle-table packet broadcast on the data port (spec §4.2)
+# A forward jump of the device clock beyond this many frames is a clock step or a pause of the
+# device, not packet loss (10 s).
+MAX_LOST_FRAMES = 100
 
 
 @dataclass
@@ -116,6 +122,8 @@ class FrameAssembler:
         self._tables: dict[Layout, tuple[SlotTables, np.ndarray]] = {}
         self._layouts: dict[tuple[int, int, int], Layout] = {}
         self._last_t_min: int | None = None  # device time of the last frame delivered
+        self._profile: dict[Layout, np.ndarray] = {}
+        self.frames_lost = 0
 
     # ------------------------------------------------------------------ intake
 
@@ -169,6 +177,8 @@ class FrameAssembler:
             cur.stats.out_of_order += 1
             self.totals.out_of_order += 1
             return out
+        if cur is not None and cur.layout == layout:
+            self._count_lost_frames(cur, seq, t)
         if self._prev is not None:
             out.append(self._deliver(self._prev, last_of_stream=False))
         self._prev = self._cur
@@ -187,6 +197,38 @@ class FrameAssembler:
         return out
 
     # ----------------------------------------------------------------- internals
+
+    def _offsets(self, layout: Layout) -> np.ndarray:
+        """Device time of each seq after seq 0: learned from the last complete frame, else the
+        nominal packet spacing (the 2020 A1 firmware's timing is irregular, spec §2.5)."""
+        learned = self._profile.get(layout)
+        if learned is not None:
+            return learned
+        step = layout.fire_interval_ns * POINTS_PER_PACKET / layout.echo
+        return (np.arange(layout.packets) * step).astype(np.int64)
+
+    def _count_lost_frames(self, cur: _Open, seq: int, t: int) -> None:
+        """Frames that vanished whole between ``cur`` and a packet opening a new frame.
+
+        Their slots lie between the first and last packet received, so they are missing too.
+        """
+        offsets = self._offsets(cur.layout)
+        # Compare with the received packet nearest in seq, so an unlearned, irregular timing
+        # profile has the least room to mislead.
+        have = np.flatnonzero(cur.filled)
+        s0 = int(have[np.abs(have - seq).argmin()])
+        start_cur = int(cur.t_dev[s0]) - int(offsets[s0])
+        k = round((t - int(offsets[seq]) - start_cur) / FRAME_PERIOD_NS)
+        if k > MAX_LOST_FRAMES:
+            log.warning(
+                "device time jumped %.1f s ahead: a clock step or a pause, not counted as loss",
+                (t - start_cur) / 1e9,
+            )
+        elif k > 1:
+            lost = (k - 1) * cur.layout.packets
+            log.warning("%d whole frames (%d packets) never arrived", k - 1, lost)
+            self.frames_lost += k - 1
+            self.totals.missing += lost
 
     def _open(self, layout: Layout) -> _Open:
         if self.layout is not None and layout != self.layout:
@@ -272,6 +314,7 @@ class FrameAssembler:
         self.frames_delivered += 1
         if lf.complete:
             self.complete_frames += 1
+            self._profile[frame.layout] = frame.t_dev - frame.t_dev[0]
         return lf
 
 

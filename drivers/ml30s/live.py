@@ -253,7 +253,9 @@ class UdpSource:
                 "frames_dropped": self.frames_dropped,
             }
         a = self.assembler
-        out.update(frames=a.frames_delivered, complete_frames=a.complete_frames)
+        out.update(
+            frames=a.frames_delivered, complete_frames=a.complete_frames, frames_lost=a.frames_lost
+        )
         out["packets"] = a.totals.as_dict()
         out["rcvbuf_bytes"] = self.rcvbuf_bytes
         return out

@@ -166,3 +166,33 @@ def test_empty_and_garbage_only_streams_do_not_crash(rng) -> None:
 def test_hold_packets_must_be_positive() -> None:
     with pytest.raises(ValueError, match="hold_packets"):
         FrameAssembler(None, hold_packets=0)
+
+
+@pytest.mark.parametrize("name", ["ML30S_A1_Default", "ML30SPlus_Default"])
+def test_frames_lost_whole_count_as_missing(shared_data, name: str) -> None:
+    from .conftest import CAPTURES
+
+    cap = Capture(
+        name, shared_data / f"ml30s/{name}.pcap", shared_data / f"ml30s/{name}.cal", *CAPTURES[name]
+    )
+    clean = cap.payloads()
+    # Frame 2 loses its last 10 packets, frames 3 and 4 vanish, frame 5 loses its first 21.
+    arrivals = clean[:470] + clean[821:]
+    frames, asm = _run(None, arrivals)
+    assert len(frames) == cap.frames - 2
+    assert asm.frames_lost == 2
+    assert asm.totals.missing == 10 + 2 * 160 + 21
+    assert [f.stats.missing for f in frames[1:4]] == [0, 10, 21]
+
+
+def test_device_clock_jump_is_not_loss(a1: Capture, caplog: pytest.LogCaptureFixture) -> None:
+    clean = a1.payloads()[:480]
+    later = []
+    for t, p in clean[320:]:
+        b = bytearray(p)
+        sec = int.from_bytes(b[1284:1290], "big") + 3600  # the PTP clock stepped an hour ahead
+        b[1284:1290] = sec.to_bytes(6, "big")
+        later.append((t, bytes(b)))
+    frames, asm = _run(None, clean[:320] + later)
+    assert len(frames) == 3 and asm.frames_lost == 0 and asm.totals.missing == 0
+    assert "clock step" in caplog.text

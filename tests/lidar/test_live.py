@@ -146,3 +146,18 @@ def test_discover_parses_real_heartbeats(shared_data: Path) -> None:
     assert (ml30s.dest_ip, ml30s.time_sync, ml30s.echo_mode, ml30s.downsample) == (
         "192.168.1.255", "PTP", "single first", 4,
     )  # fmt: skip
+
+
+def test_realtime_replay_keeps_the_recorded_pace(a1: Capture) -> None:
+    recorded = [d.t_ns for d in read_udp(a1.pcap, port=2368)]
+    span_s = (recorded[-1] - recorded[0]) / 1e9
+    speed = 8.0
+    t0 = time.monotonic()
+    with open_source(a1.pcap, realtime=True, speed=speed) as src:
+        arrival = [time.monotonic() - t0 for _ in src]
+    assert len(arrival) == 10 and not src.is_live
+    # Pacing sleeps until each packet is due, so no frame can come before its last packet was
+    # due: (recorded time of that packet − first) / speed.
+    due = [(recorded[160 * k + 159] - recorded[0]) / 1e9 / speed for k in range(10)]
+    assert all(a >= d for a, d in zip(arrival, due, strict=True))
+    assert arrival[-1] >= span_s / speed
