@@ -101,7 +101,12 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                          parents=[common])  # fmt: skip
     p.add_argument("host", help="the device's address (e.g. 192.168.10.108)")
     p.add_argument("--tcp-port", type=_port, default=3000, help="control port (default 3000)")
-    p.add_argument("--model", choices=["ML30S", "ML30S+"], default="ML30S")
+    p.add_argument(
+        "--model",
+        choices=["ML30S", "ML30S+", "ML30S+ B1"],
+        default="ML30S",
+        help="which read protocol (default ML30S: A1/B1)",
+    )
     p.add_argument("--out", required=True, metavar="OUT.cal", help="where to write the table")
     p.add_argument("--timeout", type=float, default=5.0, metavar="S")
     p.set_defaults(func=_calibration)

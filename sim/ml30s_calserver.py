@@ -2,11 +2,14 @@
 
 The device answers ``BA 07 00 00`` (ML30S A1/B1) or ``BA 0D 0A 00`` (ML30S+ A1) with a 4-byte
 acknowledgement, then the table as back-to-back 1040-byte ``CAL`` packets (400, 200 or 100 for a
-full, 1/2 or 1/4 table), then a final acknowledgement. Written from the spec: the table text is
-parsed and the packets built here, never through the driver that reads them.
+full, 1/2 or 1/4 table), then a final acknowledgement. The ML30S+ B1 command is a 9-byte frame
+``BA 00 01 00 02 0B 02`` + 16-bit byte-sum; it is answered by a checksummed reply with the byte
+count, then the float stream in checksummed chunks behind 30-byte headers. Written from the spec:
+the table text is parsed and the frames built here, never through the driver that reads them.
 
 ``fault`` makes the server misbehave the ways a device can: ``"nack"`` refuses the command,
-``"hangup"`` closes the connection halfway through the table, ``"silent"`` never answers.
+``"hangup"`` closes the connection halfway through the table, ``"silent"`` never answers,
+``"badsum"`` corrupts a checksum (ML30S+ B1).
 """
 
 from __future__ import annotations
@@ -25,7 +28,32 @@ log = logging.getLogger(__name__)
 CMD_ML30S = b"\xba\x07\x00\x00"
 CMD_ML30S_PLUS = b"\xba\x0d\x0a\x00"
 PAIRS_PER_PACKET = 128
-FAULTS = (None, "nack", "hangup", "silent")
+CMD_B1_HEAD = b"\xba\x00\x01\x00"  # first 4 of the 9-byte ML30S+ B1 frame
+B1_BODY = b"\xba\x00\x01\x00\x02\x0b\x02"
+B1_CHUNK_BYTES = 1024
+FAULTS = (None, "nack", "hangup", "silent", "badsum")
+
+
+def _sum16(data: bytes) -> int:
+    return sum(data) & 0xFFFF
+
+
+def b1_frames(pairs: np.ndarray, *, mode: int, fault: str | None = None) -> list[bytes]:
+    """The ML30S+ B1 answer: reply header + body, then each chunk (30-byte header + data + sum)."""
+    stream = np.asarray(pairs, dtype=">f4").tobytes()
+    head = b"\xba\x00" + (6).to_bytes(2, "big") + (1 if fault == "nack" else 0).to_bytes(1, "big")
+    body = len(stream).to_bytes(4, "big")
+    out = [head + body + _sum16(head + body).to_bytes(2, "big")]
+    for i in range(0, len(stream), B1_CHUNK_BYTES):
+        data = stream[i : i + B1_CHUNK_BYTES]
+        hdr = bytearray(30)
+        hdr[0:2] = b"\xba\x00"
+        hdr[2:4] = (i // B1_CHUNK_BYTES).to_bytes(2, "big")
+        hdr[25] = mode
+        hdr[28:30] = (len(data) + 2).to_bytes(2, "big")
+        total = _sum16(bytes(hdr) + data) ^ (1 if fault == "badsum" and i else 0)
+        out.append(bytes(hdr) + data + total.to_bytes(2, "big"))
+    return out
 
 
 def cal_pairs(path: str | os.PathLike[str]) -> np.ndarray:
@@ -100,17 +128,28 @@ class CalServer:
                 except OSError as exc:
                     log.info("calserver: client went away: %s", exc)
 
+    @staticmethod
+    def _recv(conn: socket.socket, n: int) -> bytes | None:
+        """Exactly ``n`` bytes, or None when the client hangs up first."""
+        buf = b""
+        while len(buf) < n:
+            chunk = conn.recv(n - len(buf))
+            if not chunk:
+                return None
+            buf += chunk
+        return buf
+
     def _answer(self, conn: socket.socket) -> None:
         conn.settimeout(2.0)
-        cmd = b""
-        while len(cmd) < 4:
-            chunk = conn.recv(4 - len(cmd))
-            if not chunk:
-                return
-            cmd += chunk
+        cmd = self._recv(conn, 4)
+        if cmd is None:
+            return
         self.requests += 1
         if self.fault == "silent":
             self._stop.wait(3.0)
+            return
+        if cmd == CMD_B1_HEAD:
+            self._answer_b1(conn, cmd)
             return
         if cmd not in (CMD_ML30S, CMD_ML30S_PLUS) or self.fault == "nack":
             conn.sendall(cmd[:2] + b"\xff\xff")
@@ -124,6 +163,22 @@ class CalServer:
             return
         conn.sendall(b"".join(packets))
         conn.sendall(cmd[:2] + b"\x00\x00")
+
+    def _answer_b1(self, conn: socket.socket, first4: bytes) -> None:
+        rest = self._recv(conn, 5)
+        if rest is None:
+            return
+        frame = first4 + rest
+        if frame[:7] != B1_BODY or int.from_bytes(frame[7:9], "big") != _sum16(B1_BODY):
+            log.info("calserver: bad ML30S+ B1 command %s", frame.hex())
+            return
+        frames = b1_frames(self.pairs, mode=self.mode, fault=self.fault)
+        if self.fault == "nack":
+            conn.sendall(frames[0])
+            return
+        if self.fault == "hangup":
+            frames = frames[: len(frames) // 2]
+        conn.sendall(b"".join(frames))
 
     def close(self) -> None:
         self._stop.set()

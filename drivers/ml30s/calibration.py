@@ -39,6 +39,11 @@ CAL_PAIRS_PER_PACKET = 128
 TCP_PORT = 3000
 # The read-calibration command of each model (spec §4.2).
 CAL_COMMANDS = {"ML30S": b"\xba\x07\x00\x00", "ML30S+": b"\xba\x0d\x0a\x00"}
+# The ML30S+ B1 speaks checksummed frames instead: command, then a 16-bit byte-sum (spec §4.2).
+B1_COMMAND_BODY = b"\xba\x00\x01\x00\x02\x0b\x02"
+B1_CHUNK_HEADER = 30
+MODELS = (*CAL_COMMANDS, "ML30S+ B1")
+_B1_BYTES_FOR_MODE = {0: 409600, 1: 204800, 2: 102400}  # 51200 / 25600 / 12800 float pairs
 _PACKETS_FOR_MODE = {0: 400, 1: 200, 2: 100}
 _ROWS_FOR_MODE = {"": 6400, "1_2": 3200, "1_4": 1600}
 
@@ -225,21 +230,73 @@ def _check_ack(ack: bytes, where: str) -> None:
                           where=where)  # fmt: skip
 
 
+def sum16(data: bytes) -> int:
+    """The ML30S+ B1 frame checksum: the plain byte sum, truncated to 16 bits."""
+    return sum(data) & 0xFFFF
+
+
+def _read_cal_packets(sock: socket.socket, model: str, where: str) -> Calibration:
+    sock.sendall(CAL_COMMANDS[model])
+    _check_ack(_recv_exact(sock, 4, where), where)
+    first = _recv_exact(sock, CAL_PACKET_LEN, where)
+    if first[:3] != b"CAL":
+        raise DeviceError(0, f"reply is not a CAL packet ({first[:16].hex()})", where=where)
+    mode = 0 if model == "ML30S+" else first[13]
+    if mode not in _PACKETS_FOR_MODE:
+        raise DeviceError(mode, "unknown downsample mode in CAL packet", where=where)
+    n = _PACKETS_FOR_MODE[mode]
+    rest = _recv_exact(sock, CAL_PACKET_LEN * (n - 1), where)
+    _check_ack(_recv_exact(sock, 4, where), where)
+    log.info("%s: read %d calibration packets", where, n)
+    return parse_cal_packets(first + rest, source=where)
+
+
+def _read_plus_b1(sock: socket.socket, where: str) -> Calibration:
+    sock.sendall(B1_COMMAND_BODY + sum16(B1_COMMAND_BODY).to_bytes(2, "big"))
+    head = _recv_exact(sock, 5, where)
+    body = _recv_exact(sock, int.from_bytes(head[2:4], "big"), where)
+    if len(body) < 2 or sum16(head + body[:-2]) != int.from_bytes(body[-2:], "big"):
+        raise DeviceError(0, f"reply checksum does not match ({(head + body).hex()})", where=where)
+    if head[4] != 0:
+        raise DeviceError(head[4], "calibration read refused", where=where)
+    total = int.from_bytes(body[:4], "big") if len(body) == 6 else None
+    payload = bytearray()
+    mode = 0
+    while total is None or len(payload) < total:
+        chunk_head = _recv_exact(sock, B1_CHUNK_HEADER, where)
+        data = _recv_exact(sock, int.from_bytes(chunk_head[-2:], "big"), where)
+        if len(data) < 2 or sum16(chunk_head + data[:-2]) != int.from_bytes(data[-2:], "big"):
+            raise DeviceError(0, f"chunk at byte {len(payload)}: checksum mismatch", where=where)
+        payload += data[:-2]
+        mode = chunk_head[25]
+        if total is None:
+            if mode not in _B1_BYTES_FOR_MODE:
+                raise DeviceError(mode, "unknown downsample mode in chunk header", where=where)
+            total = _B1_BYTES_FOR_MODE[mode]
+    pairs = np.frombuffer(bytes(payload[:total]), dtype=">f4").reshape(-1, 2)
+    suffix = {1: "_1_2", 2: "_1_4"}.get(mode, "")
+    log.info("%s: read %d calibration bytes", where, total)
+    return table_from_pairs(pairs, mode=f"ML30SPlus_160{suffix}" if suffix else None, source=where)
+
+
 def read_calibration_tcp(
     host: str, *, port: int = TCP_PORT, model: str = "ML30S", timeout_s: float = 5.0
 ) -> Calibration:
-    """Read the angle table from a device over TCP (spec §4.2, ML30S A1/B1 and ML30S+ A1).
+    """Read the angle table from a device over TCP (spec §4.2).
 
-    Sends the model's read command, checks the 4-byte acknowledgement, reads 400 / 200 / 100
-    CAL packets (full, 1/2, 1/4: the first packet's mode byte says which), then the final ack.
+    ``"ML30S"`` (A1/B1) and ``"ML30S+"`` (A1): the model's 4-byte read command, a 4-byte
+    acknowledgement, 400 / 200 / 100 CAL packets (full, 1/2, 1/4: the first packet's mode byte
+    says which), a final acknowledgement. ``"ML30S+ B1"``: a checksummed command frame, a
+    checksummed reply giving the byte count, then checksummed chunks of the float stream.
 
     Raises
     ------
     ValueError : unknown ``model``.
-    DeviceTimeout, LinkLost, DeviceError : the device does not answer, drops the link or refuses.
+    DeviceTimeout, LinkLost, DeviceError : the device does not answer, drops the link, refuses
+        or sends a frame whose checksum does not match.
     """
-    if model not in CAL_COMMANDS:
-        raise ValueError(f"model={model!r}: expected one of {sorted(CAL_COMMANDS)}")
+    if model not in MODELS:
+        raise ValueError(f"model={model!r}: expected one of {', '.join(MODELS)}")
     where = f"tcp://{host}:{port}"
     try:
         sock = socket.create_connection((host, port), timeout=timeout_s)
@@ -248,19 +305,9 @@ def read_calibration_tcp(
     except OSError as exc:
         raise LinkLost(f"{where}: {exc}") from exc
     with sock:
-        sock.sendall(CAL_COMMANDS[model])
-        _check_ack(_recv_exact(sock, 4, where), where)
-        first = _recv_exact(sock, CAL_PACKET_LEN, where)
-        if first[:3] != b"CAL":
-            raise DeviceError(0, f"reply is not a CAL packet ({first[:16].hex()})", where=where)
-        mode = 0 if model == "ML30S+" else first[13]
-        if mode not in _PACKETS_FOR_MODE:
-            raise DeviceError(mode, "unknown downsample mode in CAL packet", where=where)
-        n = _PACKETS_FOR_MODE[mode]
-        rest = _recv_exact(sock, CAL_PACKET_LEN * (n - 1), where)
-        _check_ack(_recv_exact(sock, 4, where), where)
-    log.info("%s: read %d calibration packets", where, n)
-    return parse_cal_packets(first + rest, source=where)
+        if model == "ML30S+ B1":
+            return _read_plus_b1(sock, where)
+        return _read_cal_packets(sock, model, where)
 
 
 def save_calibration(cal: Calibration, path: str | os.PathLike[str]) -> None:

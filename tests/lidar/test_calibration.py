@@ -125,3 +125,29 @@ def test_tcp_nobody_listening_is_link_lost() -> None:
     s.close()
     with pytest.raises(LinkLost, match=str(port)):
         read_calibration_tcp("127.0.0.1", port=port, timeout_s=0.5)
+
+
+@pytest.mark.parametrize("name", ["ML30SPlus_Default", "ML30S_A1_downsample_1_4"])
+def test_tcp_read_ml30s_plus_b1_framed_protocol(shared_data: Path, name: str) -> None:
+    path = shared_data / "ml30s" / f"{name}.cal"
+    want = load_calibration(path)
+    got = _read_served(path, "ML30S+ B1")
+    _assert_same_table(got, want)
+    assert (got.mode is None) == (want.rows == 6400)
+
+
+@pytest.mark.parametrize(
+    ("fault", "error", "match"),
+    [("nack", DeviceError, "refused"), ("badsum", DeviceError, "checksum"),
+     ("hangup", LinkLost, "closed after")],
+)  # fmt: skip
+def test_tcp_b1_faults(a1: Capture, fault: str, error: type, match: str) -> None:
+    with CalServer(a1.cal, fault=fault) as server:
+        host, port = server.address
+        with pytest.raises(error, match=match):
+            read_calibration_tcp(host, port=port, model="ML30S+ B1", timeout_s=1)
+
+
+def test_unknown_model_lists_the_known_ones() -> None:
+    with pytest.raises(ValueError, match="ML30S\\+ B1"):
+        read_calibration_tcp("127.0.0.1", model="ML30X")
