@@ -117,7 +117,7 @@ def _info(args: argparse.Namespace) -> int:
 
     layouts: dict[str, int] = {}
     frames = complete = 0
-    with PcapSource(args.file, port=args.port) as src:
+    with PcapSource(args.file, port=args.port, table_from_file=False) as src:
         for f in src:
             frames += 1
             complete += f.complete

@@ -208,6 +208,36 @@ def parse_cal_packets(data: bytes, *, source: str = "<cal packets>") -> Calibrat
     return table_from_pairs(ordered, mode=mode, source=source)
 
 
+class CalCollector:
+    """Gathers the 1040-byte CAL packets a device broadcasts when angle sending is on (§4.2).
+
+    :meth:`add` returns the table once every packet of the set has arrived (400, 200 or 100 by
+    the first packet's code and mode byte), else None; repeats and strays are ignored.
+    """
+
+    def __init__(self, *, source: str = "<cal broadcast>") -> None:
+        self.source = source
+        self._packets: dict[int, bytes] = {}
+        self._expected: int | None = None
+
+    @staticmethod
+    def is_cal_packet(buf: bytes) -> bool:
+        return len(buf) == CAL_PACKET_LEN and buf[:3] == b"CAL"
+
+    def add(self, buf: bytes) -> Calibration | None:
+        if not self.is_cal_packet(buf):
+            return None
+        if self._expected is None:
+            mode = buf[13] if buf[3:9].startswith(b"30S_") else 0
+            self._expected = _PACKETS_FOR_MODE.get(mode, 400)
+        self._packets.setdefault(int.from_bytes(buf[9:11], "big"), buf)
+        if len(self._packets) < self._expected or max(self._packets) >= self._expected:
+            return None
+        data = b"".join(self._packets[i] for i in range(self._expected))
+        self._packets.clear()
+        return parse_cal_packets(data, source=self.source)
+
+
 def _recv_exact(sock: socket.socket, n: int, where: str) -> bytes:
     buf = bytearray()
     while len(buf) < n:

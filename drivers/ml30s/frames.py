@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.ml30s.calibration import Calibration
+from drivers.ml30s.calibration import CalCollector, Calibration
 from drivers.ml30s.correction import plus_far_correction
 from drivers.ml30s.packet import (
     FRAME_PERIOD_NS,
@@ -53,7 +53,6 @@ from drivers.types import LidarFrame, LidarStats
 log = logging.getLogger(__name__)
 
 MARK_TAG = b"zvision-lidar-mark-tag"  # a user's frame marker in recordings (spec §7.4)
-CAL_TAG = b"CAL"  # an angle-table packet broadcast on the data port (spec §4.2)
 # A forward jump of the device clock beyond this many frames is a clock step or a pause of the
 # device, not packet loss (10 s).
 MAX_LOST_FRAMES = 100
@@ -81,7 +80,9 @@ class FrameAssembler:
 
     Parameters
     ----------
-    cal : the angle table; None gives frames whose ``xyz`` is NaN (counting and ranges only).
+    cal : the angle table; None gives frames whose ``xyz`` is NaN (counting and ranges only)
+        until the device's own table arrives as CAL packets on the data port (angle sending
+        switched on, spec §4.2); from then on frames carry XYZ.
     hold_packets : packets of the next frame to wait for before delivering a frame, so late and
         repeated packets still find it (32 ≈ 8 ms at full rate).
     ep1 : the ML30S+ B1 EP1 variant (packets cannot tell it apart).
@@ -123,6 +124,7 @@ class FrameAssembler:
         self._layouts: dict[tuple[int, int, int], Layout] = {}
         self._last_t_min: int | None = None  # device time of the last frame delivered
         self._profile: dict[Layout, np.ndarray] = {}
+        self._cal_stream = CalCollector(source="CAL packets on the data port")
         self.frames_lost = 0
 
     # ------------------------------------------------------------------ intake
@@ -131,11 +133,15 @@ class FrameAssembler:
         """Take one datagram of the data port; return the frames it completes (often none)."""
         why, layout = check_packet(payload, ep1=self.ep1, layouts=self._layouts)
         if why is not None or layout is None:
-            if payload.startswith(MARK_TAG) or (
-                payload.startswith(CAL_TAG) and len(payload) == 1040
-            ):
+            if CalCollector.is_cal_packet(payload):
+                table = self._cal_stream.add(payload) if self.cal is None else None
+                if table is not None:
+                    log.info("angle table received on the data port (%d rows)", table.rows)
+                    self.cal = table
+                return []
+            if payload.startswith(MARK_TAG):
                 self.markers += 1
-                log.info("skipping a %d-byte %r datagram", len(payload), payload[:3])
+                log.info("a user's frame marker in the stream")
                 return []
             log.debug("malformed datagram: %s", why)
             self.totals.malformed += 1

@@ -14,7 +14,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
-from drivers.ml30s.calibration import Calibration, load_calibration
+from drivers.ml30s.calibration import CalCollector, Calibration, load_calibration
 from drivers.ml30s.frames import FrameAssembler
 from drivers.ml30s.heartbeat import HEARTBEAT_PORT, Heartbeat, parse_heartbeat
 from drivers.ml30s.live import DATA_PORT, UdpSource
@@ -50,6 +50,8 @@ class PcapSource:
     realtime : replay at the recorded pace (host timestamps), else as fast as possible.
     speed : with ``realtime``, how many times faster than recorded.
     port : the data port in the recording.
+    table_from_file : with no ``cal``, look for the device's own table in the file first (CAL
+        packets on any port, as the vendor SDK does, spec §4.2).
     assembler : extra options for :class:`~drivers.ml30s.frames.FrameAssembler`.
 
     Heartbeats in the file (UDP 55000) are collected in ``heartbeats`` as they pass.
@@ -65,6 +67,7 @@ class PcapSource:
         realtime: bool = False,
         speed: float = 1.0,
         port: int = DATA_PORT,
+        table_from_file: bool = True,
         **assembler: Any,
     ) -> None:
         if not speed > 0:
@@ -75,6 +78,8 @@ class PcapSource:
         self.realtime = realtime
         self.speed = speed
         self.port = port
+        if cal is None and table_from_file:
+            cal = table_in_file(self.path)
         self.assembler = FrameAssembler(cal, **assembler)
         self.heartbeats: list[Heartbeat] = []
         self._closed = False
@@ -111,6 +116,17 @@ class PcapSource:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def table_in_file(path: str | os.PathLike[str]) -> Calibration | None:
+    """The first complete set of CAL packets in a recording, as a table (None if there is none)."""
+    collector = CalCollector(source=f"{path} (CAL packets)")
+    for d in read_udp(path):
+        table = collector.add(d.payload)
+        if table is not None:
+            log.info("%s: using the angle table recorded in the file", path)
+            return table
+    return None
 
 
 def _resolve_cal(cal: str | os.PathLike[str] | Calibration | None) -> Calibration | None:

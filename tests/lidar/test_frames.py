@@ -196,3 +196,36 @@ def test_device_clock_jump_is_not_loss(a1: Capture, caplog: pytest.LogCaptureFix
     frames, asm = _run(None, clean[:320] + later)
     assert len(frames) == 3 and asm.frames_lost == 0 and asm.totals.missing == 0
     assert "clock step" in caplog.text
+
+
+def test_table_broadcast_on_the_data_port_gives_xyz(a1: Capture, tmp_path) -> None:
+    from drivers.ml30s import open_source
+    from drivers.pcap import PcapWriter
+    from sim.ml30s_calserver import cal_packets, cal_pairs
+
+    cal = load_calibration(a1.cal)
+    clean = a1.payloads()
+    ref, _ = _run(cal, clean)
+    cal_pk = cal_packets(cal_pairs(a1.cal), code=b"30S_A1", mode=0)
+    # The table arrives in reverse order, spread over the first three frames; a repeat too.
+    arrivals = list(clean)
+    for k, p in enumerate(reversed(cal_pk)):
+        arrivals.insert(1 + k, (0, p))
+    arrivals.insert(450, (0, cal_pk[7]))
+    got, asm = _run(None, arrivals)
+    assert asm.totals.malformed == 0 and asm.cal is not None
+    assert len(got) == 10
+    # Frame 0 completed after the table had arrived, so every frame has XYZ. The table crosses
+    # the wire as float32 (at most 2e-6° per angle: 2 µm at the farthest return, 55 m), and each
+    # side rounds its output to float32 (one ulp, 4 µm at 55 m): 10 µm covers both.
+    for g, r in zip(got, ref, strict=True):
+        np.testing.assert_allclose(g.xyz, r.xyz, atol=1e-5)
+    # A recording holding the table needs no .cal either.
+    path = tmp_path / "with_table.pcap"
+    with PcapWriter(path) as w:
+        for i, p in enumerate(cal_pk):
+            w.write_udp(p, i, dst=("255.255.255.255", 2368))
+        for t, p in clean[:160]:
+            w.write_udp(p, t)
+    (frame,) = list(open_source(path))
+    np.testing.assert_allclose(frame.xyz, ref[0].xyz, atol=1e-5)
