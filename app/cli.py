@@ -25,6 +25,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "app.cmd_calibrate",
     "app.cmd_polarizer",
     "app.cmd_lidar",
+    "app.cmd_sim",
 )
 
 
