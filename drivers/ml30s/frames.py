@@ -23,7 +23,9 @@ Accounting (DESIGN.md; counts per frame in ``LidarFrame.stats``, for the stream 
   flag and seq that disagree); counted on the frame open when it arrived.
 
 ``LidarFrame.missing`` marks every slot whose packet is absent, partial ends included, so
-``frame.complete`` is False for a partial frame.
+``frame.complete`` is False for a partial frame. ``LidarFrame.meta`` holds ``device`` (the
+model), ``layout`` (its :class:`~drivers.ml30s.packet.Layout`), ``t_dev_ns`` (device time of the
+frame's first packet), ``host_t_ns`` (host time its first packet arrived) and ``partial``.
 """
 
 from __future__ import annotations
@@ -89,7 +91,7 @@ class FrameAssembler:
     plus_correction : apply the vendor SDK's ML30S+ far-range angle correction (spec §3.3); off
         by default, as in the vendor's ROS driver.
     exact_pi : degrees to radians with ``math.pi`` instead of the vendor's 3.1416.
-    gps_year_base : see :func:`drivers.ml30s.packet.device_time_ns`.
+    gps_year_base : see :func:`drivers.ml30s.packet.packet_time_ns`.
     """
 
     def __init__(
@@ -118,6 +120,7 @@ class FrameAssembler:
         self._prev: _Open | None = None
         self._cur: _Open | None = None
         self._frames_opened = 0
+        self._stream_start = True  # the next frame opened starts a stream (may start mid-frame)
         self._pending_malformed = 0
         self._max_key = (-1, -1)
         self._tables: dict[Layout, tuple[SlotTables, np.ndarray]] = {}
@@ -200,6 +203,7 @@ class FrameAssembler:
         if self._cur is not None:
             out.append(self._deliver(self._cur, last_of_stream=True))
         self._prev = self._cur = None
+        self._stream_start = True
         return out
 
     # ----------------------------------------------------------------- internals
@@ -245,10 +249,11 @@ class FrameAssembler:
             number=self._frames_opened, layout=layout,
             buf=np.zeros((P, PACKET_LEN), dtype=np.uint8), filled=np.zeros(P, dtype=bool),
             t_dev=np.zeros(P, dtype=np.int64), t_host=np.zeros(P, dtype=np.int64),
-            t_min=0, t_max=0, last_seq=-1, first_of_stream=self._frames_opened == 0,
+            t_min=0, t_max=0, last_seq=-1, first_of_stream=self._stream_start,
         )  # fmt: skip
         frame.stats.malformed += self._pending_malformed
         self._pending_malformed = 0
+        self._stream_start = False
         self._frames_opened += 1
         return frame
 
