@@ -153,6 +153,26 @@ class SessionWriter:
             raise ValueError(f"{rel}: could not encode the image")
         return self.write_bytes(rel, enc.tobytes())
 
+    def write_ply(self, rel: str, xyz_m: np.ndarray, intensity: np.ndarray) -> Path:
+        """A point cloud as binary little-endian PLY: float32 x, y, z (m) and uint8 intensity.
+
+        xyz_m : (N, 3) metres; intensity : (N,) the reflectivity byte.
+        """
+        xyz = np.asarray(xyz_m, np.float32)
+        inten = np.asarray(intensity, np.uint8)
+        if xyz.ndim != 2 or xyz.shape[1] != 3 or inten.shape != (xyz.shape[0],):
+            raise ValueError(f"{rel}: xyz must be (N, 3) and intensity (N,)")
+        rec = np.empty(xyz.shape[0], dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                             ("intensity", "u1")])
+        rec["x"], rec["y"], rec["z"], rec["intensity"] = xyz[:, 0], xyz[:, 1], xyz[:, 2], inten
+        head = (
+            "ply\nformat binary_little_endian 1.0\n"
+            f"element vertex {xyz.shape[0]}\n"
+            "property float x\nproperty float y\nproperty float z\n"
+            "property uchar intensity\nend_header\n"
+        )
+        return self.write_bytes(rel, head.encode() + rec.tobytes())
+
     def add_file(self, rel: str) -> Path:
         """List a file written in place by someone else (e.g. a pcap writer) in the manifest."""
         rel = _check_rel(rel)
@@ -245,6 +265,20 @@ class Session:
         if img is None:
             raise ValueError(f"{self.path(rel)}: not a readable image")
         return img
+
+    def read_ply(self, rel: str) -> tuple[np.ndarray, np.ndarray]:
+        """(xyz (N, 3) float32 m, intensity (N,) uint8) of a PLY written by ``write_ply``."""
+        data = self.path(rel).read_bytes()
+        end = data.find(b"end_header\n")
+        if not data.startswith(b"ply\n") or end < 0:
+            raise ValueError(f"{self.path(rel)}: not a PLY file")
+        head = data[:end].decode("ascii").splitlines()
+        n = next((int(h.split()[2]) for h in head if h.startswith("element vertex")), None)
+        if n is None or "format binary_little_endian 1.0" not in head:
+            raise ValueError(f"{self.path(rel)}: not a binary little-endian PLY point cloud")
+        dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "u1")])
+        rec = np.frombuffer(data, dtype=dt, count=n, offset=end + len(b"end_header\n"))
+        return np.stack([rec["x"], rec["y"], rec["z"]], axis=1), rec["intensity"].copy()
 
     def camera_index(self) -> list[dict[str, str]]:
         """Rows of ``streams/camera/index.csv`` as dicts of strings (the CSV's header names)."""

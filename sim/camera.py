@@ -1,0 +1,426 @@
+"""The simulated WAT-902H2 behind a rotating polarizer, through a PAL capture card (720 × 576).
+
+Physics from ``../shared/specs/physics.md`` §1–2 and §5.3, defaults from §7.
+
+Scene radiance (§2.5, §2.6). Every surface is lit by uniform, unpolarized hemispherical ambient
+light of illuminance E (the same on both sides of the pane). In units of E/π, a dielectric of
+albedo ρ_b and index n seen at view angle θ from its normal has
+
+    S0 = ρ_b·(1 − R̄) + R̄,     P = (R_s − R_p)/2 − ρ_b·(1 − R̄)·DoP_d(θ)
+
+(R̄ = (R_s + R_p)/2; the surface term polarized ⊥ the plane of incidence, the body term ∥ it;
+P > 0 means an s-excess). The Umov effect follows from the sum. Three bands are rendered (VIS,
+NIR1, NIR2), because the pane and the polarizer differ between them.
+
+The pane (§2.3–2.4). A camera ray hitting the pane sees M_T·S_behind + M_R·S_front: a Fresnel slab
+with internal absorption, a pure diattenuator in its s/p frame, per band with its normal-incidence
+transmittance ``t_cam``. The room mirrored in the pane is traced too; its own (weak) polarization
+is dropped, only its brightness enters M_R.
+
+Analyzer (§2.2). Per band I(θ) = k_u·[S0 + D·(S1 cos2θ + S2 sin2θ)] with the broadband film's band
+values; θ is the polarizer's TRUE axis angle, averaged over each 20 ms field (§5.3), so a move
+during an exposure lowers the modulation and a frame whose fields differ shows combing.
+
+Image formation (§1.2–1.7). Electrons N_e = t_eq·A_pix·Σ_b η_b·E·T_lens/(4N²)·cos⁴φ·V(r)·I_b; lens
+PSF (Gaussian 0.7 px), Brown–Conrady distortion (k1 −0.20, k2 +0.05) through the ray directions of
+each output sample; PRNU, dark current with DSNU and hot pixels, Poisson, optical-black clamp, read
+noise, column offsets; AGC railed at +24 dB (g = 1.45 DN/e⁻); white clip; horizontal luma low-pass
+(σ 0.6 sample); Y = 16 + V + ADC noise, rounded, clipped to [1, 254]. No black clip: noise passes
+below black into the decoder, as on the real chain.
+
+Simplifications (listed in ``sim/REALISM.md``): rays are cast on the 720 × 576 output grid rather
+than the 752 × 582 photodiode grid (no resampling step, no line jitter, no 2-row field binning).
+
+Truth (``truth_arrays``): the noise-free Stokes images in DN (after the optics, the analyzer's k_u
+and D, the gain and the luma filter, black level removed) — what an ideal measurement with this
+polarizer and camera gain gives: S0 = (I0 + I45 + I90 + I135)/2, S1 = I0 − I90, S2 = I45 − I135.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers.types import Frame
+from sim.raycast import Hits, Tracer
+from sim.scene import Scene
+
+log = logging.getLogger(__name__)
+
+FIELD_S = 0.020
+FRAME_S = 0.040
+_FIELD_SAMPLES = 32  # angle samples averaged over one field (midpoint rule, < 1e-3 error)
+
+
+@dataclass(frozen=True)
+class CameraParams:
+    """The camera chain's parameters (physics.md §7); units in the names.
+
+    eta_band : e⁻ s⁻¹ µm⁻² per lx of the whole 3200 K illuminant, per band (VIS, NIR1, NIR2).
+    pol_t1, pol_d : the broadband film's principal transmittance and diattenuation per band.
+    agc_db : the railed AGC gain; ``gain_dn_per_e`` follows from Q_white.
+    """
+
+    width: int = 720
+    height: int = 576
+    fx_px: float = 885.0
+    fy_px: float = 964.0
+    cx_px: float = 360.0
+    cy_px: float = 288.0
+    dist: tuple[float, float, float, float, float] = (-0.20, 0.05, 0.0, 0.0, 0.0)
+    f_number: float = 1.4
+    t_lens: float = 0.90
+    psf_sigma_px: float = 0.7
+    vignetting_r2: float = 0.35
+    t_eq_s: float = 0.040
+    pixel_area_um2: float = 71.4
+    eta_band: tuple[float, float, float] = (5.98e3, 5.26e3, 2.89e3)
+    pol_t1: tuple[float, float, float] = (0.86, 0.90, 0.915)
+    pol_d: tuple[float, float, float] = (0.996, 0.933, 0.654)
+    dark_e: float = 1.45
+    dsnu_sigma_ln: float = 0.3
+    hot_fraction: float = 2e-4
+    prnu: float = 0.01
+    read_e: float = 12.0
+    column_e: float = 0.3
+    q_white_0db_e: float = 2400.0
+    agc_db: float = 24.0
+    white_clip: float = 1.05
+    gamma: float = 1.0
+    adc_sigma_dn: float = 0.5
+    luma_sigma_px: float = 0.6
+    black_dn: float = 16.0
+
+    @property
+    def gain_dn_per_e(self) -> float:
+        """g = 219 DN / Q_white, Q_white = Q_white(0 dB) / 10^(gain/20)."""
+        return 219.0 / (self.q_white_0db_e / 10 ** (self.agc_db / 20))
+
+    @property
+    def camera_matrix(self) -> np.ndarray:
+        return np.array([[self.fx_px, 0, self.cx_px], [0, self.fy_px, self.cy_px], [0, 0, 1.0]])
+
+    @property
+    def k_u(self) -> np.ndarray:
+        """Per-band transmittance for unpolarized light, (T1 + T2)/2 with T2 = T1·(1−D)/(1+D)."""
+        T1, D = np.asarray(self.pol_t1), np.asarray(self.pol_d)
+        return T1 * (1 + (1 - D) / (1 + D)) / 2
+
+    def luma_kernel(self) -> np.ndarray:
+        """The horizontal luma low-pass as a normalised odd-length kernel (empty if σ is 0)."""
+        if self.luma_sigma_px <= 0:
+            return np.ones(1)
+        half = max(1, math.ceil(3 * self.luma_sigma_px))
+        x = np.arange(-half, half + 1)
+        k = np.exp(-0.5 * (x / self.luma_sigma_px) ** 2)
+        return k / k.sum()
+
+
+def fresnel_rs_rp(cos_i: np.ndarray, n: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+    """Intensity reflectances (R_s, R_p) of one air → dielectric surface (physics.md §2.3)."""
+    cos_i = np.clip(cos_i, 0.0, 1.0)
+    sin2 = 1 - cos_i**2
+    cos_t = np.sqrt(np.maximum(1 - sin2 / np.asarray(n) ** 2, 0.0))
+    rs = (cos_i - n * cos_t) / (cos_i + n * cos_t)
+    rp = (n * cos_i - cos_t) / (n * cos_i + cos_t)
+    return rs**2, rp**2
+
+
+def diffuse_dop(cos_v: np.ndarray, n: np.ndarray | float) -> np.ndarray:
+    """DoP of body (diffuse) reflection at view angle θ (physics.md §2.5, Atkinson & Hancock)."""
+    s2 = 1 - np.clip(cos_v, 0, 1) ** 2
+    n = np.asarray(n, float)
+    num = (n - 1 / n) ** 2 * s2
+    den = 2 + 2 * n**2 - (n + 1 / n) ** 2 * s2 + 4 * np.clip(cos_v, 0, 1) * np.sqrt(n**2 - s2)
+    return num / den
+
+
+def _psi_s(dirs_lidar: np.ndarray, normals: np.ndarray, R_cam: np.ndarray) -> np.ndarray:
+    """Image-plane angle (from +u toward −v) of the s direction (⊥ plane of incidence), radians."""
+    s = np.cross(dirs_lidar, normals)
+    s_cam = s @ R_cam.T
+    return np.arctan2(-s_cam[:, 1], s_cam[:, 0])
+
+
+def _rot(S1: np.ndarray, S2: np.ndarray, psi: np.ndarray, sign: float
+         ) -> tuple[np.ndarray, np.ndarray]:
+    """Stokes (S1, S2) into (sign +1) or out of (sign −1) the frame whose 0° lies at ``psi``."""
+    c, s = np.cos(2 * psi), np.sin(2 * psi)
+    if sign > 0:
+        return S1 * c + S2 * s, -S1 * s + S2 * c
+    return S1 * c - S2 * s, S1 * s + S2 * c
+
+
+def surface_stokes(tracer: Tracer, hits: Hits, dirs_lidar: np.ndarray, R_cam: np.ndarray
+                   ) -> np.ndarray:
+    """(3, N, 3) Stokes [S0, S1, S2] × ray × band of lit surfaces, in units of E/π."""
+    rho = tracer.albedo(hits)  # (N, 3)
+    n = tracer.refractive_index(hits)[:, None]
+    cos = hits.cos_inc[:, None]
+    Rs, Rp = fresnel_rs_rp(cos, n)
+    Rbar = (Rs + Rp) / 2
+    body = rho * (1 - Rbar)
+    S0 = np.where(hits.hit[:, None], body + Rbar, 0.0)
+    P = np.where(hits.hit[:, None], (Rs - Rp) / 2 - body * diffuse_dop(cos, n), 0.0)
+    psi = _psi_s(dirs_lidar, hits.normal, R_cam)[:, None]
+    return np.stack([S0, P * np.cos(2 * psi), P * np.sin(2 * psi)])
+
+
+def _slab(cos_i: np.ndarray, n: float, tau0: np.ndarray
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Fresnel slab with internal transmittance (physics.md §2.3), per ray × band.
+
+    Returns T_s, T_p, C (the transmitted cross term), R_s, R_p of the whole pane.
+    """
+    Rs, Rp = fresnel_rs_rp(cos_i, n)
+    cos_t = np.sqrt(1 - (1 - cos_i**2) / n**2)
+    tau = tau0[None, :] ** (1 / cos_t)
+    Ts, Tp = 1 - Rs, 1 - Rp
+    A = Ts**2 * tau / (1 - Rs**2 * tau**2)
+    B = Tp**2 * tau / (1 - Rp**2 * tau**2)
+    C = Ts * Tp * tau / (1 - Rs * Rp * tau**2)
+    RsS = Rs + Ts**2 * Rs * tau**2 / (1 - Rs**2 * tau**2)
+    RpS = Rp + Tp**2 * Rp * tau**2 / (1 - Rp**2 * tau**2)
+    return A, B, C, RsS, RpS
+
+
+def internal_tau(t_slab: np.ndarray, n: float) -> np.ndarray:
+    """Internal transmittance τ that gives slab transmittance ``t_slab`` at normal incidence."""
+    R = ((n - 1) / (n + 1)) ** 2
+    T = 1 - R
+    t = np.asarray(t_slab, float)
+    # t·R²·τ² + T²·τ − t = 0
+    return (-(T**2) + np.sqrt(T**4 + 4 * t**2 * R**2)) / (2 * t * R**2)
+
+
+@dataclass
+class FieldAngles:
+    """The polarizer's TRUE axis angle during one field: the average of cos2θ and sin2θ, and the
+    interval swept (degrees)."""
+
+    mean_cos2: float
+    mean_sin2: float
+    start_deg: float
+    end_deg: float
+    min_deg: float
+    max_deg: float
+
+    @property
+    def moving(self) -> bool:
+        return self.max_deg - self.min_deg > 1e-6
+
+
+def field_angles(angle_at: Callable[[float], float], t0_s: float, *, dt_s: float = FIELD_S
+                 ) -> FieldAngles:
+    """Average the analyzer over ``[t0, t0 + dt]`` from the true angle function (degrees)."""
+    t = t0_s + (np.arange(_FIELD_SAMPLES) + 0.5) * dt_s / _FIELD_SAMPLES
+    th = np.array([angle_at(float(x)) for x in t])
+    th2 = np.radians(2 * th)
+    ends = (angle_at(t0_s), angle_at(t0_s + dt_s))
+    return FieldAngles(float(np.cos(th2).mean()), float(np.sin(th2).mean()), ends[0], ends[1],
+                       float(min(th.min(), *ends)), float(max(th.max(), *ends)))
+
+
+@dataclass
+class CameraSim:
+    """The camera looking at a scene: radiance rendered once, frames drawn with fresh noise.
+
+    Parameters
+    ----------
+    scene : the bench scene.
+    params : the camera chain.
+    seed : fixes the fixed-pattern noise (the same in every frame) and seeds the frame noise.
+    """
+
+    scene: Scene
+    params: CameraParams = field(default_factory=CameraParams)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        self._rng = np.random.default_rng([self.seed, 25])
+        self._render()
+        self._fixed_pattern(np.random.default_rng([self.seed, 7]))
+
+    # -- geometry and radiance ----------------------------------------------------------------
+    def pixel_rays(self) -> tuple[np.ndarray, np.ndarray]:
+        """Unit ray directions (H·W, 3) in the camera and LiDAR frames, distortion included."""
+        import cv2
+
+        p = self.params
+        v, u = np.mgrid[0 : p.height, 0 : p.width].astype(np.float64)
+        pts = np.stack([u.ravel(), v.ravel()], axis=1)[:, None, :]
+        und = cv2.undistortPoints(
+            pts, p.camera_matrix, np.asarray(p.dist),
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10),
+        ).reshape(-1, 2)
+        d_cam = np.concatenate([und, np.ones((und.shape[0], 1))], axis=1)
+        d_cam /= np.linalg.norm(d_cam, axis=1, keepdims=True)
+        return d_cam, d_cam @ self.scene.R_cam_from_lidar
+
+    def _render(self) -> None:
+        import cv2
+
+        p, scene = self.params, self.scene
+        R, t = scene.R_cam_from_lidar, scene.t_cam_from_lidar_m
+        origin = -R.T @ t
+        d_cam, d = self.pixel_rays()
+        tracer = Tracer(scene, seed=self.seed)
+        first = tracer.cast(origin, d)
+        S = surface_stokes(tracer, first, d, R)  # (3, N, 3)
+        on_pane = first.hit & tracer.is_pane[np.maximum(first.obj, 0)]
+        behind = tracer.behind(d, first)
+        self._first_obj, self._behind_obj = first.obj, behind.obj
+        depth = np.where(first.hit, first.t_m * d_cam[:, 2], np.nan)
+        for j, pane in enumerate(scene.panes):
+            m = np.flatnonzero(first.obj == len(scene.boxes) + j)
+            if m.size == 0:
+                continue
+            dm = d[m]
+            nrm = pane.normal
+            cos_i = np.abs(dm @ nrm)[:, None]
+            tau0 = internal_tau(np.asarray(pane.t_cam), pane.n_vis)
+            A, B, C, Rs, Rp = _slab(cos_i, pane.n_vis, tau0)
+            bh = Hits(behind.t_m[m], behind.obj[m], behind.normal[m], behind.point[m],
+                      behind.cos_inc[m])
+            Sb = surface_stokes(tracer, bh, dm, R)
+            mirror = dm - 2 * (dm @ nrm)[:, None] * nrm[None, :]
+            fh = tracer.cast(first.point[m] + mirror * 1e-4, mirror)
+            Sf0 = surface_stokes(tracer, fh, mirror, R)[0]
+            psi = _psi_s(dm, np.broadcast_to(nrm, dm.shape), R)[:, None]
+            S1p, S2p = _rot(Sb[1], Sb[2], psi, +1)
+            S0t = 0.5 * ((A + B) * Sb[0] + (A - B) * S1p)
+            S1t = 0.5 * ((A - B) * Sb[0] + (A + B) * S1p)
+            S2t = C * S2p
+            S0 = S0t + 0.5 * (Rs + Rp) * Sf0
+            S1s = S1t + 0.5 * (Rs - Rp) * Sf0
+            S1o, S2o = _rot(S1s, S2t, psi, -1)
+            S[0, m], S[1, m], S[2, m] = S0, S1o, S2o
+        del on_pane
+        # Electrons per band for unit S0 at this light level, through the lens, on-axis.
+        scale = (p.t_eq_s * p.pixel_area_um2 * np.asarray(p.eta_band) * scene.lux * p.t_lens
+                 / (4 * p.f_number**2))
+        cos_phi = d_cam[:, 2]
+        r = np.hypot(*(np.stack([np.arange(p.width * p.height) % p.width - p.cx_px,
+                                 np.arange(p.width * p.height) // p.width - p.cy_px])))
+        r_norm = r / math.hypot(p.width / 2, p.height / 2)
+        vig = cos_phi**4 * (1 - p.vignetting_r2 * r_norm**2)
+        ku, D = p.k_u, np.asarray(p.pol_d)
+        hw = (p.height, p.width)
+        A0 = (S[0] * (scale * ku)).sum(axis=1) * vig
+        A1 = (S[1] * (scale * ku * D)).sum(axis=1) * vig
+        A2 = (S[2] * (scale * ku * D)).sum(axis=1) * vig
+        open_e = (S[0] * scale).sum(axis=1) * vig
+        ksz = 2 * max(1, math.ceil(3 * p.psf_sigma_px)) + 1
+
+        def psf(a: np.ndarray) -> np.ndarray:
+            img = a.reshape(hw).astype(np.float64)
+            if p.psf_sigma_px <= 0:
+                return img
+            return cv2.GaussianBlur(img, (ksz, ksz), p.psf_sigma_px,
+                                    borderType=cv2.BORDER_REFLECT)
+
+        # Expected electrons at the analyzer: I(θ) = A0 + A1·cos2θ + A2·sin2θ.
+        self.A = np.stack([psf(A0), psf(A1), psf(A2)])
+        self.open_e = psf(open_e)
+        self.depth_m = depth.reshape(hw)
+        self.object_id = self._first_obj.reshape(hw)
+        self.object_id_behind = self._behind_obj.reshape(hw)
+        self.names = tracer.names
+
+    def _fixed_pattern(self, rng: np.random.Generator) -> None:
+        p = self.params
+        hw = (p.height, p.width)
+        dsnu = rng.lognormal(-p.dsnu_sigma_ln**2 / 2, p.dsnu_sigma_ln, hw)
+        hot = rng.random(hw) < p.hot_fraction
+        dsnu[hot] *= np.exp(rng.uniform(math.log(10), math.log(100), int(hot.sum())))
+        self.dark_map_e = p.dark_e * dsnu
+        self.prnu_map = 1 + p.prnu * rng.standard_normal(hw)
+        self.column_e = p.column_e * rng.standard_normal(p.width)
+
+    # -- frames -------------------------------------------------------------------------------
+    def expected_electrons(self, fields: Sequence[FieldAngles]) -> np.ndarray:
+        """Mean signal electrons (H, W) of a frame: even rows from field 1, odd from field 2."""
+        out = np.empty(self.A.shape[1:])
+        for parity, f in enumerate(fields):
+            rows = slice(parity, None, 2)
+            out[rows] = (self.A[0, rows] + self.A[1, rows] * f.mean_cos2
+                         + self.A[2, rows] * f.mean_sin2)
+        return out
+
+    def frame_dn(self, fields: Sequence[FieldAngles], *, noise: bool = True) -> np.ndarray:
+        """One frame as the card delivers it: uint8 (H, W); or, with ``noise=False``, the float
+        expected value of V (DN above black, before rounding and clipping)."""
+        import cv2
+
+        p, rng = self.params, self._rng
+        g = p.gain_dn_per_e
+        lam = self.expected_electrons(fields)
+        kern = p.luma_kernel()
+
+        def luma(a: np.ndarray) -> np.ndarray:
+            if kern.size == 1:
+                return a
+            return cv2.filter2D(a, -1, kern[None, :], borderType=cv2.BORDER_REFLECT)
+
+        if not noise:
+            return luma(g * lam)
+        sig = lam * self.prnu_map
+        e = rng.poisson(np.maximum(sig + self.dark_map_e, 0.0)).astype(np.float32)
+        # The optical-black clamp removes the mean dark level; its shot noise and DSNU remain.
+        e -= np.float32(p.dark_e)
+        e += rng.standard_normal(e.shape, dtype=np.float32) * np.float32(p.read_e)
+        e += self.column_e.astype(np.float32)[None, :]
+        v = np.minimum(e * np.float32(g), np.float32(219.0 * p.white_clip))
+        if p.gamma != 1.0:
+            v = 219.0 * np.sign(v) * (np.abs(v) / 219.0) ** p.gamma
+        v = luma(v)
+        y = v + np.float32(p.black_dn)
+        y += rng.standard_normal(y.shape, dtype=np.float32) * np.float32(p.adc_sigma_dn)
+        return np.clip(np.rint(y), 1, 254).astype(np.uint8)
+
+    def truth_arrays(self) -> dict[str, np.ndarray]:
+        """Noise-free Stokes in DN (3, H, W) float32 [S0, S1, S2], DoP, AoP (degrees, camera
+        convention), depth (camera z, m, NaN where no hit), object ids of the first surface and
+        of the surface behind a pane (-1 = none)."""
+        p = self.params
+        kern = p.luma_kernel()
+        import cv2
+
+        def luma(a: np.ndarray) -> np.ndarray:
+            if kern.size == 1:
+                return a
+            return cv2.filter2D(a, -1, kern[None, :], borderType=cv2.BORDER_REFLECT)
+
+        S = np.stack([luma(2 * p.gain_dn_per_e * a) for a in self.A]).astype(np.float32)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            dop = np.where(S[0] > 0, np.hypot(S[1], S[2]) / S[0], 0.0)
+        aop = np.degrees(0.5 * np.arctan2(S[2], S[1])) % 180.0
+        return {"stokes_dn": S, "dop": dop.astype(np.float32), "aop_deg": aop.astype(np.float32),
+                "depth_m": self.depth_m.astype(np.float32),
+                "object_id": self.object_id.astype(np.int16),
+                "object_id_behind": self.object_id_behind.astype(np.int16)}
+
+    def intrinsics(self) -> dict[str, object]:
+        p = self.params
+        return {"K": p.camera_matrix.tolist(), "dist": list(p.dist), "size": [p.width, p.height],
+                "model": "OpenCV pinhole + Brown-Conrady (k1, k2, p1, p2, k3)"}
+
+    def make_frame(self, *, seq: int, t0_s: float, angle_at: Callable[[float], float],
+                   host_t0_ns: int, latency_s: float = 0.012) -> Frame:
+        """The frame whose exposure starts at bench time ``t0_s``: image, host arrival time
+        (``host_t0_ns`` + bench time of the second field's end + driver latency), sequence, and
+        the angles swept per field in ``meta``."""
+        fields = [field_angles(angle_at, t0_s), field_angles(angle_at, t0_s + FIELD_S)]
+        img = self.frame_dn(fields)
+        t_ns = host_t0_ns + round((t0_s + FRAME_S + latency_s) * 1e9)
+        meta = {
+            "exposure_start_s": t0_s, "exposure_end_s": t0_s + FRAME_S,
+            "angle_start_deg": fields[0].start_deg, "angle_end_deg": fields[1].end_deg,
+            "fields": [[f.min_deg, f.max_deg] for f in fields],
+            "moving": any(f.moving for f in fields),
+        }
+        return Frame(img, t_ns, seq, meta)
