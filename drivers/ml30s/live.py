@@ -194,6 +194,9 @@ class UdpSource:
             if not self._stop.is_set():
                 self._error = LinkLost(f"{self.url}: {exc.strerror or exc}")
                 log.error("%s", self._error)
+        except Exception as exc:  # a receiver must not die silently: the reader hears of it
+            log.exception("%s: receiver stopped", self.url)
+            self._error = LinkLost(f"{self.url}: receiver stopped: {exc}")
         finally:
             self._deliver(self.assembler.finish())
             self._done.set()

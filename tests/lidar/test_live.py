@@ -161,3 +161,20 @@ def test_realtime_replay_keeps_the_recorded_pace(a1: Capture) -> None:
     due = [(recorded[160 * k + 159] - recorded[0]) / 1e9 / speed for k in range(10)]
     assert all(a >= d for a, d in zip(arrival, due, strict=True))
     assert arrival[-1] >= span_s / speed
+
+
+def test_open_source_picks_the_reader_and_both_satisfy_one_protocol(a1: Capture) -> None:
+    from drivers.ml30s import LidarSource, PcapSource
+
+    with open_source("udp://127.0.0.1:0") as live, open_source("0") as live2:
+        assert isinstance(live, UdpSource) and live.url.startswith("udp://127.0.0.1:")
+        assert isinstance(live2, UdpSource) and live2.port != 0
+        assert isinstance(live, LidarSource)
+    with open_source(a1.pcap, cal=a1.cal) as replay:
+        assert isinstance(replay, PcapSource) and isinstance(replay, LidarSource)
+    with pytest.raises(ValueError, match="udp://"):
+        open_source("udp://127.0.0.1:x")
+    with pytest.raises(ValueError, match="port 70000"):
+        open_source(70000)
+    with pytest.raises(FileNotFoundError, match="nothing.pcap"):
+        open_source("nothing.pcap")
