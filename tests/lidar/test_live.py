@@ -176,5 +176,5 @@ def test_open_source_picks_the_reader_and_both_satisfy_one_protocol(a1: Capture)
         open_source("udp://127.0.0.1:x")
     with pytest.raises(ValueError, match="port 70000"):
         open_source(70000)
-    with pytest.raises(FileNotFoundError, match="nothing.pcap"):
+    with pytest.raises(FileNotFoundError, match=r"nothing\.pcap"):
         open_source("nothing.pcap")
