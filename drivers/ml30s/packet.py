@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import calendar
 import logging
+import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,6 +51,7 @@ MODEL_ML30S_PLUS = "ML30S+"
 MODEL_ML30S_PLUS_EP1 = "ML30S+ EP1"
 
 _DOWNSAMPLE_CODES = {0: 1, 1: 2, 2: 4}
+_PTP_TIME = struct.Struct(">HIHH")  # 48-bit seconds as high 16 + low 32 bits, ms, µs
 
 
 @dataclass(frozen=True)
@@ -204,12 +206,13 @@ def packet_time_ns(buf: bytes, *, gps_year_base: int = 2000) -> int:
     ``gps_year_base`` is added to the year byte: the vendor's ROS driver reads it as years since
     2000, its SDK as years since 1900 (spec §2.5); no capture settles it.
     """
-    sub_ns = ((buf[1290] << 8 | buf[1291]) * 1000 + (buf[1292] << 8 | buf[1293])) * 1000
+    hi, lo, ms, us = _PTP_TIME.unpack_from(buf, 1284)
     if buf[2] & 0x20:
-        sec = int.from_bytes(buf[1284:1290], "big")
+        sec = hi << 32 | lo
     else:
         y, mo, d, h, mi, se = buf[1284:1290]
         sec = calendar.timegm((y + gps_year_base, min(max(mo, 1), 12), max(d, 1), h, mi, se))
+    sub_ns = (ms * 1000 + us) * 1000
     return sec * 1_000_000_000 + sub_ns
 
 
