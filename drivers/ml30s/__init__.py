@@ -1,6 +1,16 @@
 """ZVISION ML-30S family LiDAR: packets, angle tables, frames, live UDP and pcap sources.
 
 Axes (``calibration`` module): +Y boresight, +X right, +Z up, right-handed, metres.
+
+Layers, each usable alone: ``packet`` (pure decoding of one or many 1304-byte packets),
+``calibration`` (``.cal`` files, the device's TCP table read, per-slot unit vectors), ``frames``
+(assembly with exact loss accounting), ``live`` (the UDP receiver thread), ``heartbeat``
+(discovery), ``source`` (one interface over recordings and live ports), ``export`` (npz/ply/pcd).
+
+>>> from drivers.ml30s import open_source
+>>> with open_source("capture.pcap", cal="capture.cal") as src:   # or open_source(2368, …)
+...     for frame in src:
+...         points = frame.xyz[frame.valid]                      # (M, 3) float32, metres
 """
 
 from drivers.ml30s.calibration import (

@@ -137,6 +137,7 @@ def _resolve_cal(cal: str | os.PathLike[str] | Calibration | None) -> Calibratio
 
 def open_source(
     pcap_path_or_udp_port: str | os.PathLike[str] | int,
+    *,
     cal: str | os.PathLike[str] | Calibration | None = None,
     realtime: bool = False,
     **options: Any,
