@@ -14,6 +14,9 @@
 #define PIN_DIR 5u
 #define PIN_STEP 6u  /* TIM3_CH1 */
 
+/* flash.c: count this boot in flash (before anything else writes flash) */
+void flash_count_boot(void);
+
 /* usb_cdc.c */
 void usb_init(void);
 void usb_poll(void);

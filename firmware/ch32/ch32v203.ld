@@ -1,11 +1,12 @@
 /* CH32V203C8: 64 KB flash linked at its boot alias 0, 20 KB SRAM (spec §1.3, §2.1).
- * The last 4 KB of flash hold the settings and the boot counter (hal_ch32.c), so code gets 60 KB. */
+ * The last 8 KB of flash are two data sectors, the boot tally and the settings (flash.c), so code
+ * gets 56 KB. */
 ENTRY(_start)
 
 MEMORY
 {
-    FLASH (rx) : ORIGIN = 0x00000000, LENGTH = 60K
-    DATA  (r)  : ORIGIN = 0x0000F000, LENGTH = 4K
+    FLASH (rx) : ORIGIN = 0x00000000, LENGTH = 56K
+    DATA  (r)  : ORIGIN = 0x0000E000, LENGTH = 8K
     RAM   (rw) : ORIGIN = 0x20000000, LENGTH = 20K
 }
 

@@ -1,18 +1,11 @@
-/* CH32V203 HAL: clocks, GPIO, the step timer, device time, flash, UID, and main(). */
+/* CH32V203 HAL: clocks, GPIO, the step timer, device time, UID, and main(). */
 #include "board.h"
 #include "ch32_regs.h"
 #include "hal.h"
 #include "pf_core.h"
 #include "pf_motion.h"
 
-/* Last 4 KB sector of the 64 KB: the settings page, then the boot counter. The linker script keeps
- * code below it. */
-#define DATA_SECTOR 0x0800F000u /* through its own address, not the boot alias at 0 */
-#define DATA_SETTINGS_LEN 256u
-#define DATA_BOOT_OFF 256u
 #define HSE_TIMEOUT 0x10000u
-
-static uint32_t boot_count;
 
 static void clocks_96mhz(void)
 {
@@ -146,11 +139,6 @@ void hal_uid(uint32_t uid[3])
     uid[2] = ESIG_UID2;
 }
 
-uint32_t hal_boot_count(void)
-{
-    return boot_count;
-}
-
 uint32_t hal_irq_save(void)
 {
     uint32_t m;
@@ -165,87 +153,13 @@ void hal_irq_restore(uint32_t state)
     }
 }
 
-/* ---- flash --------------------------------------------------------------------------------- */
-
-static void flash_wait(void)
-{
-    while (FLASH_STATR & FLASH_BSY) {
-    }
-}
-
-/* Rewrite the data sector: settings (256 B) then the boot counter. Returns 0 on success. */
-static int data_sector_write(const uint8_t *settings, uint32_t boot)
-{
-    uint16_t image[(DATA_BOOT_OFF + 4u) / 2u];
-    uint8_t *bytes = (uint8_t *)image;
-    for (uint32_t i = 0; i < DATA_SETTINGS_LEN; i++) {
-        bytes[i] = settings[i];
-    }
-    for (uint32_t i = 0; i < 4u; i++) {
-        bytes[DATA_BOOT_OFF + i] = (uint8_t)(boot >> (8u * i));
-    }
-    uint32_t irq = hal_irq_save(); /* flash is stalled while erasing: nothing may run from it */
-    FLASH_KEYR = FLASH_KEY1;
-    FLASH_KEYR = FLASH_KEY2;
-    FLASH_STATR = FLASH_EOP | FLASH_PGERR | FLASH_WRPRTERR;
-    FLASH_CTLR |= FLASH_PER;
-    FLASH_ADDR = DATA_SECTOR;
-    FLASH_CTLR |= FLASH_STRT;
-    flash_wait();
-    FLASH_CTLR &= ~FLASH_PER;
-    FLASH_CTLR |= FLASH_PG;
-    for (uint32_t i = 0; i < sizeof(image) / 2u; i++) {
-        REG16(DATA_SECTOR + 2u * i) = image[i];
-        flash_wait();
-    }
-    FLASH_CTLR &= ~FLASH_PG;
-    uint32_t err = FLASH_STATR & (FLASH_PGERR | FLASH_WRPRTERR);
-    FLASH_CTLR |= FLASH_LOCK;
-    hal_irq_restore(irq);
-    int ok = err == 0;
-    for (uint32_t i = 0; ok && i < sizeof(image) / 2u; i++) {
-        ok = REG16(DATA_SECTOR + 2u * i) == image[i];
-    }
-    return ok ? 0 : -1;
-}
-
-void hal_flash_read(void *dst, size_t len)
-{
-    uint8_t *d = dst;
-    for (size_t i = 0; i < len && i < DATA_SETTINGS_LEN; i++) {
-        d[i] = *(volatile const uint8_t *)(uintptr_t)(DATA_SECTOR + i);
-    }
-}
-
-int hal_flash_write(const void *src, size_t len)
-{
-    uint8_t page[DATA_SETTINGS_LEN];
-    const uint8_t *s = src;
-    if (len > DATA_SETTINGS_LEN) {
-        return -1;
-    }
-    for (size_t i = 0; i < DATA_SETTINGS_LEN; i++) {
-        page[i] = i < len ? s[i] : 0xFFu;
-    }
-    return data_sector_write(page, boot_count);
-}
-
-static void count_boot(void)
-{
-    uint32_t stored = REG32(DATA_SECTOR + DATA_BOOT_OFF);
-    boot_count = stored == 0xFFFFFFFFu ? 1u : stored + 1u;
-    uint8_t page[DATA_SETTINGS_LEN];
-    hal_flash_read(page, sizeof(page));
-    (void)data_sector_write(page, boot_count);
-}
-
 int main(void)
 {
     clocks_96mhz();
     systick_init();
     gpio_init();
     step_timer_init();
-    count_boot();
+    flash_count_boot();
     pf_core_init();
     usb_init();
     for (;;) {
