@@ -44,6 +44,12 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     verbs = group(sub, "lidar", help="the ZVISION ML-30S LiDAR (UDP, pcap)", common=common)
     data_port = argparse.ArgumentParser(add_help=False)
     data_port.add_argument("--port", type=_port, default=2368, help="data port (default 2368)")
+    data_port.add_argument(
+        "--device-ip",
+        default=None,
+        metavar="IP",
+        help="only packets from this device (default: any)",
+    )
     parents = [common, data_port]
 
     p = verbs.add_parser(
@@ -117,7 +123,9 @@ def _info(args: argparse.Namespace) -> int:
 
     layouts: dict[str, int] = {}
     frames = complete = 0
-    with PcapSource(args.file, port=args.port, table_from_file=False) as src:
+    with PcapSource(
+        args.file, port=args.port, device_ip=args.device_ip, table_from_file=False
+    ) as src:
         for f in src:
             frames += 1
             complete += f.complete
@@ -160,8 +168,9 @@ def _export(args: argparse.Namespace) -> int:
     cal = load_calibration(args.cal)
     sel: slice = args.frames
     with PcapSource(
-        args.file, cal=cal, port=args.port, plus_correction=args.plus_correction
-    ) as src:
+        args.file, cal=cal, port=args.port, device_ip=args.device_ip,
+        plus_correction=args.plus_correction,
+    ) as src:  # fmt: skip
         frames = list(src)
     chosen = frames[sel]
     if not chosen:
@@ -184,7 +193,10 @@ def _listen(args: argparse.Namespace) -> int:
     if args.seconds is not None and not args.seconds > 0:
         raise UsageError(f"--seconds {args.seconds}: must be > 0")
     t0 = time.monotonic()
-    with UdpSource(args.port, cal=cal, host=args.host, group=args.group, record=args.record) as src:
+    with UdpSource(
+        args.port, cal=cal, host=args.host, group=args.group, device_ip=args.device_ip,
+        record=args.record,
+    ) as src:  # fmt: skip
         try:
             while args.seconds is None or time.monotonic() - t0 < args.seconds:
                 time.sleep(

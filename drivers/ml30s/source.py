@@ -50,6 +50,7 @@ class PcapSource:
     realtime : replay at the recorded pace (host timestamps), else as fast as possible.
     speed : with ``realtime``, how many times faster than recorded.
     port : the data port in the recording.
+    device_ip : keep packets from this address only (a recording of several devices).
     table_from_file : with no ``cal``, look for the device's own table in the file first (CAL
         packets on any port, as the vendor SDK does, spec §4.2).
     assembler : extra options for :class:`~drivers.ml30s.frames.FrameAssembler`.
@@ -67,6 +68,7 @@ class PcapSource:
         realtime: bool = False,
         speed: float = 1.0,
         port: int = DATA_PORT,
+        device_ip: str | None = None,
         table_from_file: bool = True,
         **assembler: Any,
     ) -> None:
@@ -78,6 +80,7 @@ class PcapSource:
         self.realtime = realtime
         self.speed = speed
         self.port = port
+        self.device_ip = device_ip
         if cal is None and table_from_file:
             cal = table_in_file(self.path)
         self.assembler = FrameAssembler(cal, **assembler)
@@ -95,7 +98,7 @@ class PcapSource:
                 if hb is not None:
                     self.heartbeats.append(hb)
                 continue
-            if d.dst[1] != self.port:
+            if d.dst[1] != self.port or (self.device_ip and d.src[0] != self.device_ip):
                 continue
             if self.realtime:
                 if t0_file is None:
@@ -150,8 +153,8 @@ def open_source(
         digits, or ``udp://[host]:port``) to listen on.
     cal : a ``.cal`` path or a loaded :class:`Calibration` (None: xyz is NaN).
     realtime : recordings only: replay at the recorded pace.
-    options : passed on (``port``, ``speed`` for files; ``host``, ``group``, ``device_ip``,
-        ``record`` for live; ``ep1``, ``plus_correction``, ``hold_packets`` for both).
+    options : passed on (``port``, ``speed`` for files; ``host``, ``group``, ``record`` for
+        live; ``device_ip``, ``ep1``, ``plus_correction``, ``hold_packets`` for both).
 
     Raises
     ------

@@ -135,3 +135,17 @@ def test_calibration_read_over_tcp(a1: Capture, tmp_path: Path, capsys) -> None:
         argv = ["lidar", "calibration", host, "--tcp-port", str(port), "--out", str(out)]
         assert main(argv) == 3
     assert "refused" in capsys.readouterr().err
+
+
+def test_device_ip_keeps_one_device_of_a_mixed_recording(a1: Capture, tmp_path: Path, capsys):
+    from drivers.pcap import PcapWriter, read_udp
+
+    mixed = tmp_path / "two.pcap"
+    with PcapWriter(mixed) as w:
+        for d in read_udp(a1.pcap):
+            w.write_udp(d.payload, d.t_ns, src=d.src, dst=d.dst)
+            w.write_udp(d.payload, d.t_ns, src=("192.168.1.201", 2368), dst=d.dst)
+    both = _json(capsys, ["lidar", "info", str(mixed), "--json"])
+    assert both["packets"]["duplicated"] == 1600  # the same bytes twice: indistinguishable
+    one = _json(capsys, ["lidar", "info", str(mixed), "--device-ip", "192.168.1.201", "--json"])
+    assert one["packets"]["received"] == 1600 and one["packets"]["duplicated"] == 0
