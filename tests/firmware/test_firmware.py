@@ -216,3 +216,47 @@ def test_reset_jump_and_vector_table_layout(elf: Path) -> None:
     assert vec and int(vec.group(1), 16) == 4
     # .bss and .stack take no room in the flash image (a loadable stack breaks flashers)
     assert re.search(r"\.stack\s+[0-9a-f]+\s+[0-9a-f]+[^\n]*\n\s+ALLOC\n", headers)
+
+
+def test_size_check_fails_past_the_limit(elf: Path) -> None:
+    # the same ELF against a 4 KB part: the build must refuse it
+    out = subprocess.run(
+        ["make", "--no-print-directory", "-C", str(FIRMWARE), "size", "FLASH_MAX=4096"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode != 0 and "firmware too big" in out.stderr
+
+
+def _object_bytes(elf: Path, name: str) -> bytes:
+    """A static object's bytes, read from the flash image at its address."""
+    for line in _tool("nm", "-S", str(elf)).splitlines():
+        parts = line.split()
+        if len(parts) == 4 and parts[3] == name:
+            addr, size = int(parts[0], 16), int(parts[1], 16)
+            return (elf.parent / "polarctl.bin").read_bytes()[addr : addr + size]
+    raise AssertionError(f"{name} not in {elf}")
+
+
+def test_usb_identity_matches_protocol(elf: Path) -> None:
+    dev = _object_bytes(elf, "dev_desc")
+    assert len(dev) == dev[0] == 18 and dev[1] == 1
+    vid, pid = int.from_bytes(dev[8:10], "little"), int.from_bytes(dev[10:12], "little")
+    protocol_md = (FIRMWARE / "PROTOCOL.md").read_text()
+    assert f"**{vid:04X}:{pid:04X}**" in protocol_md  # the IDs the host discovers it by
+    assert dev[16] == 3  # iSerialNumber: the UID string
+    cfg = _object_bytes(elf, "cfg_desc")
+    assert int.from_bytes(cfg[2:4], "little") == len(cfg)  # wTotalLength
+    # walk the descriptors: every length field lands exactly on the next one
+    found, i = [], 0
+    while i < len(cfg):
+        assert cfg[i] >= 2
+        found.append(cfg[i : i + cfg[i]])
+        i += cfg[i]
+    assert i == len(cfg)
+    interfaces = [d for d in found if d[1] == 4]
+    endpoints = {d[2]: (d[3], int.from_bytes(d[4:6], "little")) for d in found if d[1] == 5}
+    # CDC ACM with interface protocol 0 (PROTOCOL.md §6: no AT commands), then CDC data
+    assert [(d[5], d[6], d[7]) for d in interfaces] == [(0x02, 0x02, 0x00), (0x0A, 0x00, 0x00)]
+    assert endpoints == {0x81: (0x03, 8), 0x02: (0x02, 64), 0x82: (0x02, 64)}
