@@ -302,9 +302,10 @@ def check_packet(
     """Why ``buf`` is not a valid point packet (None when it is), and its layout.
 
     A valid packet is 1304 bytes, starts with a known frame flag that agrees with its seq
-    (0xAAAA exactly on seq 0), names a known model and echo count, and has a seq below the
-    layout's packets per frame. ``layouts`` is a caller's dict that keeps the layouts met so
-    far (a stream meets one or two), sparing their construction per packet.
+    (0xAAAA exactly on seq 0, 0xCCCC elsewhere, 0xBBBB anywhere), names a known model and
+    echo count, and has a seq below the layout's packets per frame. ``layouts`` is a caller's
+    dict that keeps the layouts met so far (a stream meets one or two), sparing their
+    construction per packet.
     """
     if len(buf) != PACKET_LEN:
         return f"length {len(buf)} B, not {PACKET_LEN}", None
@@ -312,7 +313,8 @@ def check_packet(
     if flag not in (FLAG_START, FLAG_OTHER, FLAG_ALT):
         return f"unknown frame flag 0x{flag:04x}", None
     seq = ((buf[2] & 0x0F) << 8) | buf[3]
-    if (flag == FLAG_START) != (seq == 0):
+    # 0xAAAA marks seq 0 and 0xCCCC every other packet; 0xBBBB is undocumented, so any seq.
+    if (flag == FLAG_START and seq != 0) or (flag == FLAG_OTHER and seq == 0):
         return f"frame flag 0x{flag:04x} on seq {seq}", None
     key = (buf[1303], buf[1302], buf[2] >> 6)
     layout = layouts.get(key) if layouts is not None else None

@@ -188,6 +188,9 @@ def test_malformed_packets_say_why(a1: Capture) -> None:
     assert "length" in check_packet(good[:-1])[0]
     assert "flag" in check_packet(b"\x12\x34" + good[2:])[0]
     assert "seq 1" in check_packet(b"\xaa\xaa" + good[2:])[0]
+    first = a1.payloads()[0][1]
+    assert "seq 0" in check_packet(b"\xcc\xcc" + first[2:])[0]
+    assert check_packet(b"\xbb\xbb" + good[2:])[0] is None  # undocumented, accepted as the SDK does
     assert "type byte" in check_packet(good[:-1] + b"\x05")[0]
     with pytest.raises(ValueError, match="not an ML-30S"):
         decode_packet(good[:100])
