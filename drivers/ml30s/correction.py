@@ -29,15 +29,21 @@ GROUPS_PER_LINE = 80
 
 
 def plus_far_correction(
-    distance_m: np.ndarray, azimuth_rad: np.ndarray, elevation_rad: np.ndarray, fov: np.ndarray
+    distance_m: np.ndarray,
+    azimuth_rad: np.ndarray,
+    elevation_rad: np.ndarray,
+    fov: np.ndarray,
+    *,
+    per_group: int = POINTS_PER_GROUP,
 ) -> np.ndarray:
-    """XYZ of an ML30S+ normal-mode single-echo frame with the SDK's far-range correction.
+    """XYZ of an ML30S+ single-echo frame with the SDK's far-range correction.
 
     Parameters
     ----------
     distance_m : (N,) float64, metres, in packet order (N = 51,200).
     azimuth_rad, elevation_rad : (N,) float64, each slot's table angles, radians.
     fov : (N,) int, each slot's field of view.
+    per_group : points per group: 4 in normal mode, 8 in the B1 EP1 mode.
 
     Returns
     -------
@@ -46,7 +52,9 @@ def plus_far_correction(
     d = np.asarray(distance_m, dtype=np.float64)
     n = d.shape[0]
     i = np.arange(n)
-    g_idx, m = i // POINTS_PER_GROUP, i % POINTS_PER_GROUP
+    if per_group not in (4, 8):
+        raise ValueError(f"per_group={per_group}: expected 4 (normal) or 8 (EP1)")
+    g_idx, m = i // per_group, (i % per_group) % 4
     xyz = d[:, None] * unit_vectors_rad(azimuth_rad, elevation_rad)
     far = d >= NEAR_LIMIT_M
     rm = R[m]

@@ -40,6 +40,7 @@ from drivers.ml30s.correction import plus_far_correction
 from drivers.ml30s.packet import (
     FRAME_PERIOD_NS,
     MODEL_ML30S_PLUS,
+    MODEL_ML30S_PLUS_EP1,
     PACKET_LEN,
     POINTS_PER_PACKET,
     RANGE_UNIT_M,
@@ -360,9 +361,12 @@ def decode_frame(
     dist64 = raw * RANGE_UNIT_M
     missing = np.repeat(~filled, POINTS_PER_PACKET)
     if cal is not None:
-        if plus_correction and layout.model == MODEL_ML30S_PLUS and layout.echo == 1:
+        plus = layout.model in (MODEL_ML30S_PLUS, MODEL_ML30S_PLUS_EP1)
+        if plus_correction and plus and layout.echo == 1:
             azi, ele = cal.angles_rad(layout, exact_pi=exact_pi)
-            xyz = plus_far_correction(dist64, azi, ele, st.fov).astype(np.float32)
+            xyz = plus_far_correction(dist64, azi, ele, st.fov, per_group=layout.per_group).astype(
+                np.float32
+            )
         else:
             # One multiply per frame, in float64 so float32 rounding is the only error.
             xyz = (dist64[:, None] * cal.directions(layout, exact_pi=exact_pi)).astype(np.float32)

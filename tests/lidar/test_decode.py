@@ -218,3 +218,22 @@ def test_plus_far_correction_is_off_by_default_and_bounded(shared_data) -> None:
     # The correction moves the angle only, never the range.
     np.testing.assert_allclose(np.linalg.norm(f1.xyz[far], axis=1), d[far], rtol=1e-6)
     assert not math.isnan(float(np.median(shift)))
+
+
+def test_plus_correction_runs_in_ep1_mode_too(shared_data) -> None:
+    # No EP1 capture exists; the ML30S+ capture read as EP1 still has real ranges, and the
+    # correction's bounds (none below 3 m, under 0.25 m beyond) hold whatever the geometry.
+    from .conftest import CAPTURES
+
+    cap = Capture(
+        "ML30SPlus_Default", shared_data / "ml30s/ML30SPlus_Default.pcap",
+        shared_data / "ml30s/ML30SPlus_Default.cal", *CAPTURES["ML30SPlus_Default"],
+    )  # fmt: skip
+    plain, _ = _frames(cap, ep1=True)
+    corr, _ = _frames(cap, ep1=True, plus_correction=True)
+    assert plain[0].meta["layout"].model == "ML30S+ EP1"
+    d = plain[0].distance
+    near, far = (d > 0) & (d < 3), d >= 3
+    np.testing.assert_array_equal(plain[0].xyz[near], corr[0].xyz[near])
+    shift = np.linalg.norm(corr[0].xyz[far].astype(float) - plain[0].xyz[far], axis=1)
+    assert 0 < shift.max() < 0.25
