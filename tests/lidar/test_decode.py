@@ -222,7 +222,8 @@ def test_plus_far_correction_is_off_by_default_and_bounded(shared_data) -> None:
 
 def test_plus_correction_runs_in_ep1_mode_too(shared_data) -> None:
     # No EP1 capture exists; the ML30S+ capture read as EP1 still has real ranges, and the
-    # correction's bounds (none below 3 m, under 0.25 m beyond) hold whatever the geometry.
+    # correction's bounds hold whatever the geometry: nothing moves below 3 m, and beyond it a
+    # point turns by at most |R|·(1/2 − 1/d) rad (spec §3.3), so it moves at most d times that.
     from .conftest import CAPTURES
 
     cap = Capture(
@@ -236,4 +237,6 @@ def test_plus_correction_runs_in_ep1_mode_too(shared_data) -> None:
     near, far = (d > 0) & (d < 3), d >= 3
     np.testing.assert_array_equal(plain[0].xyz[near], corr[0].xyz[near])
     shift = np.linalg.norm(corr[0].xyz[far].astype(float) - plain[0].xyz[far], axis=1)
-    assert 0 < shift.max() < 0.25
+    r_max = 0.0487  # |R0| = |R3|, the larger offset vectors of spec §3.3, metres
+    bound = d[far] * r_max * (0.5 - 1 / d[far].astype(float))
+    assert shift.max() > 0 and np.all(shift <= bound * 1.01 + 1e-5)
