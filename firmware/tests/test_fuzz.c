@@ -204,7 +204,111 @@ static void test_fuzz_random_strings(void)
     CHECK(hio_wait("ok@2 <", 0) != NULL);
 }
 
+/* Command-shaped input, valid and not, with time passing in between: moves, stops, aborts and
+ * homing really run. Properties: one reply per line; a status never claims a position while
+ * homed=0; and while homed=1 its pos agrees with the shaft (the host HAL's ground truth). */
+#define FUZZ_HOME_AT 3001
+#define N_COMMANDS 20000
+
+static const char *pick(const char *const *list, unsigned n)
+{
+    return list[rnd() % n];
+}
+
+static int status_consistent(const char *l)
+{
+    /* hio_field's buffer is reused: compare each field before asking for the next */
+    int homed = strcmp(hio_field(l, "homed"), "1") == 0;
+    if (!homed) {
+        return strcmp(hio_field(l, "homed"), "0") == 0 && strcmp(hio_field(l, "deg"), "?") == 0 &&
+               strcmp(hio_field(l, "tgt"), "?") == 0;
+    }
+    long long pos = hio_field_ll(l, "pos");
+    long long d = ((long long)pf_host_position_usteps() - FUZZ_HOME_AT - pos) % 12800;
+    return d == 0 && strcmp(hio_field(l, "deg"), "?") != 0;
+}
+
+static void test_fuzz_command_sequences(void)
+{
+    /* verbs with their usual argument count and a weight: MOVE most often, HOME and STOP
+     * rarely, so that homing (a few seconds) often gets to finish */
+    static const struct {
+        const char *verb;
+        unsigned args, weight;
+    } verbs[] = {{"MOVE", 1, 16}, {"move", 1, 4}, {"HOME", 0, 1},  {"STOP", 0, 1},
+                 {"STATUS", 0, 2}, {"SET", 2, 2}, {"GET", 1, 2},   {"STREAM", 1, 1},
+                 {"CLEAR", 1, 1},  {"HELLO", 0, 1}, {"SAVE", 0, 1}};
+    unsigned total_weight = 0;
+    for (unsigned k = 0; k < sizeof(verbs) / sizeof(verbs[0]); k++) {
+        total_weight += verbs[k].weight;
+    }
+    static const char *const keys[] = {"vmax", "amax", "vhome", "zero", "cal", "err", "bogus"};
+    static const char *const numbers[] = {"0", "45", "90.000", "135", "359.999", "360", "-1",
+                                          "12.5", "1.2345", "x", "100", "20000", "1000000",
+                                          "50", "3", "1600", "3200", "6400"};
+    rng_state = 0x9E3779B97F4A7C15ull;
+    pf_host_flash_wipe();
+    pf_host_set_home_sensor_present(1);
+    pf_host_set_position_usteps(0);
+    pf_host_set_home_sensor_usteps(FUZZ_HOME_AT);
+    hio_boot(9, 1);
+    hio_flush();
+    n_expect = n_seen = 0;
+    bad_output = 0;
+    int statuses = 0, inconsistent = 0, homed_seen = 0;
+    char cmd[96];
+    for (int i = 0; i < N_COMMANDS; i++) {
+        unsigned v = 0;
+        for (unsigned w = rnd() % total_weight; w >= verbs[v].weight; v++) {
+            w -= verbs[v].weight;
+        }
+        int n = snprintf(cmd, sizeof(cmd), "@%d %s", i, verbs[v].verb);
+        for (unsigned a = rnd() % 4 == 0 ? rnd() % 4 : verbs[v].args; a > 0; a--) {
+            const char *word = rnd() % 2 ? pick(keys, sizeof(keys) / sizeof(keys[0])) : pick(numbers, sizeof(numbers) / sizeof(numbers[0]));
+            n += snprintf(cmd + n, sizeof(cmd) - (size_t)n, " %s", word);
+        }
+        uint32_t r = rnd() % 256;
+        if (r == 0) {
+            cmd[n++] = '!';
+        } else if (r == 1) {
+            cmd[n++] = 0x18;
+        }
+        cmd[n++] = '\n';
+        feed((const uint8_t *)cmd, (size_t)n);
+        hio_run_us(1000u * (rnd() % 300)); /* up to 0.3 s between commands */
+        snprintf(cmd, sizeof(cmd), "@%d STATUS\n", N_COMMANDS + i);
+        for (const char *p = cmd; *p; p++) {
+            model_byte((uint8_t)*p);
+        }
+        pf_host_rx((const uint8_t *)cmd, strlen(cmd));
+        pf_host_step(hio_now_us);
+        const char *l;
+        while ((l = hio_line()) != NULL) {
+            if (strncmp(l, "ok@", 3) == 0 && strstr(l, " <") != NULL) {
+                statuses++;
+                homed_seen += strcmp(hio_field(l, "homed"), "1") == 0;
+                if (!status_consistent(l)) {
+                    inconsistent++;
+                    fprintf(stderr, "status against the shaft at %d: %s\n",
+                            pf_host_position_usteps(), l);
+                }
+            }
+            if ((l[0] == 'o' || l[0] == 'e') && n_seen < n_expect) {
+                n_seen++;
+            }
+        }
+    }
+    feed((const uint8_t *)"\n", 1);
+    CHECK_MSG(n_seen == n_expect, "%zu lines, %zu replies", n_expect, n_seen);
+    CHECK(inconsistent == 0);
+    CHECK(statuses >= N_COMMANDS); /* every STATUS of ours was answered */
+    CHECK(homed_seen > N_COMMANDS / 10); /* the run spent real time homed */
+    fprintf(stderr, "command fuzz: %d commands, %d statuses (%d homed)\n", N_COMMANDS, statuses,
+            homed_seen);
+}
+
 const ptest_case tests_fuzz[] = {
     {"fuzz_random_strings", test_fuzz_random_strings},
+    {"fuzz_command_sequences", test_fuzz_command_sequences},
     {NULL, NULL},
 };
