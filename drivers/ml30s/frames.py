@@ -23,7 +23,8 @@ Accounting (DESIGN.md; counts per frame in ``LidarFrame.stats``, for the stream 
   flag and seq that disagree); counted on the frame open when it arrived.
 
 ``LidarFrame.missing`` marks every slot whose packet is absent, partial ends included, so
-``frame.complete`` is False for a partial frame. ``LidarFrame.meta`` holds ``device`` (the
+``frame.complete`` is False for a partial frame; such slots hold distance 0, xyz 0, flags 0 and
+t_ns 0. Without an angle table every xyz is NaN. ``LidarFrame.meta`` holds ``device`` (the
 model), ``layout`` (its :class:`~drivers.ml30s.packet.Layout`), ``t_dev_ns`` (device time of the
 frame's first packet), ``host_t_ns`` (host time its first packet arrived) and ``partial``.
 """
