@@ -207,7 +207,7 @@ class _Recorder:
 
     def mech_deg(self, axis_deg: float) -> float:
         """The shaft's mechanical angle (controller terms) for a TRUE axis angle."""
-        return (axis_deg - self.dev.zero_offset_deg) * self.dev.handedness
+        return ((axis_deg - self.dev.zero_offset_deg) * self.dev.handedness) % 360.0
 
     def until(self, now_s: float, *, keep: Callable[[dict[str, Any]], bool]) -> None:
         """Record every camera frame and LiDAR frame complete by bench time ``now_s``."""
@@ -313,7 +313,9 @@ def render_session(
             reached[key] = res.reached_deg
             per_angle_frames[key] = [r["seq"] for r in kept]
             t_mid = [r["t0_s"] + FRAME_S / 2 for r in kept]
-            true_axis[key] = float(np.mean(vc.true_angle_deg(np.asarray(t_mid))))
+            axis = float(np.mean(vc.true_angle_deg(np.asarray(t_mid))))
+            # The axis is 180°-periodic: report the value nearest the nominal angle.
+            true_axis[key] = a + (axis - a + 90.0) % 180.0 - 90.0
             stack = np.stack([rec.images[r["seq"]] for r in kept]).astype(np.float64)
             writer.write_image(f"capture/I{round(a):03d}.tiff",
                                stack.mean(axis=0).astype(np.float32))

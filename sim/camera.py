@@ -53,6 +53,7 @@ log = logging.getLogger(__name__)
 
 FIELD_S = 0.020
 FRAME_S = 0.040
+MOVING_THRESHOLD_DEG = 1e-3  # a field sweeping more than this is "moving" in the index
 _FIELD_SAMPLES = 32  # angle samples averaged over one field (midpoint rule, < 1e-3 error)
 
 
@@ -211,7 +212,8 @@ class FieldAngles:
 
     @property
     def moving(self) -> bool:
-        return self.max_deg - self.min_deg > 1e-6
+        # Residual ringing of a few 1e-4° after a settled move changes I by < 1e-5: not motion.
+        return self.max_deg - self.min_deg > MOVING_THRESHOLD_DEG
 
 
 def field_angles(angle_at: Callable[[float], float], t0_s: float, *, dt_s: float = FIELD_S

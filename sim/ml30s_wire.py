@@ -109,7 +109,7 @@ def directions(azimuth_deg: np.ndarray, elevation_deg: np.ndarray) -> np.ndarray
 
 def encode_frame(
     raw19: np.ndarray, flags13: np.ndarray, *, t0_ns: int,
-    packet_interval_ns: int = PACKET_INTERVAL_NS,
+    packet_interval_ns: int = PACKET_INTERVAL_NS, status_words: np.ndarray | None = None,
 ) -> np.ndarray:
     """The 160 packets of one frame, byte for byte (§9).
 
@@ -118,6 +118,8 @@ def encode_frame(
     raw19 : (51200,) integer, range in 1.5 mm units, 0 = no return, < 2¹⁹.
     flags13 : (51200,) integer, the word's low 13 bits (reflectivity in 7–0, flags in 12–8).
     t0_ns : device (PTP) time of packet 0, ns; packet ``seq`` is stamped ``t0 + seq·interval``.
+    status_words : the four words of bytes 1294–1301, (4,) or (160, 4); None: the A1 sample's
+        constants (§2.6 allows replaying a capture's or holding them constant).
 
     Returns
     -------
@@ -150,7 +152,11 @@ def encode_frame(
     out[:, 1290:1292] = ms.astype(">u2").view(np.uint8).reshape(-1, 2)
     out[:, 1292:1294] = us.astype(">u2").view(np.uint8).reshape(-1, 2)
     # 5. status words; 6. mode and type bytes.
-    out[:, 1294:1302] = np.array(STATUS_WORDS, ">u2").view(np.uint8)
+    status = np.asarray(STATUS_WORDS if status_words is None else status_words)
+    if status.shape not in ((4,), (PACKETS_PER_FRAME, 4)):
+        raise ValueError(f"status_words must have shape (4,) or ({PACKETS_PER_FRAME}, 4)")
+    words16 = np.ascontiguousarray(np.broadcast_to(status, (PACKETS_PER_FRAME, 4)), ">u2")
+    out[:, 1294:1302] = words16.view(np.uint8).reshape(PACKETS_PER_FRAME, 8)
     out[:, 1302] = MODE_BYTE_A1
     out[:, 1303] = TYPE_BYTE_A1
     return out

@@ -1,0 +1,163 @@
+"""The simulated camera against its physics: ideal Stokes, low-light noise, a moving polarizer."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import norm
+
+from sim.camera import CameraParams, CameraSim, field_angles
+from sim.scene import make_scene
+
+ANGLES = (0.0, 45.0, 90.0, 135.0)
+
+
+def _static(deg: float):
+    return [field_angles(lambda _t: deg, 0.0), field_angles(lambda _t: deg, 0.02)]
+
+
+def _stokes(imgs: dict[float, np.ndarray]) -> np.ndarray:
+    return np.stack([(imgs[0] + imgs[45] + imgs[90] + imgs[135]) / 2,
+                     imgs[0] - imgs[90], imgs[45] - imgs[135]])
+
+
+@pytest.fixture(scope="module")
+def glass_cart():
+    scene, _ = make_scene("glass-cart", seed=3)
+    return scene
+
+
+def test_noise_free_stokes_is_the_truth(glass_cart):
+    cam = CameraSim(glass_cart, seed=3)
+    ideal = {a: cam.frame_dn(_static(a), noise=False) for a in ANGLES}
+    S = _stokes(ideal)
+    truth = cam.truth_arrays()["stokes_dn"]
+    # float32 truth against float64 renders: 1e-6 of the brightest S0 is float32 rounding.
+    np.testing.assert_allclose(S, truth, rtol=0, atol=1e-6 * float(truth[0].max()))
+
+
+def test_high_light_stokes_from_noisy_exposures_within_1pct_of_s0(glass_cart):
+    # Fixed gain (AGC at 0 dB) and 0.6 lx: walls near 75 DN per analyzer image, far from the
+    # clips. 16 frames per angle, compared on 8 × 8 blocks; the remaining noise there is
+    # ≈0.1 DN against the 1 % of S0 (≈1.5 DN) the issue allows.
+    cam = CameraSim(glass_cart.with_lux(0.6), params=CameraParams(agc_db=0.0), seed=4)
+    black = cam.params.black_dn
+    mean = {}
+    for a in ANGLES:
+        frames = [cam.frame_dn(_static(a)).astype(np.float64) for _ in range(16)]
+        mean[a] = np.mean(frames, axis=0) - black
+    S = _stokes(mean)
+    truth = cam.truth_arrays()["stokes_dn"].astype(np.float64)
+    h, w = truth.shape[1:]
+
+    def blocks(a: np.ndarray) -> np.ndarray:
+        return a[: h // 8 * 8, : w // 8 * 8].reshape(h // 8, 8, w // 8, 8).mean(axis=(1, 3))
+
+    ideal = {a: cam.frame_dn(_static(a), noise=False) for a in ANGLES}
+    lo = np.minimum.reduce([blocks(v) for v in ideal.values()])
+    hi = np.maximum.reduce([blocks(v) for v in ideal.values()])
+    ok = (lo > 10) & (hi < 200)  # away from the decoder's black clip and the white clip
+    assert ok.mean() > 0.9
+    s0 = blocks(truth[0])[ok]
+    for k in range(3):
+        err = np.abs(blocks(S[k]) - blocks(truth[k]))[ok] / s0
+        assert err.max() < 0.01, f"S{k}: worst block off by {err.max():.2%} of S0"
+
+
+def test_low_light_noise_matches_the_model_clipping_included(glass_cart):
+    # 10⁻³ lx, AGC railed: ~1 e⁻ of signal against 12 e⁻ read noise, so a good share of the
+    # samples falls below the decoder's floor at Y = 1. The prediction: the luma low-pass
+    # shrinks white noise by Σw²; then Y is a rounded Gaussian clipped to [1, 254].
+    p = CameraParams()
+    cam = CameraSim(glass_cart, params=p, seed=5)
+    frames = np.stack([cam.frame_dn(_static(0.0)).astype(np.float64) for _ in range(32)])
+    var_meas = frames.var(axis=0, ddof=1)
+    g = p.gain_dn_per_e
+    lam = cam.expected_electrons(_static(0.0))
+    w2 = float(np.sum(p.luma_kernel() ** 2))
+    sigma = np.sqrt(w2 * g**2 * (lam + p.dark_e + p.read_e**2) + p.adc_sigma_dn**2)
+    mu = p.black_dn + cam.frame_dn(_static(0.0), noise=False)
+    wall = cam.object_id == cam.names.index("wall_front_left")
+    mu, sigma = mu[wall][::7], sigma[wall][::7]
+    k = np.arange(1, 255)[None, :].astype(np.float64)
+    upper = norm.cdf((k + 0.5 - mu[:, None]) / sigma[:, None])
+    lower = norm.cdf((k - 0.5 - mu[:, None]) / sigma[:, None])
+    lower[:, 0] = 0.0  # everything below 1.5 reads 1
+    upper[:, -1] = 1.0  # everything above 253.5 reads 254
+    pk = upper - lower
+    m1 = (pk * k).sum(axis=1)
+    var_pred = (pk * k**2).sum(axis=1) - m1**2
+    clip_share = norm.cdf((1.5 - mu) / sigma).mean()
+    assert clip_share > 0.05  # the clip is really exercised here
+    ratio = math.sqrt(var_meas[wall][::7].mean() / var_pred.mean())
+    assert abs(ratio - 1) < 0.10, f"measured/predicted noise {ratio:.3f}"
+    # The clip matters: leaving it out of the prediction moves it by ≈8 %, most of the margin.
+    assert math.sqrt((sigma**2).mean() / var_pred.mean()) > 1.05
+
+
+def test_moving_polarizer_during_an_exposure_changes_the_image(glass_cart):
+    cam = CameraSim(glass_cart.with_lux(0.05), seed=6)
+
+    def sweep(t: float) -> float:  # 0 → 45° at constant speed during field 1, then still
+        return 45.0 * min(max(t / 0.02, 0.0), 1.0)
+
+    moving = cam.make_frame(seq=0, t0_s=0.0, angle_at=sweep, host_t0_ns=0)
+    still = cam.make_frame(seq=1, t0_s=0.0, angle_at=lambda _t: 45.0, host_t0_ns=0)
+    assert moving.meta["moving"] and not still.meta["moving"]
+    assert moving.meta["fields"][0] == pytest.approx([0.0, 45.0])
+    fields = [field_angles(sweep, 0.0), field_angles(sweep, 0.02)]
+    e = cam.expected_electrons(fields)
+    # physics.md §5.3: a constant-speed sweep of width Δ centred at θc averages cos2θ to
+    # cos2θc·sinΔ/Δ; for 45° the modulation falls to 0.900 at the centre angle 22.5°.
+    sinc = math.sin(math.pi / 4) / (math.pi / 4)
+    c, s = math.cos(math.radians(45)) * sinc, math.sin(math.radians(45)) * sinc
+    want = cam.A[0] + cam.A[1] * c + cam.A[2] * s
+    # 32-sample midpoint rule: 1e-3 of the modulation, far below the 10 % the sweep removes.
+    np.testing.assert_allclose(e[0::2], want[0::2], atol=1e-3 * float(np.abs(cam.A[1:]).max()))
+    still_e = cam.expected_electrons(_static(45.0))
+    np.testing.assert_allclose(e[1::2], still_e[1::2], rtol=1e-9)
+    # And the delivered image differs where the scene is polarized (the floor, the bin).
+    pol = np.hypot(cam.A[1], cam.A[2]) > 0.05 * cam.A[0]
+    assert pol.sum() > 1000
+    diff = moving.image[0::2].astype(float) - still.image[0::2].astype(float)
+    assert abs(diff[pol[0::2]].mean()) > 0
+
+
+def test_pixel_rays_project_back_onto_their_pixels(glass_cart):
+    import cv2
+
+    cam = CameraSim(glass_cart, seed=0)
+    p = cam.params
+    d_cam, _ = cam.pixel_rays()
+    idx = np.arange(0, p.width * p.height, 37)
+    uv, _ = cv2.projectPoints(d_cam[idx], np.zeros(3), np.zeros(3), p.camera_matrix,
+                              np.asarray(p.dist))
+    want = np.stack([idx % p.width, idx // p.width], axis=1).astype(float)
+    # The iterative undistortion converges to 1e-10 in normalised units: < 1e-3 px.
+    np.testing.assert_allclose(uv.reshape(-1, 2), want, atol=1e-3)
+
+
+def test_pane_transmission_is_weakly_polarizing_at_near_normal_incidence(glass_cart):
+    cam = CameraSim(glass_cart, seed=0)
+    t = cam.truth_arrays()
+    through = (t["object_id"] == cam.names.index("pane"))
+    cart = t["object_id_behind"] == cam.names.index("cart")
+    open_scene, _ = make_scene("open-room", seed=3)
+    cam_open = CameraSim(open_scene, seed=0)
+    t_open = cam_open.truth_arrays()
+    cart_open = t_open["object_id"] == cam_open.names.index("cart")
+    both = cart & through & cart_open
+    assert both.sum() > 1000
+    # physics.md §6.2 check 2: a pane at < 15° adds DoP < 0.01 to what is seen through it
+    # (the same cart pixels with and without the pane).
+    added = np.abs(t["dop"][both] - t_open["dop"][both])
+    assert np.median(added) < 0.01
+    # Check 4: diffuse materials (albedo ≥ 0.3) at view angles < 60° stay at DoP ≤ 0.1.
+    wall = np.isin(t["object_id"], [cam.names.index(n) for n in cam.names if "wall" in n])
+    assert np.percentile(t["dop"][wall], 99) <= 0.1
+    # The cart is seen through the glass with its visible electrons only: dimmer than in the
+    # open room by about the NIR share (physics.md §3.4: ≈2.4×; here ρ differs per band).
+    ratio = np.median(t_open["stokes_dn"][0][both] / t["stokes_dn"][0][both])
+    assert 2.0 < ratio < 4.0

@@ -1,0 +1,79 @@
+"""The session folder: write → read round trips, sha256, atomic and incremental writes, schema."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from drivers.session import SCHEMA, SessionWriter, open_session, verify
+
+
+def test_round_trip_lists_every_file_with_its_sha256(tmp_path, rng):
+    img = rng.integers(0, 256, (12, 20), dtype=np.uint8)
+    mean = rng.normal(20.0, 3.0, (12, 20)).astype(np.float32)
+    xyz = rng.normal(0, 3, (50, 3)).astype(np.float32)
+    inten = rng.integers(0, 256, 50).astype(np.uint8)
+    with SessionWriter(tmp_path / "s") as w:
+        w.write_image("streams/camera/000000.png", img)
+        w.write_image("capture/I000.tiff", mean)
+        w.write_ply("capture/cloud.ply", xyz, inten)
+        w.write_json("truth.json", {"a": np.float64(1.5), "b": np.arange(3)})
+        w.write_npz("truth.npz", depth=mean)
+        w.append_jsonl("streams/polarizer.jsonl", {"t_ns": 1, "dir": "tx", "data": "HELLO\n"})
+        w.update(frames_per_angle=4, angles_reached_deg={"0": 0.01})
+    s = open_session(tmp_path / "s")
+    assert s.manifest["schema"] == SCHEMA
+    assert set(s.files) == {"streams/camera/000000.png", "capture/I000.tiff", "capture/cloud.ply",
+                            "truth.json", "truth.npz", "streams/polarizer.jsonl"}
+    assert verify(s) == []
+    np.testing.assert_array_equal(s.read_image("streams/camera/000000.png"), img)
+    back = s.read_image("capture/I000.tiff")
+    assert back.dtype == np.float32
+    np.testing.assert_array_equal(back, mean)
+    bx, bi = s.read_ply("capture/cloud.ply")
+    np.testing.assert_array_equal(bx, xyz)
+    np.testing.assert_array_equal(bi, inten)
+    assert s.read_json("truth.json") == {"a": 1.5, "b": [0, 1, 2]}
+    np.testing.assert_array_equal(s.read_npz("truth.npz")["depth"], mean)
+    assert s.manifest["frames_per_angle"] == 4
+    # No temporary file is left behind by the atomic writes.
+    assert not list((tmp_path / "s").rglob("*.tmp"))
+
+
+def test_a_changed_file_is_reported(tmp_path):
+    with SessionWriter(tmp_path / "s") as w:
+        w.write_json("truth.json", {"x": 1})
+    (tmp_path / "s" / "truth.json").write_text('{"x": 2}\n')
+    assert verify(open_session(tmp_path / "s")) == ["truth.json: sha256 differs from the manifest"]
+
+
+def test_session_readable_mid_capture_with_every_line_written(tmp_path):
+    # A crash: the writer is never closed. Every line appended so far is on disk and listed.
+    w = SessionWriter(tmp_path / "s")
+    for i in range(5):
+        w.append_line("streams/camera/index.csv", f"{i},{1000 + i}")
+    s = open_session(tmp_path / "s")
+    assert "streams/camera/index.csv" in s.files
+    lines = s.path("streams/camera/index.csv").read_text().splitlines()
+    assert lines == [f"{i},{1000 + i}" for i in range(5)]
+    w.close()
+    assert verify(open_session(tmp_path / "s")) == []
+
+
+def test_other_schema_is_refused_naming_its_version(tmp_path):
+    (tmp_path / "session.json").write_text(json.dumps({"schema": "polarfuse.session/0"}))
+    with pytest.raises(ValueError, match=r"'polarfuse.session/0' is not supported"):
+        open_session(tmp_path)
+
+
+def test_existing_session_is_not_overwritten_silently(tmp_path):
+    SessionWriter(tmp_path / "s").close()
+    with pytest.raises(ValueError, match="a session already exists"):
+        SessionWriter(tmp_path / "s")
+
+
+def test_paths_outside_the_session_are_refused(tmp_path):
+    with SessionWriter(tmp_path / "s") as w, pytest.raises(ValueError, match="inside the session"):
+        w.write_bytes("../escape.txt", b"x")
