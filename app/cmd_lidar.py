@@ -23,11 +23,14 @@ def _frame_range(text: str) -> slice:
     try:
         if ":" in text:
             a, b = text.split(":", 1)
-            return slice(int(a) if a else 0, int(b) if b else None)
-        n = int(text)
-        return slice(n, n + 1)
+            sel = slice(int(a) if a else 0, int(b) if b else None)
+        else:
+            sel = slice(int(text), int(text) + 1)
     except ValueError:
         raise argparse.ArgumentTypeError(f"--frames {text!r}: expected A:B, A:, :B or A") from None
+    if sel.start < 0 or (sel.stop is not None and sel.stop < 0):
+        raise argparse.ArgumentTypeError(f"--frames {text!r}: frame numbers count from 0")
+    return sel
 
 
 def _port(text: str) -> int:
@@ -171,12 +174,21 @@ def _export(args: argparse.Namespace) -> int:
         args.file, cal=cal, port=args.port, device_ip=args.device_ip,
         plus_correction=args.plus_correction,
     ) as src:  # fmt: skip
-        frames = list(src)
-    chosen = frames[sel]
+        # Keep only the frames asked for: a long recording does not fit in memory whole.
+        chosen: list = []
+        seen: int | None = 0
+        for f in src:
+            if sel.stop is not None and f.frame_id >= sel.stop:
+                seen = None  # stopped early: the total is not known
+                break
+            seen = f.frame_id + 1
+            if f.frame_id >= sel.start:
+                chosen.append(f)
     if not chosen:
+        has = "" if seen is None else f" (it has {seen})"
         raise UsageError(
             f"--frames {sel.start}:{'' if sel.stop is None else sel.stop} selects no frame "
-            f"of {args.file} (it has {len(frames)})"
+            f"of {args.file}{has}"
         )
     n = export_frames(chosen, out)
     payload = {"out": str(out), "frames": len(chosen), "points": n,
