@@ -102,7 +102,8 @@ def test_listen_counts_and_records(a1: Capture, tmp_path: Path, capsys) -> None:
 
     t = threading.Thread(target=send)
     t.start()
-    argv = ["lidar", "listen", "--host", "127.0.0.1", "--port", str(port), "--seconds", "3"]
+    # Long enough for a loaded machine to start the sender (a Python process) and send.
+    argv = ["lidar", "listen", "--host", "127.0.0.1", "--port", str(port), "--seconds", "5"]
     got = _json(capsys, [*argv, "--record", str(rec), "--json"])
     t.join()
     assert got["datagrams"] == 1600 and got["packets"]["received"] == 1600
