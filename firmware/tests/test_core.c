@@ -3,6 +3,7 @@
 #include <string.h>
 
 #include "host_io.h"
+#include "pf_core.h"
 #include "pf_fmt.h"
 #include "pf_host.h"
 #include "ptest.h"
@@ -438,7 +439,27 @@ static void test_crlf_and_case(void)
     CHECK(hio_line() == NULL); /* CR LF is one line end: no reply for an empty line */
 }
 
+static void test_lost_bytes_spoil_their_line(void)
+{
+    /* what a USB driver without flow control would do: bytes past a full ring are lost */
+    fresh();
+    for (int i = 0; i < 300; i++) {
+        pf_core_rx_byte('A');
+    }
+    hio_flush();
+    pf_host_step(hio_now_us); /* the main loop empties the ring */
+    pf_core_rx_byte('\n');
+    hio_send("@1 STATUS\n");
+    const char *l = hio_line();
+    CHECK_MSG(l && strcmp(l, "err:16 rx overflow") == 0, "got '%s'", l ? l : "(none)");
+    l = hio_line();
+    CHECK(l && strncmp(l, "ok@1 <", 6) == 0 && strcmp(hio_field(l, "flags"), "0x05") == 0);
+    l = ask("@2 STATUS\n", "ok@2"); /* reported once */
+    CHECK(l && strcmp(hio_field(l, "flags"), "0x01") == 0);
+}
+
 const ptest_case tests_core[] = {
+    {"lost_bytes_spoil_their_line", test_lost_bytes_spoil_their_line},
     {"line_length_limit_is_64", test_line_length_limit_is_64},
     {"full_tx_drops_frames_not_replies", test_full_tx_drops_frames_not_replies},
     {"crlf_and_case", test_crlf_and_case},
