@@ -458,7 +458,31 @@ static void test_lost_bytes_spoil_their_line(void)
     CHECK(l && strcmp(hio_field(l, "flags"), "0x01") == 0);
 }
 
+static void test_dtr_edges(void)
+{
+    /* the chip HAL reports DTR through pf_core_host_open; its logic is the core's */
+    fresh();
+    ask("STREAM 20\n", "ok");
+    hio_flush();
+    pf_core_host_open(1);
+    hio_run_us(1000);
+    CHECK(hio_wait("POLCTL ", 0) != NULL); /* the port was opened: banner */
+    pf_core_host_open(1);
+    hio_flush();
+    hio_run_us(1000);
+    const char *l;
+    while ((l = hio_line()) != NULL) {
+        CHECK(strncmp(l, "POLCTL", 6) != 0); /* no edge, no banner */
+    }
+    pf_core_host_open(0);
+    hio_run_us(1000);
+    hio_flush();
+    hio_run_us(500000);
+    CHECK(hio_line() == NULL); /* closed: streaming stopped */
+}
+
 const ptest_case tests_core[] = {
+    {"dtr_edges", test_dtr_edges},
     {"lost_bytes_spoil_their_line", test_lost_bytes_spoil_their_line},
     {"line_length_limit_is_64", test_line_length_limit_is_64},
     {"full_tx_drops_frames_not_replies", test_full_tx_drops_frames_not_replies},
