@@ -57,7 +57,7 @@ def test_faults_are_counted_exactly_and_good_points_unchanged(capture: Capture, 
         if i in drops:
             continue
         arrivals.append(clean[i])
-    # Duplicates arrive 1–10 places after their original.
+    # Repeats arrive 1–10 places after their original.
     for i in sorted(dups, reverse=True):
         pos = next(p for p, a in enumerate(arrivals) if a is clean[i])
         arrivals.insert(pos + 1 + int(rng.integers(0, 10)), clean[i])
