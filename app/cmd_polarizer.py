@@ -62,6 +62,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--link", default=None, metavar="PATH",
                    help="a stable symlink to the pty, surviving unplug and reset")
     p.add_argument("--seed", type=int, default=0, help="chip UID and rest position (default 0)")
+    p.add_argument("--rest-deg", type=float, default=None, metavar="DEG",
+                   help="where the shaft rests at power-on, degrees from the index "
+                   "(default: drawn from --seed)")
     p.set_defaults(func=_serve)
 
 
@@ -104,9 +107,12 @@ def _move(args: argparse.Namespace) -> int:
 def _serve(args: argparse.Namespace) -> int:
     """Serve until SIGTERM or SIGINT; SIGUSR1 unplugs (0.2 s), SIGUSR2 resets the MCU."""
     from sim.controller import PtyController, VirtualController
+    from sim.shaft import DEG_PER_USTEP
 
+    rest = None if args.rest_deg is None else round(args.rest_deg / DEG_PER_USTEP)
     vc = VirtualController(
-        zero_offset_deg=args.zero_offset, handedness=args.handedness, seed=args.seed
+        zero_offset_deg=args.zero_offset, handedness=args.handedness, seed=args.seed,
+        rest_usteps=rest,
     )
     server = PtyController(vc, args.link)
     done = threading.Event()

@@ -37,6 +37,7 @@ from drivers.polarizer_protocol import (
     PROTOCOL_VERSION,
     USB_PID,
     USB_VID,
+    USTEPS_PER_REV,
     Banner,
     ErrorCode,
     Event,
@@ -46,6 +47,7 @@ from drivers.polarizer_protocol import (
     format_angle,
     format_command,
     load_errors,
+    move_duration_s,
     parse_line,
 )
 from drivers.types import AngleReport
@@ -208,6 +210,7 @@ class Polarizer:
         self._banners: list[Banner] = []
         self.identity: Identity | None = None
         self.last_status: Status | None = None
+        self.last_settings: dict[str, float] = {}
         self.reset_seen = False
         self._reports: collections.deque[AngleReport] = collections.deque(maxlen=1024)
         self._angle_callbacks: list[Callable[[AngleReport], None]] = []
@@ -300,6 +303,7 @@ class Polarizer:
             log.warning("%s: device reset since last seen (boot %d -> %d)", self.port,
                         previous.boot_count if previous else -1, banner.boot_count)
         self.status()
+        self.last_settings = self.settings()
         return self.identity
 
     def reconnect(self, link: PolarizerLink | None = None, *, timeout_s: float = 5.0) -> Identity:
@@ -402,13 +406,22 @@ class Polarizer:
             with self._cv:
                 self._move = previous if previous is not None and not previous.done else None
             raise
-        if reply.fields.get("dup") == "1" and previous is not None and not previous.done:
-            with self._cv:  # the device kept the running move: so does the driver
-                self._move = previous
-            return previous
+        if reply.fields.get("dup") == "1":
+            if previous is not None and not previous.done:
+                with self._cv:  # the device kept the running move: so does the driver
+                    self._move = previous
+                return previous
+            # The first reply was lost and this is its retry: the move's length is unknown
+            # here, but none is longer than half a turn (the device takes the shorter way).
+            handle.planned_us = round(self._move_duration_s(USTEPS_PER_REV // 2) * 1e6)
+            return handle
         handle.steps = int(reply.fields.get("steps", "0"))
         handle.planned_us = int(reply.fields.get("us", "0"))
         return handle
+
+    def _move_duration_s(self, distance_usteps: int) -> float:
+        s = self.last_settings or self.settings()
+        return move_duration_s(distance_usteps, vmax=s["vmax"], amax=s["amax"])
 
     def move_to(self, deg: float, *, timeout_s: float | None = None) -> float:
         """Move to ``deg`` in [0, 360) and return the angle reached (the device's calibrated
@@ -456,7 +469,9 @@ class Polarizer:
         if key not in ("vmax", "amax", "vhome", "zero"):
             raise ValueError(f"key: {key!r} is not one of vmax, amax, vhome, zero")
         text = f"{value:.3f}" if key == "zero" else str(int(value))
-        return float(self._command(f"SET {key} {text}").fields[key])
+        now = float(self._command(f"SET {key} {text}").fields[key])
+        self.last_settings[key] = now
+        return now
 
     def calibration(self) -> dict[float, float]:
         """``GET CAL``: the correction table, target degrees → correction degrees."""

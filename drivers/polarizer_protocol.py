@@ -78,6 +78,20 @@ def format_angle(deg: float, *, name: str = "deg") -> str:
     return f"{mdeg // 1000}.{mdeg % 1000:03d}"
 
 
+def move_duration_s(distance_usteps: int, *, vmax: float, amax: float) -> float:
+    """How long a move of ``distance_usteps`` takes by the trapezoid of PROTOCOL.md §5, seconds.
+
+    vmax : cruise speed, µsteps/s; amax : acceleration and deceleration, µsteps/s².
+    A move that cannot reach ``vmax`` is a triangle: T = 2·√(D/A); else T = D/V + V/A.
+    """
+    if not (vmax > 0 and amax > 0):
+        raise ValueError(f"vmax, amax: {vmax!r}, {amax!r} must be > 0")
+    d = abs(distance_usteps)
+    if d * amax >= vmax * vmax:
+        return d / vmax + vmax / amax
+    return 2.0 * math.sqrt(d / amax)
+
+
 def checksum(body: bytes) -> int:
     """XOR of every byte (the ``*HH`` suffix)."""
     value = 0

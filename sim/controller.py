@@ -15,6 +15,7 @@ Three layers, each usable on its own:
 from __future__ import annotations
 
 import logging
+import math
 from typing import overload
 
 import numpy as np
@@ -26,7 +27,7 @@ from sim.shaft import Shaft, ShaftParams
 log = logging.getLogger(__name__)
 
 USTEPS_PER_REV = 12_800  # 200 full steps × 64 microsteps
-_MAX_STEP_S = 1e-3  # longest single MCU step: its main loop runs at least once a millisecond
+_MAX_STEP_US = 1000  # longest single MCU step: its main loop runs at least once a millisecond
 _TIME_SLACK_S = 1e-9  # float rounding allowed when asking about "now"
 
 
@@ -63,21 +64,23 @@ class VirtualController:
         self.uid_seed = int(rng.integers(1, 2**32))
         self.boot_count = int(boot_count)
         # At power-on the mount rests wherever it was left: anywhere on the circle.
-        drawn = int(rng.integers(0, USTEPS_PER_REV))
-        self.shaft = Shaft(params, start_usteps=drawn if rest_usteps is None else rest_usteps)
-        self.now_s = 0.0
+        rest = int(rng.integers(0, USTEPS_PER_REV)) if rest_usteps is None else int(rest_usteps)
+        # Counted in (−1 rev, 0]: homing searches in +, so the index it finds is shaft 0 and the
+        # true angle after homing reads near the reported one rather than a turn away.
+        self.shaft = Shaft(params, start_usteps=-((-rest) % USTEPS_PER_REV))
+        self._now_us = 0  # the bench clock is kept in whole µs, the core's resolution
         self._core = FirmwareCore()
         self._out: list[bytes] = []
-        self._boot_s = 0.0
         self._home_at: int | None = None
+        self._emitted_base = self._core.position_usteps()
         self._power_on()
 
     def _power_on(self) -> None:
+        # The core's clock is the caller's (bench µs); the device clock restarts at 0 with the
+        # first step after init.
         self._core.init(self.uid_seed, self.boot_count)
-        self._boot_s = self.now_s
-        self._home_at = None
         self._sync_home_sensor()
-        self._core.step(0)
+        self._core.step(self._now_us)
         self._collect()
 
     def _sync_home_sensor(self) -> None:
@@ -91,7 +94,7 @@ class VirtualController:
     def _collect(self) -> None:
         t_us, direction = self._core.step_log()
         if t_us.size:
-            self.shaft.add_steps(self._boot_s + t_us.astype(float) * 1e-6, direction)
+            self.shaft.add_steps(t_us.astype(float) * 1e-6, direction)
             self._sync_home_sensor()
         data = self._core.tx()
         if data:
@@ -105,11 +108,20 @@ class VirtualController:
         """Run the MCU and the shaft up to bench time ``t_s`` (seconds; never backwards)."""
         if t_s < self.now_s - _TIME_SLACK_S:
             raise ValueError(f"t_s: {t_s!r} is before the bench time reached ({self.now_s!r})")
-        n = max(1, int(np.ceil((t_s - self.now_s) / _MAX_STEP_S)))
-        for t in np.linspace(self.now_s, t_s, n + 1)[1:]:
-            self._core.step(round((t - self._boot_s) * 1e6))
+        self.advance_us(round(t_s * 1e6))
+
+    def advance_us(self, t_us: int) -> None:
+        """``advance`` on the bench clock in whole microseconds."""
+        end_us = max(self._now_us, int(t_us))
+        while self._now_us < end_us:
+            self._now_us = min(end_us, self._now_us + _MAX_STEP_US)
+            self._core.step(self._now_us)
             self._collect()
-        self.now_s = max(self.now_s, float(t_s))
+
+    @property
+    def now_s(self) -> float:
+        """Bench time reached so far, seconds (a whole number of µs)."""
+        return self._now_us * 1e-6
 
     def read(self) -> bytes:
         """Device → host bytes produced so far and not read yet."""
@@ -130,7 +142,9 @@ class VirtualController:
     def true_angle_deg(self, t_s: float | np.ndarray) -> float | np.ndarray:
         """The shaft's TRUE optical angle at past bench time(s) ``t_s`` ≤ ``now_s``, degrees.
 
-        With the zero offset, handedness, static errors and ringing of physics.md §5; not wrapped.
+        With the zero offset, handedness, static errors and ringing of physics.md §5. The angle is
+        continuous, not wrapped (a move from 0° to 315° the short way reads −45°): compare it
+        modulo 360°, or 180° for the film's axis.
         """
         t = np.asarray(t_s, dtype=float)
         if t.size and float(t.max()) > self.now_s + _TIME_SLACK_S:
@@ -138,9 +152,9 @@ class VirtualController:
         angle = self.shaft.true_angle_deg(t)
         return float(angle) if np.ndim(t_s) == 0 else angle
 
-    def reported_angle_deg(self) -> float:
-        """The angle the MCU's step count stands for now (no calibration applied), degrees."""
-        return self._core.position_usteps() * 360.0 / USTEPS_PER_REV
+    def emitted_usteps(self) -> int:
+        """Step pulses the MCU has emitted since the simulation began, signed."""
+        return self._core.position_usteps() - self._emitted_base
 
     def reset(self) -> None:
         """MCU reset (watchdog, brown-out, reset button): position unknown, homed=0.
@@ -181,14 +195,18 @@ class VirtualLink:
     def read(self, timeout_s: float) -> bytes:
         self._check()
         vc = self.controller
-        deadline = vc.now_s + max(0.0, timeout_s)
-        while not vc.pending() and vc.now_s < deadline:
-            vc.advance(min(deadline, vc.now_s + self.poll_s))
+        # At least 1 µs for any positive timeout, so a caller waiting out a remainder finer
+        # than the clock's resolution still sees time pass.
+        deadline_us = vc._now_us + (math.ceil(timeout_s * 1e6) if timeout_s > 0 else 0)
+        poll_us = max(1, round(self.poll_s * 1e6))
+        while not vc.pending() and vc._now_us < deadline_us:
+            vc.advance_us(min(deadline_us, vc._now_us + poll_us))
         return vc.read()
 
     def sleep(self, dt_s: float) -> None:
         """Let ``dt_s`` of bench time pass (what ``time.sleep`` is on a real link)."""
-        self.controller.advance(self.controller.now_s + max(0.0, dt_s))
+        vc = self.controller
+        vc.advance_us(vc._now_us + (math.ceil(dt_s * 1e6) if dt_s > 0 else 0))
 
     def monotonic_s(self) -> float:
         """The link's clock: bench seconds."""

@@ -166,6 +166,10 @@ class Shaft:
                 lost[2 * w :] |= np.isfinite(v_dps[w:]) & (a_dps2 > self.params.max_accel_dps2)
         return lost[n_old:]
 
+    def steps(self) -> tuple[np.ndarray, np.ndarray]:
+        """The steps the rotor followed: (t_s float (N,), seconds; direction int8 (N,), ±1)."""
+        return self._t_s.copy(), self._dir.copy()
+
     def count_usteps(self, t_s: np.ndarray | float) -> np.ndarray:
         """The rotor's step count at bench time(s) ``t_s``: int64 array of the same shape."""
         t = np.asarray(t_s, dtype=float)
