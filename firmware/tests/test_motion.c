@@ -152,6 +152,21 @@ static void test_angle_conversions(void)
     }
 }
 
+static void test_every_microstep_is_a_move_target(void)
+{
+    /* three decimals are finer than a microstep: MOVE round(N × 28.125 mdeg) reaches step N, so a
+     * calibration sweep needs no raw-step command */
+    pf_settings s;
+    pf_settings_defaults(&s);
+    for (int32_t n = 0; n < PF_USTEPS_PER_REV; n++) {
+        int32_t mdeg = (int32_t)((n * 225 + 4) / 8);
+        if (mdeg >= PF_MDEG_PER_REV) {
+            continue;
+        }
+        CHECK_MSG(pf_target_usteps(&s, mdeg) == n, "step %d via %d mdeg", n, mdeg);
+    }
+}
+
 static void test_cal_interpolation(void)
 {
     pf_settings s;
@@ -187,6 +202,7 @@ const ptest_case tests_motion[] = {
     {"profile_matches_closed_form", test_profile_matches_closed_form},
     {"default_move_time", test_default_move_time},
     {"angle_conversions", test_angle_conversions},
+    {"every_microstep_is_a_move_target", test_every_microstep_is_a_move_target},
     {"cal_interpolation", test_cal_interpolation},
     {"crc32_known_value", test_crc32_known_value},
     {NULL, NULL},
