@@ -21,7 +21,9 @@ void pf_host_init(uint32_t uid_seed, uint32_t boot_count);
 void pf_host_rx(const uint8_t *data, size_t len);
 /* Advance the MCU to now_us: run the step-timer ISR for every step due up to now, then the main
  * loop once. now_us is on the caller's clock and must not go backwards; the device clock (t=)
- * starts at 0 on the first call after pf_host_init. */
+ * starts at 0 on the first call after pf_host_init. Steps keep their exact times however far
+ * apart the calls are, but main-loop work (a line received, the next homing phase, a frame) waits
+ * for the next call: call at least every millisecond to match the chip's main-loop latency. */
 void pf_host_step(uint64_t now_us);
 /* Drain bytes the device sent (USB IN); returns how many. */
 size_t pf_host_tx(uint8_t *buf, size_t cap);
