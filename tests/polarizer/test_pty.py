@@ -1,0 +1,87 @@
+"""The driver over a real pty against the simulated controller in real time: unplug and reset.
+
+The pty server is what ``polarfuse sim controller`` runs; the driver opens it with pyserial, as it
+opens the CDC port of the real board.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from drivers.errors import LinkLost
+from drivers.polarizer import Polarizer, Status
+from sim.controller import PtyController, VirtualController
+from tests.polarizer.conftest import NEAR_INDEX_USTEPS
+
+
+@pytest.fixture
+def served(tmp_path: Path) -> Iterator[tuple[VirtualController, PtyController]]:
+    vc = VirtualController(seed=5, rest_usteps=NEAR_INDEX_USTEPS)
+    server = PtyController(vc, tmp_path / "ttyPOL")
+    server.start()
+    yield vc, server
+    server.stop()
+    vc.close()
+
+
+def wait_idle(pol: Polarizer, *, timeout_s: float = 5.0) -> Status:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        status = pol.status()
+        if not status.moving or time.monotonic() > deadline:
+            return status
+        time.sleep(0.05)
+
+
+def test_unplug_mid_move_then_reconnect_reads_the_position_back(served):
+    vc, server = served
+    pol = Polarizer.open(server.path)
+    try:
+        pol.home(timeout_s=5.0)
+        handle = pol.start_move(90.0)
+        time.sleep(0.3)
+        server.unplug(replug_after_s=0.3)
+        with pytest.raises(LinkLost, match=str(server.path)):
+            handle.wait(timeout_s=3.0)
+        with pytest.raises(LinkLost, match=str(server.path)):
+            pol.status()
+        pol.reconnect(timeout_s=3.0)
+        assert not pol.reset_seen  # same boot, later uptime: only the cable went
+        status = wait_idle(pol)
+        # The MCU finished the move while unplugged; the driver learns it from the device.
+        assert status.homed and not status.moving and status.deg == 90.0
+        with server._lock:  # the serving thread advances the shaft
+            shaft_usteps = vc.shaft.position_usteps
+        assert status.pos_usteps == shaft_usteps == 3200
+        assert pol.move_to(45.0) == 45.0
+        assert server.unplugs == 1
+    finally:
+        pol.close()
+
+
+def test_mcu_reset_mid_move_is_an_error_then_unhomed_until_homed(served):
+    vc, server = served
+    pol = Polarizer.open(server.path)
+    try:
+        pol.home(timeout_s=5.0)
+        boot = pol.identity.boot_count
+        handle = pol.start_move(90.0)
+        time.sleep(0.3)
+        server.reset(replug_after_s=0.3)
+        with pytest.raises(LinkLost):  # the link drop, or the reset banner if it came first
+            handle.wait(timeout_s=3.0)
+        pol.reconnect(timeout_s=3.0)
+        assert pol.reset_seen and pol.identity.boot_count == boot + 1
+        status = pol.status()
+        assert not status.homed and status.deg is None and not status.moving
+        assert pol.status().as_dict() == {"deg": None, "moving": False, "homed": False,
+                                          "error": None}
+        pol.set_setting("vhome", 6400)  # the search goes most of a turn: at 180 °/s, not 45
+        pol.home(timeout_s=10.0)
+        assert pol.status().homed
+    finally:
+        pol.close()
