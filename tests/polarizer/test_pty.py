@@ -64,7 +64,7 @@ def test_unplug_mid_move_then_reconnect_reads_the_position_back(served):
 
 
 def test_mcu_reset_mid_move_is_an_error_then_unhomed_until_homed(served):
-    vc, server = served
+    _, server = served
     pol = Polarizer.open(server.path)
     try:
         pol.home(timeout_s=5.0)
