@@ -10,7 +10,8 @@ Physics from ``../shared/specs/physics.md`` §3–4, defaults from its §4.7:
 * Glass (§3.3–3.4, the ``lidar_opaque`` pane). Within θ_c = 1.5° of the pane normal the echo is
   specular and saturates (reflectivity 255, −3 cm bias); elsewhere the pane returns weakly
   (ρ_d = 0.01). The echo from behind it carries T_905² = 9×10⁻⁴ and, in first-return mode, only
-  counts when the pane itself was not detected.
+  counts when the pane itself was not detected. A fire's echoes share one detection draw (its
+  pulse energy and receiver state), so an echo weaker than a missed one is missed too.
 * Reflectivity byte (§4.5): x = k_r·T²·ρ·cos θ·O(R)·(1 + 0.03ε₁) + 0.4ε₂, 0 below 2, else
   clip(round(x), 1, 255); retro-reflectors and the specular patch read ≥ 135.
 * Range (§4.3–4.4): walk Δr = −1.0 cm·log10((I + 1)/11), −3 cm more when saturated, then noise
@@ -181,10 +182,13 @@ class LidarSim:
         n = N_SLOTS
         pd1 = detection_probability(self.q1, q50=p.q50, w=p.w)
         pd1 = np.where(self.specular & (self.q1 > 0), 1.0, pd1)  # saturating echo (§3.2 item 1)
-        det1 = rng.random(n) < pd1
+        # One detection draw per fire: the echoes of one fire share its pulse energy and the
+        # receiver's state, so a weaker echo is not detected where a stronger one was missed.
+        u = rng.random(n)
+        det1 = u < pd1
         # First-return mode: the transmitted echo counts only where the pane went undetected.
         pd2 = detection_probability(self.q2, q50=p.q50, w=p.w)
-        det2 = self.on_pane & ~det1 & (rng.random(n) < pd2)
+        det2 = self.on_pane & ~det1 & (u < pd2)
         use2 = det2
         ret = det1 | det2
         R = np.where(use2, self.range2, self.range1)

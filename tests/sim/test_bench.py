@@ -1,0 +1,217 @@
+"""The bench end to end: a full-size rendered session, its LiDAR behind the glass, the commands,
+and the devices served on their wires."""
+
+from __future__ import annotations
+
+import ast
+import itertools
+import json
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from drivers.session import open_session, verify
+from sim.bench import Bench, Devices, render_session
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def glass_session(tmp_path_factory, shared_data):
+    out = tmp_path_factory.mktemp("render") / "glass"
+    summary = render_session(out, scene="glass-cart", seed=11, frames_per_angle=4,
+                             cal=shared_data / "ml30s" / "ML30S_A1_Default.cal")
+    return out, summary
+
+
+def _lidar_frames(session_dir: Path):
+    from drivers.ml30s import open_source
+
+    with open_source(session_dir / "streams" / "lidar.pcap",
+                     cal=session_dir / "streams" / "lidar.cal") as src:
+        return list(src)
+
+
+def test_render_writes_the_session_contract(glass_session, shared_data):
+    out, summary = glass_session
+    s = open_session(out)
+    assert verify(s) == []
+    truth = s.read_json("truth.json")
+    K = np.asarray(truth["intrinsics"]["K"])
+    assert K.shape == (3, 3) and truth["intrinsics"]["size"] == [720, 576]
+    assert len(truth["intrinsics"]["dist"]) == 5
+    R = np.asarray(truth["extrinsics"]["R"])
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    assert len(truth["extrinsics"]["t"]) == 3
+    corners = np.asarray(truth["glass"]["corners_lidar"])
+    normal = np.asarray(truth["glass"]["normal_lidar"])
+    assert corners.shape == (4, 3)
+    # Counter-clockwise as seen from the sensors ⇔ the right-hand normal points back at them.
+    n_ccw = np.cross(corners[1] - corners[0], corners[2] - corners[1])
+    np.testing.assert_allclose(n_ccw / np.linalg.norm(n_ccw), normal, atol=1e-12)
+    assert normal @ (np.zeros(3) - corners.mean(axis=0)) > 0
+    (cart,) = [t for t in truth["targets"] if t["name"] == "cart"]
+    assert cart["range_m"] == pytest.approx(np.linalg.norm(cart["center_lidar"]))
+    assert len(cart["size_m"]) == 3
+    assert set(truth["polarization"]) >= {"convention", "zero_offset_deg", "handedness"}
+    for a in ("000", "045", "090", "135"):
+        img = s.read_image(f"capture/I{a}.tiff")
+        assert img.dtype == np.float32 and img.shape == (576, 720)
+    m = s.manifest
+    assert set(m["angles_reached_deg"]) == {"0", "45", "90", "135"}
+    assert m["frames_per_angle"] == 4 and m["black_level_dn"] == 16
+    assert s.path("streams/lidar.cal").read_bytes() == (
+        shared_data / "ml30s" / "ML30S_A1_Default.cal").read_bytes()
+    # The byte log has both directions, in the ByteLog format.
+    recs = [json.loads(line) for line in s.path("streams/polarizer.jsonl").read_text().splitlines()]
+    assert {r["dir"] for r in recs} == {"tx", "rx"}
+    assert any("MOVE" in r["data"] for r in recs if r["dir"] == "tx")
+    rows = s.camera_index()
+    pngs = sorted(p.name for p in s.path("streams/camera").glob("*.png"))
+    assert [r["file"] for r in rows] == pngs == [f"{int(r['seq']):06d}.png" for r in rows]
+    t_ns = np.array([int(r["t_ns"]) for r in rows])
+    np.testing.assert_array_equal(np.diff(t_ns), 40_000_000)  # 25 frames/s on the bench clock
+    # Moves happened during the stream: the index marks those frames, none of them was kept.
+    moving = {int(r["seq"]) for r in rows if r["moving"] == "1"}
+    assert len(moving) >= 10
+    kept = {q for seqs in m["frames_kept"].values() for q in seqs}
+    assert len(kept) == 16 and not kept & moving
+    arrays = s.read_npz("truth.npz")
+    assert arrays["stokes_dn"].shape == (3, 576, 720)
+    assert arrays["depth_m"].shape == arrays["object_id"].shape == (576, 720)
+    assert summary["lidar_frames"] >= 10
+
+
+def test_no_lidar_return_from_behind_the_pane(glass_session):
+    out, _ = glass_session
+    truth = open_session(out).read_json("truth.json")
+    c = np.asarray(truth["glass"]["corners_lidar"])
+    n = np.asarray(truth["glass"]["normal_lidar"])
+    right = (c[1] - c[0]) / np.linalg.norm(c[1] - c[0])
+    up = (c[3] - c[0]) / np.linalg.norm(c[3] - c[0])
+    w, h = np.linalg.norm(c[1] - c[0]), np.linalg.norm(c[3] - c[0])
+    frames = _lidar_frames(out)
+    assert len(frames) >= 10
+    for fr in frames:
+        u = fr.xyz[fr.valid].astype(np.float64)
+        d = fr.distance[fr.valid].astype(np.float64)
+        u = u / d[:, None]
+        s = (c[0] @ n) / (u @ n)  # range to the pane's plane along each ray
+        p = u * s[:, None] - c[0]
+        a, b = p @ right, p @ up
+        margin = 0.02  # rays within 2 cm of the pane's edge are not judged
+        inside = (s > 0) & (a > margin) & (a < w - margin) & (b > margin) & (b < h - margin)
+        # From behind the pane: further than its plane by 0.5 m. Nothing stands closer than
+        # 1.1 m behind it (the cart), and the pane's own weak returns (σ_R ≈ 0.9 cm at I = 0,
+        # a 12 % Laplace tail of scale 1.4 cm, +1 cm walk) reach 0.5 m with odds of ~e⁻³⁵.
+        behind = inside & (d > s + 0.5)
+        assert behind.sum() == 0, f"frame {fr.frame_id}: {behind.sum()} returns behind the pane"
+        on_pane = inside & (np.abs(d - s) < 0.5)
+        assert on_pane.sum() > 1000  # the pane's own returns are there (≈1800 rays)
+
+
+def test_cli_render_open_room_returns_the_cart(tmp_path, capsys, shared_data):
+    out = tmp_path / "open"
+    rc = main(["sim", "render", "--scene", "open-room", "--out", str(out), "--seed", "2",
+               "--frames-per-angle", "1", "--json",
+               "--cal", str(shared_data / "ml30s" / "ML30S_A1_Default.cal")])
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["scene"] == "open-room" and summary["camera_frames"] > 4
+    truth = open_session(out).read_json("truth.json")
+    assert truth["glass"] is None
+    (cart,) = [t for t in truth["targets"] if t["name"] == "cart"]
+    lo = np.asarray(cart["center_lidar"]) - np.asarray(cart["size_m"]) / 2 - 0.05
+    hi = np.asarray(cart["center_lidar"]) + np.asarray(cart["size_m"]) / 2 + 0.05
+    for fr in _lidar_frames(out):
+        xyz = fr.xyz[fr.valid]
+        on_cart = np.all((xyz > lo) & (xyz < hi), axis=1)
+        assert on_cart.sum() > 300  # its front face through the opening: ≈640 fires
+
+
+def test_cli_errors_are_one_line_exit_2(tmp_path, capsys):
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "session.json").write_text("{}")
+    rc = main(["sim", "render", "--out", str(tmp_path / "s"), "--frames-per-angle", "1"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "session.json" in err[0]
+    with pytest.raises(SystemExit) as exc:
+        main(["sim", "render", "--scene", "no-such-scene", "--out", str(tmp_path / "x")])
+    assert exc.value.code == 2
+    assert "unknown scene 'no-such-scene'" in capsys.readouterr().err
+    rc = main(["sim", "render", "--scene", str(tmp_path / "bad.json"), "--out",
+               str(tmp_path / "y")])
+    assert rc == 2 and "bad.json" in capsys.readouterr().err
+
+
+def test_serve_puts_the_devices_on_their_wires(shared_data):
+    from drivers.camera import open_camera
+    from drivers.polarizer import Polarizer
+
+    dev = Devices.build("glass-cart", seed=4, cal=shared_data / "ml30s" / "ML30S_A1_Default.cal")
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(2.0)
+    with Bench(dev, lidar_dest=rx.getsockname()) as bench:
+        line = bench.start()
+        assert line["lidar"] == {"host": "127.0.0.1", "port": rx.getsockname()[1]}
+        # Read the packets at once: a loopback socket buffer holds only ~100 datagrams.
+        packets = [rx.recv(2048) for _ in range(320)]
+        assert {len(p) for p in packets} == {1304}
+        seq = [((p[2] & 0x0F) << 8) | p[3] for p in packets]
+        # In order, none lost: consecutive within a frame, wrapping from 159 to 0.
+        assert all((b - a) % 160 == 1 for a, b in itertools.pairwise(seq))
+        with open_camera(line["camera"]) as cam:
+            frames = [cam.read() for _ in range(3)]
+            assert [f.image.shape for f in frames] == [(576, 720)] * 3
+            seqs = [f.seq for f in frames]
+            assert seqs == sorted(seqs) and frames[-1].t_ns > frames[0].t_ns
+            pol = Polarizer.open(line["polarizer"])
+            try:
+                pol.home()
+                reached = pol.move_to(45.0)
+            finally:
+                pol.close()
+            assert reached == pytest.approx(45.0, abs=0.05)
+            # The camera integrates the shaft's true angle: θ0 + 45° once the move is done.
+            # Frames still queued from before the move are skipped by their host time.
+            t_done = time.time_ns() + 100_000_000
+            for _ in range(60):
+                f = cam.read()
+                if f.t_ns > t_done:
+                    break
+            assert not f.meta["moving"]
+            want = dev.zero_offset_deg + 45.0
+            assert f.meta["angle_start_deg"] % 360 == pytest.approx(want % 360, abs=0.2)
+    rx.close()
+
+
+def test_sim_serve_command_prints_its_connection_line():
+    proc = subprocess.run(
+        [sys.executable, "-m", "app.cli", "sim", "serve", "--duration", "1.5"],
+        cwd=REPO, capture_output=True, text=True, timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr
+    line = json.loads(proc.stdout.splitlines()[0])
+    assert set(line) == {"polarizer", "lidar", "camera"}
+    assert line["camera"].startswith("tcp://127.0.0.1:")
+    assert set(line["lidar"]) == {"host", "port"}
+
+
+def test_sim_never_imports_fusion_or_app():
+    for path in (REPO / "sim").glob("*.py"):
+        tree = ast.parse(path.read_text(), filename=str(path))
+        for node in ast.walk(tree):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module]
+            for name in names:
+                assert name.split(".")[0] not in ("fusion", "app"), f"{path.name} imports {name}"
