@@ -28,6 +28,7 @@ log = logging.getLogger(__name__)
 
 USTEPS_PER_REV = 12_800  # 200 full steps × 64 microsteps
 _MAX_STEP_US = 1000  # longest single MCU step: its main loop runs at least once a millisecond
+_FEED_EVERY_US = 500_000  # bench time between step-log drains into the shaft
 _TIME_SLACK_S = 1e-9  # float rounding allowed when asking about "now"
 
 
@@ -67,11 +68,12 @@ class VirtualController:
         rest = int(rng.integers(0, USTEPS_PER_REV)) if rest_usteps is None else int(rest_usteps)
         # Counted in (−1 rev, 0]: homing searches in +, so the index it finds is shaft 0 and the
         # true angle after homing reads near the reported one rather than a turn away.
-        self.shaft = Shaft(params, start_usteps=-((-rest) % USTEPS_PER_REV))
+        self._shaft = Shaft(params, start_usteps=-((-rest) % USTEPS_PER_REV))
         self._now_us = 0  # the bench clock is kept in whole µs, the core's resolution
         self._core = FirmwareCore()
         self._out: list[bytes] = []
         self._home_at: int | None = None
+        self._fed_at_us = 0
         self._emitted_base = self._core.position_usteps()
         self._power_on()
 
@@ -86,19 +88,36 @@ class VirtualController:
     def _sync_home_sensor(self) -> None:
         # The flag is on the mount (shaft 0); in the MCU's count it sits where the count would read
         # at shaft 0, which moves if the shaft lost steps.
-        offset = self.shaft.position_usteps - self._core.position_usteps()
+        offset = self._shaft.position_usteps - self._core.position_usteps()
         if offset != self._home_at:
             self._core.set_home_sensor_usteps(-offset)
             self._home_at = offset
 
     def _collect(self) -> None:
-        t_us, direction = self._core.step_log()
-        if t_us.size:
-            self.shaft.add_steps(t_us.astype(float) * 1e-6, direction)
-            self._sync_home_sensor()
         data = self._core.tx()
         if data:
             self._out.append(data)
+        if self._now_us - self._fed_at_us >= _FEED_EVERY_US:
+            self._feed_shaft()
+
+    def _feed_shaft(self) -> None:
+        # Steps go to the shaft in batches (numpy per call costs more than the core's ms step);
+        # the core's step log keeps 65 536 steps, over 3 s at the fastest vmax.
+        self._fed_at_us = self._now_us
+        t_us, direction = self._core.step_log()
+        if t_us.size:
+            self._shaft.add_steps(t_us.astype(float) * 1e-6, direction)
+            self._sync_home_sensor()
+
+    @property
+    def shaft(self) -> Shaft:
+        """The simulated shaft, fed with every step emitted up to ``now_s``.
+
+        Steps reach it in batches, so after lost steps (pull-out) the home flag seen by the MCU
+        moves up to ``_FEED_EVERY_US`` late.
+        """
+        self._feed_shaft()
+        return self._shaft
 
     def write(self, data: bytes) -> None:
         """Host → device bytes, arriving at the current bench time."""
@@ -162,6 +181,7 @@ class VirtualController:
         The shaft stays where it is; the boot counter counts up as the flash copy would.
         """
         self._collect()
+        self._feed_shaft()
         self.boot_count += 1
         log.info("simulated MCU reset at t=%.6f s (boot %d)", self.now_s, self.boot_count)
         self._power_on()

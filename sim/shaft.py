@@ -84,6 +84,27 @@ class ShaftParams:
         return 25.0 / (self.damping_ratio * 2.0 * math.pi * self.natural_freq_hz)
 
 
+class _Growing:
+    """A 1-D array that grows at the end with amortised O(1) appends."""
+
+    def __init__(self, dtype: type | np.dtype) -> None:
+        self._buf = np.zeros(1024, dtype=dtype)
+        self._n = 0
+
+    @property
+    def view(self) -> np.ndarray:
+        return self._buf[: self._n]
+
+    def extend(self, values: np.ndarray) -> None:
+        need = self._n + values.size
+        if need > self._buf.size:
+            grown = np.zeros(max(need, 2 * self._buf.size), dtype=self._buf.dtype)
+            grown[: self._n] = self._buf[: self._n]
+            self._buf = grown
+        self._buf[self._n : need] = values
+        self._n = need
+
+
 class Shaft:
     """The rotor and film, fed with step edges, asked for their true angle at any past time.
 
@@ -96,13 +117,30 @@ class Shaft:
     def __init__(self, params: ShaftParams | None = None, *, start_usteps: int = 0) -> None:
         self.params = params or ShaftParams()
         self.start_usteps = int(start_usteps)
-        self._t_s = np.zeros(0)  # accepted step times, seconds, non-decreasing
-        self._dir = np.zeros(0, dtype=np.int8)  # their directions, ±1
-        self._pos = np.zeros(0, dtype=np.int64)  # position after each step, µsteps
-        self._state = np.zeros(0, dtype=complex)  # ringing sum S_j after each step
+        # Fed a millisecond at a time for hours: arrays that grow by doubling, not by copying.
+        self._track_t = _Growing(float)  # accepted step times, seconds, non-decreasing
+        self._track_dir = _Growing(np.int8)  # their directions, ±1
+        self._track_pos = _Growing(np.int64)  # position after each step, µsteps
+        self._track_state = _Growing(complex)  # ringing sum S_j after each step
         self._recent_t_s = np.zeros(0)  # the last commanded steps, for the pull-out window
         self._recent_dir = np.zeros(0, dtype=np.int8)
         self.lost_steps = 0
+
+    @property
+    def _t_s(self) -> np.ndarray:
+        return self._track_t.view
+
+    @property
+    def _dir(self) -> np.ndarray:
+        return self._track_dir.view
+
+    @property
+    def _pos(self) -> np.ndarray:
+        return self._track_pos.view
+
+    @property
+    def _state(self) -> np.ndarray:
+        return self._track_state.view
 
     @property
     def position_usteps(self) -> int:
@@ -133,10 +171,10 @@ class Shaft:
         keep_t, keep_dir = t_s[~lost], direction[~lost]
         pos = self.position_usteps + np.cumsum(keep_dir, dtype=np.int64)
         state = self._ringing_state(keep_t, keep_dir.astype(float))
-        self._state = np.concatenate([self._state, state])
-        self._t_s = np.concatenate([self._t_s, keep_t])
-        self._dir = np.concatenate([self._dir, keep_dir])
-        self._pos = np.concatenate([self._pos, pos])
+        self._track_state.extend(state)
+        self._track_t.extend(keep_t)
+        self._track_dir.extend(keep_dir)
+        self._track_pos.extend(pos)
         n_lost = int(lost.sum())
         if n_lost:
             self.lost_steps += n_lost
