@@ -3,14 +3,20 @@ the shaft model, and a command's round trip over a real pty."""
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from tests.bench.run import Case, Measurement, time_ms
 
+if TYPE_CHECKING:
+    from drivers.polarizer import Polarizer
+    from sim.controller import VirtualController
+
 REST_USTEPS = 12_800 - 72  # 2° before the index: a short homing
 
 
-def _virtual() -> tuple[object, object]:
+def _virtual() -> tuple[VirtualController, Polarizer]:
     from drivers.polarizer import Polarizer
     from sim.controller import VirtualController, VirtualLink
 
@@ -21,12 +27,12 @@ def _virtual() -> tuple[object, object]:
 
 
 def _move_cycle_virtual() -> Measurement:
-    """Wall time for the four moves 0→45→90→135→0 (2.6 s of bench time) in virtual time."""
-    vc, pol = _virtual()
+    """Wall time for the four moves 0→45→90→135→0 (3.08 s of bench time) in virtual time."""
+    _, pol = _virtual()
 
     def cycle() -> None:
         for deg in (45.0, 90.0, 135.0, 0.0):
-            pol.move_to(deg)  # type: ignore[attr-defined]
+            pol.move_to(deg)
 
     ms = time_ms(cycle, repeat=5, warmup=1)
     return Measurement(ms, "ms per 4-move cycle", "1 core, virtual time, real firmware core")
@@ -36,9 +42,9 @@ def _true_angle() -> Measurement:
     """``true_angle_deg`` for 100 000 exposure times after 20 moves."""
     vc, pol = _virtual()
     for deg in (45.0, 90.0, 135.0, 0.0) * 5:
-        pol.move_to(deg)  # type: ignore[attr-defined]
-    t = np.linspace(0.0, vc.now_s, 100_000)  # type: ignore[attr-defined]
-    ms = time_ms(lambda: vc.true_angle_deg(t), repeat=20)  # type: ignore[attr-defined]
+        pol.move_to(deg)
+    t = np.linspace(0.0, vc.now_s, 100_000)
+    ms = time_ms(lambda: vc.true_angle_deg(t), repeat=20)
     return Measurement(ms, "ms per 1e5 times", "1 core, numpy")
 
 
