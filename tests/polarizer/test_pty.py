@@ -6,14 +6,17 @@ opens the CDC port of the real board.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from drivers.errors import LinkLost
 from drivers.polarizer import Polarizer, Status
+from drivers.types import AngleReport
 from sim.controller import PtyController, VirtualController
 from tests.polarizer.conftest import NEAR_INDEX_USTEPS
 
@@ -83,5 +86,32 @@ def test_mcu_reset_mid_move_is_an_error_then_unhomed_until_homed(served):
         pol.set_setting("vhome", 6400)  # the search goes most of a turn: at 180 °/s, not 45
         pol.home(timeout_s=10.0)
         assert pol.status().homed
+    finally:
+        pol.close()
+
+
+def test_live_stream_and_completion_callback_on_the_reader_thread(served):
+    _, server = served
+    pol = Polarizer.open(server.path)
+    try:
+        pol.home(timeout_s=5.0)
+        reports: list[AngleReport] = []
+        finished = threading.Event()
+        pol.on_angle(reports.append)
+        assert pol.stream(50) == 50
+        handle = pol.start_move(45.0, on_done=lambda h: finished.set())
+        # Non-blocking: the call returned long before the 0.52 s move can have ended.
+        assert not handle.done
+        assert finished.wait(timeout=3.0) and handle.result is not None
+        time.sleep(0.1)
+        pol.stream(0)
+        deg = np.array([r.deg for r in reports])
+        device_ms = np.array([r.device_ms for r in reports])
+        # 50 Hz on the device clock while the host was busy elsewhere: none lost on a pty.
+        assert len(reports) >= 25 and np.all(np.diff(device_ms) == 20)
+        assert np.all(np.diff(deg) >= 0) and deg[-1] == 45.0
+        assert any(r.moving for r in reports) and not reports[-1].moving
+        t_ns = np.array([r.t_ns for r in reports])
+        assert np.all(np.diff(t_ns) >= 0)  # host arrival times, in order
     finally:
         pol.close()
