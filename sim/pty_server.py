@@ -37,6 +37,9 @@ class PtyController:
     controller : the simulated MCU and shaft; its bench clock is driven from here.
     link : a symlink kept pointing at the current pty; None: the pty's own name is the port.
     tick_s : longest the server sleeps between bench-clock updates, seconds.
+
+    The serving thread drives ``controller``; hold ``lock`` to read it from another thread
+    (``with server.lock: vc.true_angle_deg(t)``), or use ``true_angle_deg`` here.
     """
 
     def __init__(
@@ -46,7 +49,7 @@ class PtyController:
         self.controller = controller
         self.link = Path(link) if link is not None else None
         self.tick_s = tick_s
-        self._lock = threading.Lock()
+        self.lock = threading.Lock()
         self._master: int | None = None
         self._slave: int | None = None
         self._tty_name = ""
@@ -59,6 +62,11 @@ class PtyController:
     def path(self) -> str:
         """What a host opens: the symlink if there is one, else the current pty's name."""
         return str(self.link) if self.link is not None else self._tty_name
+
+    def true_angle_deg(self, t_s: float) -> float:
+        """The shaft's true optical angle at past bench time ``t_s`` (see ``VirtualController``)."""
+        with self.lock:
+            return self.controller.true_angle_deg(float(t_s))
 
     def start(self) -> str:
         """Open the pty and start serving; returns ``path``."""
@@ -82,21 +90,21 @@ class PtyController:
         """Pull the cable: the pty closes now; a new one appears after ``replug_after_s``
         (None: only on ``replug()``)."""
         self._unplug_now()
-        with self._lock:
+        with self.lock:
             self._replug_at = (
                 None if replug_after_s is None else time.monotonic() + replug_after_s
             )
 
     def replug(self) -> str:
         """Put the cable back: a new pty behind the same symlink."""
-        with self._lock:
+        with self.lock:
             self._replug_at = None
         self._plug()
         return self.path
 
     def reset(self, *, replug_after_s: float | None = 0.2) -> None:
         """Restart the MCU mid-whatever; the USB link drops and comes back as after an unplug."""
-        with self._lock:
+        with self.lock:
             self.controller.reset()
         self.unplug(replug_after_s=replug_after_s)
 
@@ -105,7 +113,7 @@ class PtyController:
         tty.setraw(slave)  # no echo, no line discipline: a CDC port passes bytes through
         os.set_blocking(master, False)  # the device's TX never blocks on a host that is not reading
         name = os.ttyname(slave)
-        with self._lock:
+        with self.lock:
             self._master, self._slave, self._tty_name = master, slave, name
         if self.link is not None:
             tmp = self.link.with_name(self.link.name + ".new")
@@ -115,7 +123,7 @@ class PtyController:
         log.info("simulated controller on %s (%s)", name, self.path)
 
     def _unplug_now(self) -> None:
-        with self._lock:
+        with self.lock:
             fds = [fd for fd in (self._master, self._slave) if fd is not None]
             self._master = self._slave = None
             if fds:
@@ -128,13 +136,13 @@ class PtyController:
     def _serve(self) -> None:
         vc = self.controller
         while self._running:
-            with self._lock:
+            with self.lock:
                 replug_due = self._replug_at is not None and time.monotonic() >= self._replug_at
             if replug_due:
                 self.replug()
                 continue
             # The lock is held across select and read, so unplug() never closes an fd under them.
-            with self._lock:
+            with self.lock:
                 master = self._master
                 if master is not None:
                     ready, _, _ = select.select([master], [], [], self.tick_s)
@@ -144,7 +152,7 @@ class PtyController:
                             vc.write(data)
             if master is None:
                 time.sleep(self.tick_s)
-            with self._lock:
+            with self.lock:
                 vc.advance(self._t0_bench + time.monotonic() - self._t0_wall)
                 out = vc.read()
                 if out and self._master is not None:

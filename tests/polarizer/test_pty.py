@@ -57,7 +57,7 @@ def test_unplug_mid_move_then_reconnect_reads_the_position_back(served):
         status = wait_idle(pol)
         # The MCU finished the move while unplugged; the driver learns it from the device.
         assert status.homed and not status.moving and status.deg == 90.0
-        with server._lock:  # the serving thread advances the shaft
+        with server.lock:  # the serving thread advances the shaft
             shaft_usteps = vc.shaft.position_usteps
         assert status.pos_usteps == shaft_usteps == 3200
         assert pol.move_to(45.0) == 45.0
