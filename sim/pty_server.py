@@ -50,6 +50,7 @@ class PtyController:
         self.link = Path(link) if link is not None else None
         self.tick_s = tick_s
         self.lock = threading.Lock()
+        self._lock = self.lock  # the name the bench (sim.bench) already holds it by
         self._master: int | None = None
         self._slave: int | None = None
         self._tty_name = ""
