@@ -217,6 +217,7 @@ class Polarizer:
         self._thread: threading.Thread | None = None
         self._closing = False
         self._connecting = False
+        self._stream_hz = 0
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -309,7 +310,8 @@ class Polarizer:
     def reconnect(self, link: PolarizerLink | None = None, *, timeout_s: float = 5.0) -> Identity:
         """Close the link, open it again (``link`` or the ``reopen`` factory, retried for
         ``timeout_s``) and read the device's state back from the device: ``identity``,
-        ``last_status`` and ``reset_seen`` (the device reset since it was last seen).
+        ``last_status`` and ``reset_seen`` (the device reset since it was last seen). A stream
+        asked for before is asked for again.
         """
         old = self.link
         self._stop_reader()
@@ -320,6 +322,8 @@ class Polarizer:
             link = self._open_again(timeout_s)
         self.link = link
         ident = self.connect()
+        if self._stream_hz:  # HELLO starts every session quiet; the stream is the host's wish
+            self.stream(self._stream_hz)
         return ident
 
     def _open_again(self, timeout_s: float) -> PolarizerLink:
@@ -436,7 +440,8 @@ class Polarizer:
         """``STREAM hz`` (0–50, 0 = off): status frames become ``AngleReport``s; returns N."""
         if not isinstance(hz, int) or not 0 <= hz <= 50:
             raise ValueError(f"hz: {hz!r} is not an integer in 0..50")
-        return int(self._command(f"STREAM {hz}").fields["hz"])
+        self._stream_hz = int(self._command(f"STREAM {hz}").fields["hz"])
+        return self._stream_hz
 
     def on_angle(self, callback: Callable[[AngleReport], None]) -> None:
         """Call ``callback(report)`` for every status frame that arrives."""

@@ -60,6 +60,11 @@ def test_unplug_mid_move_then_reconnect_reads_the_position_back(served):
         with server.lock:  # the serving thread advances the shaft
             shaft_usteps = vc.shaft.position_usteps
         assert status.pos_usteps == shaft_usteps == 3200
+        pol.stream(20)
+        pol.reconnect(timeout_s=1.0)  # a plain reconnect: the stream comes back with it
+        pol.reports()
+        time.sleep(0.3)
+        assert len(pol.reports()) >= 4  # 20 Hz for 0.3 s
         assert pol.move_to(45.0) == 45.0
         assert server.unplugs == 1
     finally:
