@@ -31,6 +31,16 @@ def served(tmp_path: Path) -> Iterator[tuple[VirtualController, PtyController]]:
     vc.close()
 
 
+@pytest.fixture
+def homed(served) -> Iterator[tuple[VirtualController, PtyController, Polarizer]]:
+    """The driver on the served pty, connected and homed."""
+    vc, server = served
+    pol = Polarizer.open(server.path)
+    pol.home(timeout_s=5.0)
+    yield vc, server, pol
+    pol.close()
+
+
 def wait_idle(pol: Polarizer, *, timeout_s: float = 5.0) -> Status:
     deadline = time.monotonic() + timeout_s
     while True:
@@ -40,83 +50,68 @@ def wait_idle(pol: Polarizer, *, timeout_s: float = 5.0) -> Status:
         time.sleep(0.05)
 
 
-def test_unplug_mid_move_then_reconnect_reads_the_position_back(served):
-    vc, server = served
-    pol = Polarizer.open(server.path)
-    try:
-        pol.home(timeout_s=5.0)
-        handle = pol.start_move(90.0)
-        time.sleep(0.3)
-        server.unplug(replug_after_s=0.3)
-        with pytest.raises(LinkLost, match=str(server.path)):
-            handle.wait(timeout_s=3.0)
-        with pytest.raises(LinkLost, match=str(server.path)):
-            pol.status()
-        pol.reconnect(timeout_s=3.0)
-        assert not pol.reset_seen  # same boot, later uptime: only the cable went
-        status = wait_idle(pol)
-        # The MCU finished the move while unplugged; the driver learns it from the device.
-        assert status.homed and not status.moving and status.deg == 90.0
-        with server.lock:  # the serving thread advances the shaft
-            shaft_usteps = vc.shaft.position_usteps
-        assert status.pos_usteps == shaft_usteps == 3200
-        pol.stream(20)
-        pol.reconnect(timeout_s=1.0)  # a plain reconnect: the stream comes back with it
-        pol.reports()
-        time.sleep(0.3)
-        assert len(pol.reports()) >= 4  # 20 Hz for 0.3 s
-        assert pol.move_to(45.0) == 45.0
-        assert server.unplugs == 1
-    finally:
-        pol.close()
+def test_unplug_mid_move_then_reconnect_reads_the_position_back(homed):
+    vc, server, pol = homed
+    handle = pol.start_move(90.0)
+    time.sleep(0.3)
+    server.unplug(replug_after_s=0.3)
+    with pytest.raises(LinkLost, match=str(server.path)):
+        handle.wait(timeout_s=3.0)
+    with pytest.raises(LinkLost, match=str(server.path)):
+        pol.status()
+    pol.reconnect(timeout_s=3.0)
+    assert not pol.reset_seen  # same boot, later uptime: only the cable went
+    status = wait_idle(pol)
+    # The MCU finished the move while unplugged; the driver learns it from the device.
+    assert status.homed and not status.moving and status.deg == 90.0
+    with server.lock:  # the serving thread advances the shaft
+        shaft_usteps = vc.shaft.position_usteps
+    assert status.pos_usteps == shaft_usteps == 3200
+    pol.stream(20)
+    pol.reconnect(timeout_s=1.0)  # a plain reconnect: the stream comes back with it
+    pol.reports()
+    time.sleep(0.3)
+    assert len(pol.reports()) >= 4  # 20 Hz for 0.3 s
+    assert pol.move_to(45.0) == 45.0
+    assert server.unplugs == 1
 
 
-def test_mcu_reset_mid_move_is_an_error_then_unhomed_until_homed(served):
-    _, server = served
-    pol = Polarizer.open(server.path)
-    try:
-        pol.home(timeout_s=5.0)
-        boot = pol.identity.boot_count
-        handle = pol.start_move(90.0)
-        time.sleep(0.3)
-        server.reset(replug_after_s=0.3)
-        with pytest.raises(LinkLost):  # the link drop, or the reset banner if it came first
-            handle.wait(timeout_s=3.0)
-        pol.reconnect(timeout_s=3.0)
-        assert pol.reset_seen and pol.identity.boot_count == boot + 1
-        status = pol.status()
-        assert not status.homed and status.deg is None and not status.moving
-        assert pol.status().as_dict() == {"deg": None, "moving": False, "homed": False,
-                                          "error": None}
-        pol.set_setting("vhome", 6400)  # the search goes most of a turn: at 180 °/s, not 45
-        pol.home(timeout_s=10.0)
-        assert pol.status().homed
-    finally:
-        pol.close()
+def test_mcu_reset_mid_move_is_an_error_then_unhomed_until_homed(homed):
+    _, server, pol = homed
+    boot = pol.identity.boot_count
+    handle = pol.start_move(90.0)
+    time.sleep(0.3)
+    server.reset(replug_after_s=0.3)
+    with pytest.raises(LinkLost):  # the link drop, or the reset banner if it came first
+        handle.wait(timeout_s=3.0)
+    pol.reconnect(timeout_s=3.0)
+    assert pol.reset_seen and pol.identity.boot_count == boot + 1
+    status = pol.status()
+    assert not status.homed and status.deg is None and not status.moving
+    assert pol.status().as_dict() == {"deg": None, "moving": False, "homed": False,
+                                      "error": None}
+    pol.set_setting("vhome", 6400)  # the search goes most of a turn: at 180 °/s, not 45
+    pol.home(timeout_s=10.0)
+    assert pol.status().homed
 
 
-def test_live_stream_and_completion_callback_on_the_reader_thread(served):
-    _, server = served
-    pol = Polarizer.open(server.path)
-    try:
-        pol.home(timeout_s=5.0)
-        reports: list[AngleReport] = []
-        finished = threading.Event()
-        pol.on_angle(reports.append)
-        assert pol.stream(50) == 50
-        handle = pol.start_move(45.0, on_done=lambda h: finished.set())
-        # Non-blocking: the call returned long before the 0.52 s move can have ended.
-        assert not handle.done
-        assert finished.wait(timeout=3.0) and handle.result is not None
-        time.sleep(0.1)
-        pol.stream(0)
-        deg = np.array([r.deg for r in reports])
-        device_ms = np.array([r.device_ms for r in reports])
-        # 50 Hz on the device clock while the host was busy elsewhere: none lost on a pty.
-        assert len(reports) >= 25 and np.all(np.diff(device_ms) == 20)
-        assert np.all(np.diff(deg) >= 0) and deg[-1] == 45.0
-        assert any(r.moving for r in reports) and not reports[-1].moving
-        t_ns = np.array([r.t_ns for r in reports])
-        assert np.all(np.diff(t_ns) >= 0)  # host arrival times, in order
-    finally:
-        pol.close()
+def test_live_stream_and_completion_callback_on_the_reader_thread(homed):
+    _, _, pol = homed
+    reports: list[AngleReport] = []
+    finished = threading.Event()
+    pol.on_angle(reports.append)
+    assert pol.stream(50) == 50
+    handle = pol.start_move(45.0, on_done=lambda h: finished.set())
+    # Non-blocking: the call returned long before the 0.52 s move can have ended.
+    assert not handle.done
+    assert finished.wait(timeout=3.0) and handle.result is not None
+    time.sleep(0.1)
+    pol.stream(0)
+    deg = np.array([r.deg for r in reports])
+    device_ms = np.array([r.device_ms for r in reports])
+    # 50 Hz on the device clock while the host was busy elsewhere: none lost on a pty.
+    assert len(reports) >= 25 and np.all(np.diff(device_ms) == 20)
+    assert np.all(np.diff(deg) >= 0) and deg[-1] == 45.0
+    assert any(r.moving for r in reports) and not reports[-1].moving
+    t_ns = np.array([r.t_ns for r in reports])
+    assert np.all(np.diff(t_ns) >= 0)  # host arrival times, in order
