@@ -18,13 +18,17 @@ on UDP to a loopback port with the device's pacing, the camera on a local TCP fr
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
+import multiprocessing
 import os
+import socket
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +36,7 @@ import numpy as np
 
 from drivers.pcap import PcapWriter
 from drivers.session import SessionWriter
-from sim.camera import FRAME_S, CameraSim
+from sim.camera import FRAME_S, CameraSim, plan_frame
 from sim.lidar import LidarSim
 from sim.ml30s_wire import (
     FRAME_PERIOD_NS,
@@ -356,6 +360,24 @@ def render_session(
             "angles_reached_deg": reached, "wall_s": round(time.perf_counter() - t_wall, 3)}
 
 
+def _camera_worker(camera: CameraSim, srv: socket.socket, plans: Connection) -> None:
+    """The camera process: render each planned frame and serve it on ``srv``."""
+    from sim.wires import FrameServer
+
+    frames = FrameServer(sock=srv)
+    try:
+        while True:
+            try:
+                plan = plans.recv()
+            except EOFError:
+                break
+            if plan is None:
+                break
+            frames.publish(camera.render_plan(plan))
+    finally:
+        frames.close()
+
+
 class Bench:
     """The three devices served in real time on their wires (``polarfuse sim serve``).
 
@@ -370,12 +392,24 @@ class Bench:
     def __init__(self, devices: Devices, *, lidar_dest: tuple[str, int],
                  camera_port: int = 0, pty_link: str | None = None) -> None:
         from sim.controller import PtyController
-        from sim.wires import FrameServer, UdpPacer
+        from sim.wires import UdpPacer
 
         self.dev = devices
+        # The camera renders in a process of its own, forked before any thread starts here:
+        # its numpy work would otherwise contend for one interpreter lock with the pty server
+        # and the LiDAR's packet pacing. It gets each frame's plan (field angles, times) here.
+        srv = socket.create_server(("127.0.0.1", camera_port))
+        self.camera_url = "tcp://{}:{}".format(*srv.getsockname()[:2])
+        ctx = multiprocessing.get_context("fork")
+        self._plans, child_end = ctx.Pipe()
+        self._camera_proc = ctx.Process(target=_camera_worker, args=(devices.camera, srv,
+                                                                    child_end),
+                                        name="sim camera", daemon=True)
+        self._camera_proc.start()
+        child_end.close()
+        srv.close()
         self.vc = devices.controller()
         self.pty = PtyController(self.vc, pty_link)
-        self.frames = FrameServer("127.0.0.1", camera_port)
         self.udp = UdpPacer(lidar_dest)
         self.lidar_dest = lidar_dest
         self._stop = threading.Event()
@@ -396,15 +430,14 @@ class Bench:
             self._threads.append(t)
         return {"polarizer": self.pty_path,
                 "lidar": {"host": self.lidar_dest[0], "port": self.lidar_dest[1]},
-                "camera": self.frames.url}
+                "camera": self.camera_url}
 
     def now_s(self) -> float:
         return self._t0_bench + self.clock.now_s()
 
     def _angle_at(self, t_s: float) -> float:
         # The pty thread advances the controller; ask only about times it has reached.
-        with self.pty._lock:
-            return float(self.vc.true_angle_deg(min(t_s, self.vc.now_s)))
+        return float(self.pty.true_angle_deg(min(t_s, self.vc.now_s)))
 
     def _sleep_until(self, t_s: float) -> bool:
         wait = t_s - self.now_s()
@@ -419,10 +452,13 @@ class Bench:
                 break
             if self.now_s() > t0 + 2 * FRAME_S:
                 self.camera_late += 1
-            fr = self.dev.camera.make_frame(seq=seq, t0_s=t0, angle_at=self._angle_at,
-                                            host_t0_ns=self.clock.wall_t0_ns - round(
-                                                self._t0_bench * 1e9))
-            self.frames.publish(fr)
+            plan = plan_frame(seq=seq, t0_s=t0, angle_at=self._angle_at,
+                              host_t0_ns=self.clock.wall_t0_ns - round(self._t0_bench * 1e9))
+            try:
+                self._plans.send(plan)
+            except (BrokenPipeError, OSError):
+                log.warning("sim camera process is gone")
+                break
             self.camera_frames += 1
             seq += 1
 
@@ -445,13 +481,19 @@ class Bench:
     def stats(self) -> dict[str, Any]:
         return {"camera_frames": self.camera_frames, "lidar_frames": self.lidar_frames,
                 "lidar_packets": self.udp.sent, "lidar_late_packets": self.udp.late,
-                "camera_late_frames": self.camera_late, "camera_dropped": self.frames.dropped}
+                "camera_late_frames": self.camera_late}
 
     def stop(self) -> None:
         self._stop.set()
         for t in self._threads:
             t.join(timeout=2.0)
-        self.frames.close()
+        with contextlib.suppress(BrokenPipeError, OSError):
+            self._plans.send(None)
+        self._camera_proc.join(timeout=2.0)
+        if self._camera_proc.is_alive():
+            self._camera_proc.terminate()
+            self._camera_proc.join(timeout=1.0)
+        self._plans.close()
         self.udp.close()
         self.pty.stop()
         self.vc.close()

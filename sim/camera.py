@@ -416,13 +416,33 @@ class CameraSim:
         """The frame whose exposure starts at bench time ``t0_s``: image, host arrival time
         (``host_t0_ns`` + bench time of the second field's end + driver latency), sequence, and
         the angles swept per field in ``meta``."""
-        fields = [field_angles(angle_at, t0_s), field_angles(angle_at, t0_s + FIELD_S)]
-        img = self.frame_dn(fields)
-        t_ns = host_t0_ns + round((t0_s + FRAME_S + latency_s) * 1e9)
-        meta = {
-            "exposure_start_s": t0_s, "exposure_end_s": t0_s + FRAME_S,
-            "angle_start_deg": fields[0].start_deg, "angle_end_deg": fields[1].end_deg,
-            "fields": [[f.min_deg, f.max_deg] for f in fields],
-            "moving": any(f.moving for f in fields),
-        }
-        return Frame(img, t_ns, seq, meta)
+        plan = plan_frame(seq=seq, t0_s=t0_s, angle_at=angle_at, host_t0_ns=host_t0_ns,
+                          latency_s=latency_s)
+        return self.render_plan(plan)
+
+    def render_plan(self, plan: FramePlan) -> Frame:
+        return Frame(self.frame_dn(plan.fields), plan.t_ns, plan.seq, plan.meta)
+
+
+@dataclass
+class FramePlan:
+    """What one frame needs from the bench: the angles of its two fields and its timestamps."""
+
+    seq: int
+    fields: list[FieldAngles]
+    t_ns: int
+    meta: dict[str, object]
+
+
+def plan_frame(*, seq: int, t0_s: float, angle_at: Callable[[float], float], host_t0_ns: int,
+               latency_s: float = 0.012) -> FramePlan:
+    """The exposure of frame ``seq`` starting at bench time ``t0_s`` (see ``make_frame``)."""
+    fields = [field_angles(angle_at, t0_s), field_angles(angle_at, t0_s + FIELD_S)]
+    t_ns = host_t0_ns + round((t0_s + FRAME_S + latency_s) * 1e9)
+    meta: dict[str, object] = {
+        "exposure_start_s": t0_s, "exposure_end_s": t0_s + FRAME_S,
+        "angle_start_deg": fields[0].start_deg, "angle_end_deg": fields[1].end_deg,
+        "fields": [[f.min_deg, f.max_deg] for f in fields],
+        "moving": any(f.moving for f in fields),
+    }
+    return FramePlan(seq, fields, t_ns, meta)

@@ -42,8 +42,9 @@ class FrameServer:
     and the oldest is dropped when it is full, as a capture card drops frames nobody collects.
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 0, *, backlog: int = 4) -> None:
-        self._srv = socket.create_server((host, port))
+    def __init__(self, host: str = "127.0.0.1", port: int = 0, *, backlog: int = 4,
+                 sock: socket.socket | None = None) -> None:
+        self._srv = sock if sock is not None else socket.create_server((host, port))
         self.host, self.port = self._srv.getsockname()[:2]
         self.url = f"tcp://{self.host}:{self.port}"
         self._backlog = backlog
