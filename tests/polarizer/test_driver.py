@@ -81,9 +81,10 @@ def test_calibration_brings_an_offset_film_onto_target(rng: np.random.Generator)
         reached = approach_from_below(pol, target)
         pol.poll(SETTLE_S)
         true = vc.true_angle_deg(vc.now_s)
-        # Corrected: the axis lands on the target to a microstep (0.0141° rounding) plus the
-        # change of the §5.2 non-linearity over that correction (< 0.005°) and 0.001° printing.
-        assert abs(wrapped_diff_deg(true, target)) < 0.025
+        # Corrected, the axis lands on the target but for two roundings to a microstep (the
+        # measured position and the corrected one, ±0.0141° each) and the change of the §5.2
+        # non-linearity over the correction (slope ≤ 0.07°/° × ≤ 0.08° ≈ 0.006°): 0.035°.
+        assert abs(wrapped_diff_deg(true, target)) < 0.035
         assert abs(wrapped_diff_deg(true, reached)) <= 0.1
     pol.close()
     vc.close()
