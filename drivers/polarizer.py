@@ -113,14 +113,14 @@ class MoveResult:
     target_deg : the angle asked for; reached_deg : the device's calibrated angle at the end.
     device_us : the move's duration on the device clock (first step to last), µs.
     elapsed_s : from sending ``MOVE`` to the ``DONE`` event, on the link's clock, seconds.
-    steps : signed microsteps the move planned (0 when already there or a retry).
+    distance_usteps : signed microsteps the move planned (0 when already there or a retry).
     """
 
     target_deg: float
     reached_deg: float
     device_us: int
     elapsed_s: float
-    steps: int
+    distance_usteps: int
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -137,7 +137,7 @@ class MoveHandle:
         self.target_deg = target_deg
         self.target_text = target_text
         self.on_done = on_done
-        self.steps = 0
+        self.distance_usteps = 0
         self.planned_us = 0
         self.started_s = 0.0
         self.result: MoveResult | None = None
@@ -419,7 +419,7 @@ class Polarizer:
             # here, but none is longer than half a turn (the device takes the shorter way).
             handle.planned_us = round(self._move_duration_s(USTEPS_PER_REV // 2) * 1e6)
             return handle
-        handle.steps = int(reply.fields.get("steps", "0"))
+        handle.distance_usteps = int(reply.fields.get("steps", "0"))
         handle.planned_us = int(reply.fields.get("us", "0"))
         return handle
 
@@ -444,7 +444,8 @@ class Polarizer:
         return self._stream_hz
 
     def on_angle(self, callback: Callable[[AngleReport], None]) -> None:
-        """Call ``callback(report)`` for every status frame that arrives."""
+        """Call ``callback(report)`` for every status frame that arrives (``deg`` is NaN while
+        the device is not homed; on a real port the call comes from the reader thread)."""
         with self._cv:
             self._angle_callbacks.append(callback)
 
@@ -646,7 +647,7 @@ class Polarizer:
                 reached_deg=float("nan") if reached is None else reached,
                 device_us=int(ev.fields.get("us", "0")),
                 elapsed_s=self.link.monotonic_s() - move.started_s,
-                steps=move.steps,
+                distance_usteps=move.distance_usteps,
             )
         elif ev.kind in ("STOPPED", "FAULT"):
             move.error = self._event_error(ev, f"move to {move.target_text}")

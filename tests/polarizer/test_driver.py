@@ -45,7 +45,7 @@ def test_move_time_matches_the_motion_profile(pol: Polarizer, vc: VirtualControl
     for target, distance in ((45.0, 1600), (135.0, 3200), (130.0, -178), (0.0, -4622)):
         t_before = vc.now_s
         result = pol.start_move(target).wait()
-        assert result.steps == distance
+        assert result.distance_usteps == distance
         want_s = move_duration_s(distance, vmax=settings["vmax"], amax=settings["amax"])
         # The device's own measure of the move (µs on its clock, first to last step).
         assert result.device_us * 1e-6 == pytest.approx(want_s, rel=0.10)
