@@ -176,11 +176,10 @@ def test_same_move_twice_while_running_is_one_move(pol: Polarizer, vc: VirtualCo
     pol.poll(0.2)
     second = pol.start_move(90.0)  # the device answers dup=1: the same move goes on
     assert second is first
-    assert first.wait().reached_deg == 90.0
     with pytest.raises(DeviceError) as exc:  # a different target while moving: STOP first
         pol.start_move(30.0)
-        pol.start_move(60.0)
-    assert exc.value.code == 10
+    assert exc.value.code == 10 and "busy" in str(exc.value)
+    assert first.wait().reached_deg == 90.0  # and the running move was not disturbed
 
 
 def test_stop_ends_the_move_early(pol: Polarizer):
