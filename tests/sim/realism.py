@@ -36,6 +36,11 @@ def lidar_stats(frames: list[LidarFrame]) -> dict[str, float]:
     dr = (D[1:] - D[:-1])[both]
     small = np.abs(dr) < 0.2
     out["rms_dr_cm"] = float(np.sqrt(np.mean(dr[small] ** 2)) * 100)
+    near = ((D[1:] + D[:-1]) / 2)[both]
+    band = small & (near >= 1.5) & (near < 5.0)
+    out["rms_dr_cm_1.5_5m"] = float(np.sqrt(np.mean(dr[band] ** 2)) * 100)
+    out["jump_share_pct_1.5_5m"] = float(np.mean(np.abs(dr[(near >= 1.5) & (near < 5.0)]) > 0.1)
+                                         * 100)
     out["jump_share_pct"] = float(np.mean(np.abs(dr) > 0.1) * 100)
     seen = V.any(axis=0)
     out["toggle_pct"] = float(np.mean(V[1:, seen] != V[:-1, seen]) * 100)

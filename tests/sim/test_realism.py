@@ -25,6 +25,9 @@ def test_range_noise_at_bench_ranges_within_15pct_of_the_real_ml30s(lidar):
     # physics.md §6.3: median per-slot temporal σ at 1.5–5 m, ±15 %.
     assert real["sigma_cm_1.5_5m"] == pytest.approx(0.675, abs=0.05)  # the spec's 0.61–0.70
     assert sim["sigma_cm_1.5_5m"] == pytest.approx(real["sigma_cm_1.5_5m"], rel=0.15)
+    # Same-slot Δr between consecutive frames (|Δr| < 0.2 m) at the same ranges, ±15 %. (Over
+    # all ranges the real 1.9 cm is dominated by its far returns, which the room lacks.)
+    assert sim["rms_dr_cm_1.5_5m"] == pytest.approx(real["rms_dr_cm_1.5_5m"], rel=0.15)
 
 
 def test_measurement_code_reproduces_the_specs_polarization_figures(shared_data):
