@@ -23,7 +23,7 @@ from app.common import emit, group
 
 log = logging.getLogger(__name__)
 
-SCENES_HELP = "glass-cart (default), open-room, calib-board, or a scene .json file"
+SCENES_HELP = "glass-cart (default), glass-cart-oblique, open-room, calib-board, or a .json file"
 
 
 def _scene_arg(value: str) -> str:

@@ -346,7 +346,7 @@ def _camera(rng: np.random.Generator) -> dict[str, Any]:
             "rotation_deg": [float(v) for v in rng.normal(0.0, 0.8, 3)]}
 
 
-def _room_scene(name: str, *, seed: int, glass: bool) -> dict[str, Any]:
+def _room_scene(name: str, *, seed: int, glass: bool, yaw_deg: float = 0.0) -> dict[str, Any]:
     rng = np.random.default_rng(seed)
     cart_x = float(rng.uniform(-0.1, 0.1))
     cart_y = float(rng.uniform(4.9, 5.2))  # 1.4–1.7 m behind the pane
@@ -364,8 +364,13 @@ def _room_scene(name: str, *, seed: int, glass: bool) -> dict[str, Any]:
     panes = []
     if glass:
         x0, x1, z0, z1 = _WIN
+        # A yawed pane is made wider so that it still fills the opening as seen from the
+        # sensors (its ends reach into the room and behind the wall).
+        overlap = 0.5 if yaw_deg else 0.0  # its ends tucked into the wall on both sides
+        width = (x1 - x0 + overlap) / math.cos(math.radians(yaw_deg))
+        height = z1 - z0 + (0.2 if yaw_deg else 0.0)
         panes.append({"name": "pane", "center_m": [(x0 + x1) / 2, _WALL_Y + 0.05, (z0 + z1) / 2],
-                      "width_m": x1 - x0, "height_m": z1 - z0})
+                      "width_m": width, "height_m": height, "yaw_deg": yaw_deg})
     return {"name": name, "lux": 1e-3, "boxes": boxes, "panes": panes, "camera": _camera(rng),
             "seed": seed}
 
@@ -373,31 +378,34 @@ def _room_scene(name: str, *, seed: int, glass: bool) -> dict[str, Any]:
 def _calib_scene(*, seed: int) -> dict[str, Any]:
     rng = np.random.default_rng(seed)
     d = _room_scene("calib-board", seed=seed, glass=True)
-    # 9 × 6 squares of 8 cm on a 0.8 × 0.56 m board, 1.4–2.6 m away, in front of the glass.
+    # 10 × 7 squares of 8 cm on a 0.8 × 0.56 m board, 1.6–2.8 m away, in front of the glass,
+    # kept inside the camera's view (the LiDAR's is far wider).
     d["boxes"].append({"name": "board", "center_m": [0, 2, 0], "size_m": [0.8, 0.02, 0.56],
                        "material": "board_white", "checker_m": 0.08, "checker_dark": "board_black",
                        "target": True})
     poses = []
     for _ in range(12):
-        y = float(rng.uniform(1.4, 2.6))
+        y = float(rng.uniform(1.6, 2.8))
         poses.append({
-            "center_m": [float(rng.uniform(-0.25, 0.25)) * y, y,
-                         float(rng.uniform(-0.25, 0.1)) * y],
-            "rotation_deg": [float(rng.uniform(-25, 25)), float(rng.uniform(-10, 10)),
-                             float(rng.uniform(-30, 30))],
+            "center_m": [float(rng.uniform(-0.12, 0.12)) * y, y,
+                         0.12 + float(rng.uniform(-0.06, 0.06)) * y],
+            "rotation_deg": [float(rng.uniform(-20, 20)), float(rng.uniform(-10, 10)),
+                             float(rng.uniform(-25, 25))],
         })
     d["board_poses"] = poses
     d["lux"] = 1e-2
     return d
 
 
-SCENE_NAMES = ("glass-cart", "open-room", "calib-board")
+SCENE_NAMES = ("glass-cart", "glass-cart-oblique", "open-room", "calib-board")
 
 
 def scene_dict(name: str, *, seed: int = 0) -> dict[str, Any]:
     """The JSON form of a built-in scene (what ``load_scene`` would read)."""
     if name == "glass-cart":
         return _room_scene(name, seed=seed, glass=True)
+    if name == "glass-cart-oblique":  # physics.md §2.4: the pane yawed 35°, polarizing
+        return _room_scene(name, seed=seed, glass=True, yaw_deg=35.0)
     if name == "open-room":
         return _room_scene(name, seed=seed, glass=False)
     if name == "calib-board":

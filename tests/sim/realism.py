@@ -189,10 +189,8 @@ def sim_polarization(*, seed: int = 0) -> dict[str, float]:
     out["pane_frontal_dop_median"] = float(np.median(t["dop"][pane]))
     walls = np.isin(t["object_id"], [i for i, n in enumerate(cam.names) if "wall" in n])
     out["walls_dop_median"] = float(np.median(t["dop"][walls]))
-    d = scene_dict("glass-cart", seed=seed)
-    d["panes"][0]["yaw_deg"] = 35.0
-    d["name"] = "glass-cart-oblique"
-    cam_o = CameraSim(scene_from_dict(d), seed=seed)
+    sc_o, _ = make_scene("glass-cart-oblique", seed=seed)
+    cam_o = CameraSim(sc_o, seed=seed)
     to = cam_o.truth_arrays()
     pane_o = to["object_id"] == cam_o.names.index("pane")
     out["pane_oblique35_dop_median"] = float(np.median(to["dop"][pane_o]))

@@ -1,0 +1,115 @@
+"""Scenes: the file format, the built-ins, and truth that agrees with what the sensors see."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from sim.camera import CameraSim
+from sim.lidar import LidarSim
+from sim.ml30s_wire import read_angle_table
+from sim.raycast import Tracer
+from sim.scene import load_scene, make_scene, scene_dict
+
+
+@pytest.fixture(scope="module")
+def table(shared_data):
+    return read_angle_table(shared_data / "ml30s" / "ML30S_A1_Default.cal")
+
+
+def test_a_scene_file_reads_like_the_builtin(tmp_path):
+    d = scene_dict("glass-cart", seed=5)
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps(d))
+    from_file = load_scene(path)
+    builtin, _ = make_scene("glass-cart", seed=5)
+    assert [b.name for b in from_file.boxes] == [b.name for b in builtin.boxes]
+    np.testing.assert_array_equal(from_file.R_cam_from_lidar, builtin.R_cam_from_lidar)
+    np.testing.assert_array_equal(from_file.panes[0].corners, builtin.panes[0].corners)
+
+
+def test_bad_scene_files_name_the_file_and_field(tmp_path):
+    d = scene_dict("open-room", seed=0)
+    d["boxes"][2]["material"] = "unobtainium"
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(d))
+    with pytest.raises(ValueError, match=r"bad.json: boxes\[2\]: unknown material 'unobtainium'"):
+        load_scene(path)
+    path.write_text('{"boxes": [\n  {"name": "x",}\n]}')
+    with pytest.raises(ValueError, match=r"bad.json: line 2"):
+        load_scene(path)
+    with pytest.raises(ValueError, match="unknown scene"):
+        make_scene("no-such-scene")
+
+
+def test_seeds_move_the_cart_but_keep_it_behind_the_pane():
+    centres = []
+    for seed in range(4):
+        _, truth = make_scene("glass-cart", seed=seed)
+        (cart,) = truth["targets"]
+        centres.append(cart["center_lidar"])
+        pane_y = np.mean(np.asarray(truth["glass"]["corners_lidar"])[:, 1])
+        # 1–2 m behind the glass (the issue), measured to the cart's front face.
+        assert 1.0 <= cart["center_lidar"][1] - cart["size_m"][1] / 2 - pane_y <= 2.0
+    assert len({tuple(c) for c in centres}) == 4
+
+
+def test_truth_extrinsics_project_lidar_points_onto_what_the_camera_renders():
+    scene, truth = make_scene("glass-cart", seed=2)
+    cam = CameraSim(scene, seed=2)
+    R, t = np.asarray(truth["extrinsics"]["R"]), np.asarray(truth["extrinsics"]["t"])
+    K = np.asarray(cam.intrinsics()["K"])
+    dist = np.asarray(cam.intrinsics()["dist"])
+    # Points on the pane (inside its corners) and on the wall above it, in the LiDAR frame.
+    c = np.asarray(truth["glass"]["corners_lidar"])
+    pts = {"pane": [c.mean(axis=0), 0.7 * c[0] + 0.3 * c[2], 0.3 * c[1] + 0.7 * c[3]],
+           "wall_front_above": [np.array([0.1, 3.5, 0.7]), np.array([-0.4, 3.5, 0.5])]}
+    for name, ps in pts.items():
+        x_cam = (R @ np.asarray(ps).T).T + t
+        uv, _ = cv2.projectPoints(x_cam, np.zeros(3), np.zeros(3), K, dist)
+        for u, v in uv.reshape(-1, 2):
+            assert cam.names[cam.object_id[round(v), round(u)]] == name
+    # And the rendered depth there is that point's camera z (to the pixel's footprint, 1 cm).
+    z = ((R @ c.mean(axis=0)) + t)[2]
+    uv, _ = cv2.projectPoints(((R @ c.mean(axis=0)) + t)[None], np.zeros(3), np.zeros(3), K, dist)
+    u, v = uv.reshape(2)
+    assert cam.depth_m[round(v), round(u)] == pytest.approx(z, abs=0.01)
+
+
+def test_calibration_board_poses_are_seen_by_both_sensors(table):
+    scene, truth = make_scene("calib-board", seed=0)
+    assert len(truth["board"]["poses"]) >= 10
+    cam = CameraSim(scene, seed=0)  # for the intrinsics only
+    K, dist = np.asarray(cam.intrinsics()["K"]), np.asarray(cam.intrinsics()["dist"])
+    lid = LidarSim(scene, table, seed=0)
+    w, h = truth["board"]["size_m"][0], truth["board"]["size_m"][2]
+    local = np.array([[-w / 2, 0, -h / 2], [w / 2, 0, -h / 2], [w / 2, 0, h / 2],
+                      [-w / 2, 0, h / 2]])
+    R, t = scene.R_cam_from_lidar, scene.t_cam_from_lidar_m
+    glass_y = np.min(np.asarray(truth["glass"]["corners_lidar"])[:, 1])
+    for i in range(len(scene.board_poses)):
+        posed = scene.with_pose(i)
+        board = next(b for b in posed.boxes if b.name == "board")
+        corners = local @ board.R_lidar_from_box.T + board.center_m
+        assert corners[:, 1].max() < glass_y  # in front of the glass
+        uv, _ = cv2.projectPoints(corners @ R.T + t, np.zeros(3), np.zeros(3), K, dist)
+        uv = uv.reshape(-1, 2)
+        assert np.all((uv > 0) & (uv < [720, 576])), f"pose {i}: board leaves the image"
+        hits = Tracer(posed).cast(np.zeros(3), lid.dirs)
+        on_board = hits.obj == [b.name for b in posed.boxes].index("board")
+        assert on_board.sum() > 300, f"pose {i}: {on_board.sum()} LiDAR fires on the board"
+
+
+def test_oblique_pane_fills_the_opening_and_polarizes_more(table):
+    scene, truth = make_scene("glass-cart-oblique", seed=0)
+    n = np.asarray(truth["glass"]["normal_lidar"])
+    assert np.degrees(np.arccos(-n[1])) == pytest.approx(35.0)
+    lid = LidarSim(scene, table, seed=0)
+    # Through the opening only pane or wall: nothing from behind leaks past its ends.
+    names = lid.tracer.names
+    first = np.asarray([names[i] for i in lid.first.obj])
+    assert not np.isin(first, ["cart", "wall_far"]).any()
+    assert (first == "pane").sum() > 1000
