@@ -161,3 +161,46 @@ def test_pane_transmission_is_weakly_polarizing_at_near_normal_incidence(glass_c
     # open room by about the NIR share (physics.md §3.4: ≈2.4×; here ρ differs per band).
     ratio = np.median(t_open["stokes_dn"][0][both] / t["stokes_dn"][0][both])
     assert 2.0 < ratio < 4.0
+
+
+def test_photon_transfer_gives_the_specs_gain_and_read_noise(glass_cart):
+    # physics.md §6.1: the photon-transfer curve (temporal variance vs mean on a flat field)
+    # must give g = 1.45 DN/e⁻ and σ_read·g = 17.4 DN within 10 %. The card's luma low-pass
+    # scales white noise by Σw² (known), so var = Σw²·(g·mean + g²·(σ_r² + dark)) + ADC + 1/12.
+    p = CameraParams()
+    w2 = float(np.sum(p.luma_kernel() ** 2))
+    means, variances = [], []
+    for k, lux in enumerate((0.02, 0.04, 0.06, 0.08)):  # 34–134 DN: clear of both clips
+        cam = CameraSim(glass_cart.with_lux(lux), params=p, seed=20 + k)
+        frames = np.stack([cam.frame_dn(_static(0.0)).astype(np.float64) for _ in range(16)])
+        wall = cam.object_id == cam.names.index("wall_front_left")
+        means.append(frames.mean(axis=0)[wall].mean() - p.black_dn)
+        variances.append(frames.var(axis=0, ddof=1)[wall].mean())
+    slope, intercept = np.polyfit(means, variances, 1)
+    g = slope / w2
+    read_dn = math.sqrt((intercept - p.adc_sigma_dn**2 - 1 / 12) / w2 - g**2 * p.dark_e)
+    assert g == pytest.approx(1.45, rel=0.10)
+    assert read_dn == pytest.approx(17.4, rel=0.10)
+
+
+def test_fixed_pattern_is_the_same_in_all_four_angle_images(glass_cart):
+    # physics.md §1.4/§6.1: DSNU, hot pixels, PRNU and column offsets repeat in every image of a
+    # capture, so in the dark the per-pixel temporal means of two angle images correlate by
+    # ≈ FPN variance / (FPN variance + σ²/N).
+    p = CameraParams()
+    cam = CameraSim(glass_cart.with_lux(1e-6), params=p, seed=30)  # dark: FPN and noise only
+    n = 16
+    m0 = np.mean([cam.frame_dn(_static(0.0)).astype(float) for _ in range(n)], axis=0)
+    m90 = np.mean([cam.frame_dn(_static(90.0)).astype(float) for _ in range(n)], axis=0)
+    g = p.gain_dn_per_e
+    w2 = float(np.sum(p.luma_kernel() ** 2))
+    # FPN in the dark: the dark map's spread (DSNU incl. hot pixels) after the luma filter,
+    # and the column offsets; noise: the temporal σ of one sample.
+    dark = cam.dark_map_e
+    fpn_var = w2 * g**2 * dark.var() + g**2 * p.column_e**2
+    noise_var = w2 * g**2 * (p.dark_e + p.read_e**2) + p.adc_sigma_dn**2 + 1 / 12
+    want = fpn_var / (fpn_var + noise_var / n)
+    got = np.corrcoef(m0.ravel(), m90.ravel())[0, 1]
+    # The clip at Y = 1 trims the noise a little; 0.02 absolute covers that and the draw.
+    assert got == pytest.approx(want, abs=0.02)
+    assert got > 0.01  # the pattern is there at all
