@@ -18,8 +18,10 @@ Physics from ``../shared/specs/physics.md`` §3–4, defaults from its §4.7:
   σ_R = √(a² + c²R²/(I + I0)) drawn as 88 % N(0, (0.9σ_R)²) + 12 % Laplace(1.5σ_R); grazing
   incidence (> 70°) adds the footprint term; finally the 1.5 mm quantum.
 
-Not modelled (said in ``sim/REALISM.md``): mixed pixels at depth edges, mirror ghosts and the
-clear-float variant, blooming.
+* Mixed pixels (§4.5): a 2 mrad footprint across a depth edge merges echoes closer than 0.9 m
+  and, beyond, reports one of the two, drawn per frame in proportion to their energy.
+
+Not modelled (said in ``sim/REALISM.md``): mirror ghosts and the clear-float variant, blooming.
 """
 
 from __future__ import annotations
@@ -160,6 +162,51 @@ class LidarSim:
         self.x2 = self._x(R2, tr.rho_905(b), b.cos_inc, t905**2)
         self.retro1 = tr.retro(f) | self.specular
         self.cos1, self.cos2 = f.cos_inc, b.cos_inc
+        self._mixed_pixels()
+
+    def _mixed_pixels(self) -> None:
+        """Footprints that straddle a depth edge (physics.md §4.5), from 4 sub-rays per fire.
+
+        Four rays at the corners of a square inscribed in the beam (radius = divergence/2)
+        sample the footprint. Spread below 2 cm: the centre ray stands. Up to 0.9 m (the
+        pulse-pair resolution) the echoes merge: the energy-weighted mean range, static.
+        Beyond: two echoes; per frame the reported one is drawn with probability ∝ its energy.
+        Fires touching a pane keep the glass model of the centre ray.
+        """
+        p, f, tr = self.p, self.first, self.tracer
+        d = self.dirs
+        e1 = np.cross(d, [0.0, 0.0, 1.0])
+        e1 /= np.maximum(np.linalg.norm(e1, axis=1, keepdims=True), 1e-12)
+        e2 = np.cross(e1, d)
+        r = p.divergence_rad / 2 / math.sqrt(2)
+        subs = []
+        for a, c in ((r, r), (r, -r), (-r, r), (-r, -r)):
+            dk = d + a * e1 + c * e2
+            subs.append(dk / np.linalg.norm(dk, axis=1, keepdims=True))
+        hits = [tr.cast(np.zeros(3), dk) for dk in subs]
+        Rk = np.stack([h.t_m for h in hits])  # (4, N)
+        qk = np.stack([self._q(h.t_m, tr.rho_905(h), h.cos_inc, 1.0) for h in hits]) / 4
+        xk = np.stack([self._x(h.t_m, tr.rho_905(h), h.cos_inc, 1.0) for h in hits]) / 4
+        pane_any = np.stack([h.hit & tr.is_pane[np.maximum(h.obj, 0)] for h in hits]).any(axis=0)
+        ok = f.hit & ~self.on_pane & ~pane_any & np.isfinite(Rk).all(axis=0)
+        spread = np.where(ok, Rk.max(axis=0) - Rk.min(axis=0), 0.0)
+        merge = ok & (spread >= 0.02) & (spread < 0.9)
+        w = np.maximum(qk.sum(axis=0), 1e-300)
+        self.range1 = np.where(merge, (qk * Rk).sum(axis=0) / w, self.range1)
+        self.q1 = np.where(merge, qk.sum(axis=0), self.q1)
+        self.x1 = np.where(merge, xk.sum(axis=0), self.x1)
+        self.mixed = ok & (spread >= 0.9)
+        near = Rk < Rk.min(axis=0) + 0.45
+
+        def cluster(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            q = np.where(mask, qk, 0.0)
+            e = q.sum(axis=0)
+            rng_m = (q * np.where(mask, Rk, 0.0)).sum(axis=0) / np.maximum(e, 1e-300)
+            return rng_m, e, np.where(mask, xk, 0.0).sum(axis=0)
+
+        self.near = cluster(near)
+        self.far = cluster(~near)
+        self.p_near = self.near[1] / np.maximum(self.near[1] + self.far[1], 1e-300)
 
     def _overlap(self, R: np.ndarray) -> np.ndarray:
         return np.minimum(1.0, (R / self.p.near_m) ** 2)
@@ -180,8 +227,14 @@ class LidarSim:
         """Draw one frame: detection, echo selection, reflectivity, walk, noise, quantum."""
         p, rng = self.p, self._rng
         n = N_SLOTS
-        pd1 = detection_probability(self.q1, q50=p.q50, w=p.w)
-        pd1 = np.where(self.specular & (self.q1 > 0), 1.0, pd1)  # saturating echo (§3.2 item 1)
+        # Mixed pixels: which of the two echoes this frame reports.
+        pick_near = rng.random(n) < self.p_near
+        mixed = self.mixed
+        range1 = np.where(mixed, np.where(pick_near, self.near[0], self.far[0]), self.range1)
+        q1 = np.where(mixed, np.where(pick_near, self.near[1], self.far[1]), self.q1)
+        x1 = np.where(mixed, np.where(pick_near, self.near[2], self.far[2]), self.x1)
+        pd1 = detection_probability(q1, q50=p.q50, w=p.w)
+        pd1 = np.where(self.specular & (q1 > 0), 1.0, pd1)  # saturating echo (§3.2 item 1)
         # One detection draw per fire: the echoes of one fire share its pulse energy and the
         # receiver's state, so a weaker echo is not detected where a stronger one was missed.
         u = rng.random(n)
@@ -191,8 +244,8 @@ class LidarSim:
         det2 = self.on_pane & ~det1 & (u < pd2)
         use2 = det2
         ret = det1 | det2
-        R = np.where(use2, self.range2, self.range1)
-        x = np.where(use2, self.x2, self.x1)
+        R = np.where(use2, self.range2, range1)
+        x = np.where(use2, self.x2, x1)
         cos = np.where(use2, self.cos2, self.cos1)
         sat = ~use2 & self.retro1
         x = x * (1 + 0.03 * rng.standard_normal(n)) + 0.4 * rng.standard_normal(n)
