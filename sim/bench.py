@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from drivers.pcap import PcapWriter
+from drivers.polarizer_link import ByteLog
 from drivers.session import SessionWriter
 from sim.camera import FRAME_S, CameraSim, plan_frame
 from sim.lidar import LidarSim
@@ -47,7 +48,7 @@ from sim.ml30s_wire import (
     encode_frame,
     read_angle_table,
 )
-from sim.scene import Scene, make_scene
+from sim.scene import Scene, make_scene, scene_truth
 
 log = logging.getLogger(__name__)
 
@@ -113,8 +114,6 @@ class Devices:
             scene = scene.with_lux(lux)
         if pose is not None:
             scene = scene.with_pose(pose)
-        from sim.scene import scene_truth
-
         table = read_angle_table(cal or default_cal_path())
         rng = np.random.default_rng([seed, 0])
         # Mount offset unknown until calibrated: drawn within ±2° (physics.md §5.2).
@@ -153,19 +152,20 @@ class Devices:
 
 
 class _LoggedLink:
-    """A virtual link whose bytes both ways go to ``streams/polarizer.jsonl`` at bench time."""
+    """A virtual link whose bytes both ways go to a ``ByteLog`` stamped with bench time.
+
+    The driver's own byte log stamps with the wall clock, which in virtual time runs far slower
+    than the bench; here each record carries the host time of its bench instant instead.
+    """
 
     virtual_time = True
 
-    def __init__(self, link: Any, writer: SessionWriter, clock: BenchClock) -> None:
-        self._link, self._w, self._clock = link, writer, clock
+    def __init__(self, link: Any, byte_log: ByteLog, clock: BenchClock) -> None:
+        self._link, self._log_to, self._clock = link, byte_log, clock
         self.port = link.port
 
     def _log(self, direction: str, data: bytes) -> None:
-        if data:
-            t = self._clock.host_ns(self._link.monotonic_s())
-            self._w.append_jsonl("streams/polarizer.jsonl",
-                                 {"t_ns": t, "dir": direction, "data": data.decode("latin-1")})
+        self._log_to.record(direction, data, t_ns=self._clock.host_ns(self._link.monotonic_s()))
 
     def write(self, data: bytes) -> None:
         self._log("tx", data)
@@ -282,7 +282,9 @@ def render_session(
     clock = BenchClock.start()
     writer.write_bytes("streams/lidar.cal", dev.table.text)
     vc = dev.controller()
-    pol = Polarizer.from_transport(_LoggedLink(VirtualLink(vc), writer, clock))
+    byte_log = ByteLog(writer.path("streams/polarizer.jsonl"))
+    writer.add_file("streams/polarizer.jsonl")  # listed at once, brought up to date at the end
+    pol = Polarizer.from_transport(_LoggedLink(VirtualLink(vc), byte_log, clock))
     pol.home()
     # The camera and the LiDAR stream from the first frame boundary after homing.
     t_start = math.ceil(vc.now_s / FRAME_S) * FRAME_S
@@ -330,6 +332,8 @@ def render_session(
     ident = pol.identity.as_dict() if pol.identity is not None else {}
     pol.close()
     vc.close()
+    byte_log.close()
+    writer.add_file("streams/polarizer.jsonl")
     truth = dev.truth_json()
     truth["polarization"]["true_axis_deg"] = true_axis
     truth["lidar"] = {"table": "streams/lidar.cal", "ptp_epoch_s": LIDAR_PTP_EPOCH_S,

@@ -273,7 +273,6 @@ class CameraSim:
         tracer = Tracer(scene, seed=self.seed)
         first = tracer.cast(origin, d)
         S = surface_stokes(tracer, first, d, R)  # (3, N, 3)
-        on_pane = first.hit & tracer.is_pane[np.maximum(first.obj, 0)]
         behind = tracer.behind(d, first)
         self._first_obj, self._behind_obj = first.obj, behind.obj
         depth = np.where(first.hit, first.t_m * d_cam[:, 2], np.nan)
@@ -301,7 +300,6 @@ class CameraSim:
             S1s = S1t + 0.5 * (Rs - Rp) * Sf0
             S1o, S2o = _rot(S1s, S2t, psi, -1)
             S[0, m], S[1, m], S[2, m] = S0, S1o, S2o
-        del on_pane
         # Electrons per band for unit S0 at this light level, through the lens, on-axis.
         scale = (p.t_eq_s * p.pixel_area_um2 * np.asarray(p.eta_band) * scene.lux * p.t_lens
                  / (4 * p.f_number**2))
