@@ -204,3 +204,25 @@ def test_fixed_pattern_is_the_same_in_all_four_angle_images(glass_cart):
     # The clip at Y = 1 trims the noise a little; 0.02 absolute covers that and the draw.
     assert got == pytest.approx(want, abs=0.02)
     assert got > 0.01  # the pattern is there at all
+
+
+def test_dop_noise_floor_on_unpolarized_walls_follows_the_rayleigh_law(glass_cart):
+    # physics.md §6.2 check 1 / §2.8: on unpolarized regions the measured DoP is noise, with
+    # median 1.665·σ_I/S0 for four equal-noise images (Rayleigh), within 10 %.
+    p = CameraParams()
+    cam = CameraSim(glass_cart.with_lux(0.01), params=p, seed=40)
+    n = 16
+    means, var = {}, {}
+    for a in ANGLES:
+        frames = np.stack([cam.frame_dn(_static(a)).astype(np.float64) for _ in range(n)])
+        means[a] = frames.mean(axis=0) - p.black_dn
+        var[a] = frames.var(axis=0, ddof=1) / n
+    S = _stokes(means)
+    wall = cam.object_id == cam.names.index("wall_front_left")
+    truth = cam.truth_arrays()
+    assert np.percentile(truth["dop"][wall], 99) < 0.005  # really unpolarized there
+    dop = np.hypot(S[1], S[2])[wall] / S[0][wall]
+    sigma_i = np.sqrt(np.mean([v[wall] for v in var.values()], axis=0))
+    want = 1.665 * np.median(sigma_i / S[0][wall])
+    assert 0.05 < want < 0.3  # where the law holds (S0 itself well measured)
+    assert np.median(dop) == pytest.approx(want, rel=0.10)
