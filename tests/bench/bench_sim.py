@@ -32,7 +32,6 @@ def _serve_figures() -> dict[str, float]:
     rx.bind(("127.0.0.1", 0))
     rx.settimeout(0.5)
     port = rx.getsockname()[1]
-    cores = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
     all_cores = set(range(os.cpu_count() or 1))
 
     def unpin() -> None:
@@ -93,7 +92,6 @@ def _serve_figures() -> dict[str, float]:
         counts = [sum(1 for t in ts if t0 + k <= t < t0 + k + 1) / per for k in range(n)]
         return statistics.median(counts) if counts else 0.0
 
-    del cores
     return {"lidar_fps": rate(packets, 160.0), "camera_fps": rate(frames, 1.0),
             "cpu_share": cpu / wall}
 

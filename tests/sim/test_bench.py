@@ -156,6 +156,7 @@ def test_serve_puts_the_devices_on_their_wires(shared_data):
 
     dev = Devices.build("glass-cart", seed=4, cal=shared_data / "ml30s" / "ML30S_A1_Default.cal")
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)  # two frames' worth and more
     rx.bind(("127.0.0.1", 0))
     rx.settimeout(2.0)
     with Bench(dev, lidar_dest=rx.getsockname()) as bench:
