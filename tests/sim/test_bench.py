@@ -193,6 +193,29 @@ def test_serve_puts_the_devices_on_their_wires(shared_data):
     rx.close()
 
 
+def test_served_lidar_frames_decode_live_and_complete(shared_data):
+    from drivers.ml30s import open_source
+
+    cal = shared_data / "ml30s" / "ML30S_A1_Default.cal"
+    dev = Devices.build("open-room", seed=5, cal=cal)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with open_source(port, cal=cal, host="127.0.0.1") as src, \
+            Bench(dev, lidar_dest=("127.0.0.1", port)) as bench:
+        bench.start()
+        frames = [f for f, _ in zip(src, range(3), strict=False)]
+    (cart,) = dev.truth["targets"]
+    lo = np.asarray(cart["center_lidar"]) - np.asarray(cart["size_m"]) / 2 - 0.05
+    hi = np.asarray(cart["center_lidar"]) + np.asarray(cart["size_m"]) / 2 + 0.05
+    assert len(frames) == 3
+    for fr in frames:
+        assert fr.complete and fr.stats.received == 160 and fr.stats.out_of_order == 0
+        # A closed room returns nearly every fire; the cart through the opening among them.
+        assert fr.valid.sum() > 51_000
+        assert np.all((fr.xyz[fr.valid] > lo) & (fr.xyz[fr.valid] < hi), axis=1).sum() > 300
+
+
 def test_sim_serve_command_prints_its_connection_line():
     proc = subprocess.run(
         [sys.executable, "-m", "app.cli", "sim", "serve", "--duration", "1.5"],
