@@ -24,9 +24,9 @@ during an exposure lowers the modulation and a frame whose fields differ shows c
 Image formation (§1.2–1.7). Electrons N_e = t_eq·A_pix·Σ_b η_b·E·T_lens/(4N²)·cos⁴φ·V(r)·I_b; lens
 PSF (Gaussian 0.7 px), Brown–Conrady distortion (k1 −0.20, k2 +0.05) through the ray directions of
 each output sample; PRNU, dark current with DSNU and hot pixels, Poisson, optical-black clamp, read
-noise, column offsets; AGC railed at +24 dB (g = 1.45 DN/e⁻); white clip; horizontal luma low-pass
-(σ 0.6 sample); Y = 16 + V + ADC noise, rounded, clipped to [1, 254]. No black clip: noise passes
-below black into the decoder, as on the real chain.
+noise, column offsets; AGC (settled; railed at its +24 dB ceiling at night: g = 1.45 DN/e⁻);
+white clip; horizontal luma low-pass (σ 0.6 sample); Y = 16 + V + ADC noise, rounded, clipped to
+[1, 254]. No black clip: noise passes below black into the decoder, as on the real chain.
 
 Simplifications (listed in ``sim/REALISM.md``): rays are cast on the 720 × 576 output grid rather
 than the 752 × 582 photodiode grid (no resampling step, no line jitter, no 2-row field binning).
@@ -63,7 +63,10 @@ class CameraParams:
 
     eta_band : e⁻ s⁻¹ µm⁻² per lx of the whole 3200 K illuminant, per band (VIS, NIR1, NIR2).
     pol_t1, pol_d : the broadband film's principal transmittance and diattenuation per band.
-    agc_db : the railed AGC gain; ``gain_dn_per_e`` follows from Q_white.
+    agc : ``"auto"``: the AGC holds the frame's mean video level at ``agc_target_dn`` above
+        black, never above its ceiling ``agc_db`` (at night it sits on the ceiling, physics.md
+        §1.5); ``"fixed"``: the gain is ``agc_db``. Only the settled gain is modelled, not the
+        loop's 0.3 s dynamics.
     """
 
     width: int = 720
@@ -90,6 +93,8 @@ class CameraParams:
     column_e: float = 0.3
     q_white_0db_e: float = 2400.0
     agc_db: float = 24.0
+    agc: str = "auto"
+    agc_target_dn: float = 110.0
     white_clip: float = 1.05
     gamma: float = 1.0
     adc_sigma_dn: float = 0.5
@@ -98,8 +103,12 @@ class CameraParams:
 
     @property
     def gain_dn_per_e(self) -> float:
-        """g = 219 DN / Q_white, Q_white = Q_white(0 dB) / 10^(gain/20)."""
+        """The ceiling gain: g = 219 DN / Q_white, Q_white = Q_white(0 dB) / 10^(agc_db/20)."""
         return 219.0 / (self.q_white_0db_e / 10 ** (self.agc_db / 20))
+
+    def __post_init__(self) -> None:
+        if self.agc not in ("auto", "fixed"):
+            raise ValueError(f"agc: {self.agc!r} is not one of 'auto', 'fixed'")
 
     @property
     def camera_matrix(self) -> np.ndarray:
@@ -245,6 +254,12 @@ class CameraSim:
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng([self.seed, 25])
         self._render()
+        # The settled AGC: the frame's mean signal (analyzer at 0°) brought to the target.
+        p = self.params
+        mean_e = float(self.A[0].mean() + self.A[1].mean())
+        g_max = p.gain_dn_per_e
+        self.gain_dn_per_e = g_max if p.agc == "fixed" or mean_e <= 0 else min(
+            g_max, p.agc_target_dn / mean_e)
         self._fixed_pattern(np.random.default_rng([self.seed, 7]))
 
     # -- geometry and radiance ----------------------------------------------------------------
@@ -357,7 +372,7 @@ class CameraSim:
         import cv2
 
         p, rng = self.params, self._rng
-        g = p.gain_dn_per_e
+        g = self.gain_dn_per_e
         lam = self.expected_electrons(fields)
         kern = p.luma_kernel()
 
@@ -395,7 +410,7 @@ class CameraSim:
                 return a
             return cv2.filter2D(a, -1, kern[None, :], borderType=cv2.BORDER_REFLECT)
 
-        S = np.stack([luma(2 * p.gain_dn_per_e * a) for a in self.A]).astype(np.float32)
+        S = np.stack([luma(2 * self.gain_dn_per_e * a) for a in self.A]).astype(np.float32)
         with np.errstate(invalid="ignore", divide="ignore"):
             dop = np.where(S[0] > 0, np.hypot(S[1], S[2]) / S[0], 0.0)
         aop = np.degrees(0.5 * np.arctan2(S[2], S[1])) % 180.0

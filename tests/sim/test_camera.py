@@ -42,7 +42,8 @@ def test_high_light_stokes_from_noisy_exposures_within_1pct_of_s0(glass_cart):
     # Fixed gain (AGC at 0 dB) and 0.6 lx: walls near 75 DN per analyzer image, far from the
     # clips. 16 frames per angle, compared on 8 × 8 blocks; the remaining noise there is
     # ≈0.1 DN against the 1 % of S0 (≈1.5 DN) the issue allows.
-    cam = CameraSim(glass_cart.with_lux(0.6), params=CameraParams(agc_db=0.0), seed=4)
+    cam = CameraSim(glass_cart.with_lux(0.6), params=CameraParams(agc_db=0.0, agc="fixed"),
+                    seed=4)
     black = cam.params.black_dn
     mean = {}
     for a in ANGLES:
@@ -167,7 +168,7 @@ def test_photon_transfer_gives_the_specs_gain_and_read_noise(glass_cart):
     # physics.md §6.1: the photon-transfer curve (temporal variance vs mean on a flat field)
     # must give g = 1.45 DN/e⁻ and σ_read·g = 17.4 DN within 10 %. The card's luma low-pass
     # scales white noise by Σw² (known), so var = Σw²·(g·mean + g²·(σ_r² + dark)) + ADC + 1/12.
-    p = CameraParams()
+    p = CameraParams(agc="fixed")  # a photon-transfer curve is taken at fixed gain
     w2 = float(np.sum(p.luma_kernel() ** 2))
     means, variances = [], []
     for k, lux in enumerate((0.02, 0.04, 0.06, 0.08)):  # 34–134 DN: clear of both clips
@@ -226,3 +227,14 @@ def test_dop_noise_floor_on_unpolarized_walls_follows_the_rayleigh_law(glass_car
     want = 1.665 * np.median(sigma_i / S[0][wall])
     assert 0.05 < want < 0.3  # where the law holds (S0 itself well measured)
     assert np.median(dop) == pytest.approx(want, rel=0.10)
+
+
+def test_agc_rails_at_night_and_holds_the_level_in_bright_light(glass_cart):
+    # physics.md §1.5: at 10⁻³ lx the automatic gain sits on its +24 dB ceiling (1.45 DN/e⁻);
+    # in bright light it comes off the rail and holds the mean video level at its target.
+    night = CameraSim(glass_cart, seed=0)
+    assert night.gain_dn_per_e == pytest.approx(1.446, abs=1e-3)
+    bright = CameraSim(glass_cart.with_lux(1.0), seed=0)
+    assert bright.gain_dn_per_e < night.gain_dn_per_e / 10
+    level = bright.frame_dn(_static(0.0), noise=False).mean()
+    assert level == pytest.approx(bright.params.agc_target_dn, rel=1e-6)
