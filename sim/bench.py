@@ -35,9 +35,11 @@ from typing import Any
 import numpy as np
 
 from drivers.pcap import PcapWriter
+from drivers.polarizer import Polarizer
 from drivers.polarizer_link import ByteLog
 from drivers.session import SessionWriter
 from sim.camera import FRAME_S, CameraSim, plan_frame
+from sim.controller import PtyController, VirtualController, VirtualLink
 from sim.lidar import LidarSim
 from sim.ml30s_wire import (
     FRAME_PERIOD_NS,
@@ -49,6 +51,7 @@ from sim.ml30s_wire import (
     read_angle_table,
 )
 from sim.scene import Scene, make_scene, scene_truth
+from sim.wires import FrameServer, UdpPacer
 
 log = logging.getLogger(__name__)
 
@@ -121,9 +124,7 @@ class Devices:
         return cls(scene, scene_truth(scene), table, LidarSim(scene, table, seed=seed),
                    CameraSim(scene, seed=seed), zero, 1, seed)
 
-    def controller(self) -> Any:
-        from sim.controller import VirtualController
-
+    def controller(self) -> VirtualController:
         return VirtualController(zero_offset_deg=self.zero_offset_deg,
                                  handedness=self.handedness, seed=self.seed)
 
@@ -274,9 +275,6 @@ def render_session(
     """
     if frames_per_angle < 1:
         raise ValueError(f"--frames-per-angle: must be >= 1, got {frames_per_angle}")
-    from drivers.polarizer import Polarizer
-    from sim.controller import VirtualLink
-
     t_wall = time.perf_counter()
     dev = Devices.build(scene, seed=seed, lux=lux, pose=pose, cal=cal)
     writer = SessionWriter(out, overwrite=overwrite)
@@ -367,8 +365,6 @@ def render_session(
 
 def _camera_worker(camera: CameraSim, srv: socket.socket, plans: Connection) -> None:
     """The camera process: render each planned frame and serve it on ``srv``."""
-    from sim.wires import FrameServer
-
     frames = FrameServer(sock=srv)
     try:
         while True:
@@ -396,9 +392,6 @@ class Bench:
 
     def __init__(self, devices: Devices, *, lidar_dest: tuple[str, int],
                  camera_port: int = 0, pty_link: str | None = None) -> None:
-        from sim.controller import PtyController
-        from sim.wires import UdpPacer
-
         self.dev = devices
         # The camera renders in a process of its own, forked before any thread starts here:
         # its numpy work would otherwise contend for one interpreter lock with the pty server
