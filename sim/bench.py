@@ -38,7 +38,7 @@ from drivers.pcap import PcapWriter
 from drivers.polarizer import Polarizer
 from drivers.polarizer_link import ByteLog
 from drivers.session import SessionWriter
-from sim.camera import FRAME_S, CameraSim, plan_frame
+from sim.camera import FRAME_S, AngleAt, CameraSim, plan_frame
 from sim.controller import PtyController, VirtualController, VirtualLink
 from sim.lidar import LidarSim
 from sim.ml30s_wire import (
@@ -195,7 +195,7 @@ class _Recorder:
     dev: Devices
     writer: SessionWriter
     clock: BenchClock
-    angle_at: Callable[[float], float]
+    angle_at: AngleAt
     t_start_s: float
     pcap: PcapWriter
     next_frame: int = 0
@@ -298,7 +298,7 @@ def render_session(
     true_axis: dict[str, float] = {}
     per_angle_frames: dict[str, list[int]] = {}
     with PcapWriter(pcap_path) as pcap:
-        rec = _Recorder(dev, writer, clock, lambda t: float(vc.true_angle_deg(t)), t_start, pcap)
+        rec = _Recorder(dev, writer, clock, vc.true_angle_deg, t_start, pcap)
         for a in angles_deg:
             handle = pol.start_move(a)
             while not handle.done:
@@ -433,9 +433,10 @@ class Bench:
     def now_s(self) -> float:
         return self._t0_bench + self.clock.now_s()
 
-    def _angle_at(self, t_s: float) -> float:
+    def _angle_at(self, t_s: np.ndarray) -> np.ndarray:
         # The pty thread advances the controller; ask only about times it has reached.
-        return float(self.pty.true_angle_deg(min(t_s, self.vc.now_s)))
+        with self.pty.lock:
+            return self.vc.true_angle_deg(np.minimum(t_s, self.vc.now_s))
 
     def _sleep_until(self, t_s: float) -> bool:
         wait = t_s - self.now_s()

@@ -225,15 +225,23 @@ class FieldAngles:
         return self.max_deg - self.min_deg > MOVING_THRESHOLD_DEG
 
 
-def field_angles(angle_at: Callable[[float], float], t0_s: float, *, dt_s: float = FIELD_S
-                 ) -> FieldAngles:
-    """Average the analyzer over ``[t0, t0 + dt]`` from the true angle function (degrees)."""
-    t = t0_s + (np.arange(_FIELD_SAMPLES) + 0.5) * dt_s / _FIELD_SAMPLES
-    th = np.array([angle_at(float(x)) for x in t])
+AngleAt = Callable[[np.ndarray], "np.ndarray | float"]
+"""The polarizer's TRUE axis angle (degrees) at bench times (seconds, an array); a constant is
+taken as the same angle at every time."""
+
+
+def field_angles(angle_at: AngleAt, t0_s: float, *, dt_s: float = FIELD_S) -> FieldAngles:
+    """Average the analyzer over ``[t0, t0 + dt]`` from the true angle function (degrees).
+
+    One call of ``angle_at`` with the field's two ends and 32 midpoint samples.
+    """
+    mid = t0_s + (np.arange(_FIELD_SAMPLES) + 0.5) * dt_s / _FIELD_SAMPLES
+    t = np.concatenate([[t0_s], mid, [t0_s + dt_s]])
+    all_th = np.broadcast_to(np.asarray(angle_at(t), dtype=float), t.shape)
+    th, start, end = all_th[1:-1], float(all_th[0]), float(all_th[-1])
     th2 = np.radians(2 * th)
-    ends = (angle_at(t0_s), angle_at(t0_s + dt_s))
-    return FieldAngles(float(np.cos(th2).mean()), float(np.sin(th2).mean()), ends[0], ends[1],
-                       float(min(th.min(), *ends)), float(max(th.max(), *ends)))
+    return FieldAngles(float(np.cos(th2).mean()), float(np.sin(th2).mean()), start, end,
+                       float(all_th.min()), float(all_th.max()))
 
 
 @dataclass
@@ -424,7 +432,7 @@ class CameraSim:
         return {"K": p.camera_matrix.tolist(), "dist": list(p.dist), "size": [p.width, p.height],
                 "model": "OpenCV pinhole + Brown-Conrady (k1, k2, p1, p2, k3)"}
 
-    def make_frame(self, *, seq: int, t0_s: float, angle_at: Callable[[float], float],
+    def make_frame(self, *, seq: int, t0_s: float, angle_at: AngleAt,
                    host_t0_ns: int, latency_s: float = 0.012) -> Frame:
         """The frame whose exposure starts at bench time ``t0_s``: image, host arrival time
         (``host_t0_ns`` + bench time of the second field's end + driver latency), sequence, and
@@ -447,7 +455,7 @@ class FramePlan:
     meta: dict[str, object]
 
 
-def plan_frame(*, seq: int, t0_s: float, angle_at: Callable[[float], float], host_t0_ns: int,
+def plan_frame(*, seq: int, t0_s: float, angle_at: AngleAt, host_t0_ns: int,
                latency_s: float = 0.012) -> FramePlan:
     """The exposure of frame ``seq`` starting at bench time ``t0_s`` (see ``make_frame``)."""
     fields = [field_angles(angle_at, t0_s), field_angles(angle_at, t0_s + FIELD_S)]

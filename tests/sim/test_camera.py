@@ -101,8 +101,8 @@ def test_low_light_noise_matches_the_model_clipping_included(glass_cart):
 def test_moving_polarizer_during_an_exposure_changes_the_image(glass_cart):
     cam = CameraSim(glass_cart.with_lux(0.05), seed=6)
 
-    def sweep(t: float) -> float:  # 0 → 45° at constant speed during field 1, then still
-        return 45.0 * min(max(t / 0.02, 0.0), 1.0)
+    def sweep(t: np.ndarray) -> np.ndarray:  # 0 → 45° at constant speed in field 1, then still
+        return 45.0 * np.clip(t / 0.02, 0.0, 1.0)
 
     moving = cam.make_frame(seq=0, t0_s=0.0, angle_at=sweep, host_t0_ns=0)
     still = cam.make_frame(seq=1, t0_s=0.0, angle_at=lambda _t: 45.0, host_t0_ns=0)
