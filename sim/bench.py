@@ -43,11 +43,13 @@ from sim.controller import PtyController, VirtualController, VirtualLink
 from sim.lidar import LidarSim
 from sim.ml30s_wire import (
     FRAME_PERIOD_NS,
+    HEARTBEAT_PORT,
     PACKET_INTERVAL_NS,
     PACKETS_PER_FRAME,
     AngleTable,
     directions,
     encode_frame,
+    encode_heartbeat,
     read_angle_table,
 )
 from sim.scene import Scene, make_scene, scene_truth
@@ -59,6 +61,7 @@ NOMINAL_ANGLES_DEG = (0.0, 45.0, 90.0, 135.0)
 LIDAR_PTP_EPOCH_S = 36.0  # the A1 sample's unsynchronised PTP clock reads ~36 s (ml30s.md §2.5)
 LIDAR_SRC = ("192.168.1.200", 2368)  # the sample device's address and port (ml30s.md §1)
 LIDAR_DST = ("255.255.255.255", 2368)
+LIDAR_SERIAL = "Z1AS0000SIM0000000"  # the ML30S serial scheme (ml30s.md §1.1), marked simulated
 POLARIZATION_CONVENTION = (
     "AoP and polarizer axis measured in the image plane from +u toward -v (counter-clockwise as "
     "displayed); S0=(I0+I45+I90+I135)/2, S1=I0-I90, S2=I45-I135; "
@@ -388,10 +391,12 @@ class Bench:
     lidar_dest : (host, port) the LiDAR sends its UDP packets to.
     camera_port : TCP port of the frame stream (0: any free port).
     pty_link : a stable symlink for the controller's pty; None: the pty's own name.
+    heartbeat_port : UDP port on the LiDAR's destination host for its 1 Hz heartbeat.
     """
 
     def __init__(self, devices: Devices, *, lidar_dest: tuple[str, int],
-                 camera_port: int = 0, pty_link: str | None = None) -> None:
+                 camera_port: int = 0, pty_link: str | None = None,
+                 heartbeat_port: int = HEARTBEAT_PORT) -> None:
         self.dev = devices
         # The camera renders in a process of its own, forked before any thread starts here:
         # its numpy work would otherwise contend for one interpreter lock with the pty server
@@ -410,6 +415,7 @@ class Bench:
         self.pty = PtyController(self.vc, pty_link)
         self.udp = UdpPacer(lidar_dest)
         self.lidar_dest = lidar_dest
+        self.heartbeat_port = heartbeat_port
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self.camera_frames = 0
@@ -466,8 +472,12 @@ class Bench:
         k = 0
         t_first = math.ceil(self.now_s() / period) * period
         offsets = np.arange(PACKETS_PER_FRAME) * PACKET_INTERVAL_NS / 1e9
+        beat = encode_heartbeat(serial=LIDAR_SERIAL, lidar_ip=LIDAR_SRC[0],
+                                dest_ip=self.lidar_dest[0], dest_port=self.lidar_dest[1])
         while not self._stop.is_set():
             t0 = t_first + k * period
+            if k % 10 == 0:  # about once a second, to the heartbeat port on the same host
+                self.udp.send_to(beat, (self.lidar_dest[0], self.heartbeat_port))
             shot = self.dev.lidar.frame()
             pkts = encode_frame(shot.raw19, shot.flags13,
                                 t0_ns=round((LIDAR_PTP_EPOCH_S + t0) * 1e9))

@@ -167,3 +167,41 @@ def fire_offsets_ns() -> np.ndarray:
     F = np.arange(N_SLOTS)
     seq, f_in_packet = np.divmod(F, SLOTS_PER_PACKET)
     return seq * PACKET_INTERVAL_NS + np.trunc(f_in_packet * FIRE_INTERVAL_NS).astype(np.int64)
+
+
+HEARTBEAT_BYTES = 138
+HEARTBEAT_PORT = 55000
+
+
+def encode_heartbeat(
+    *, serial: str, lidar_ip: str, dest_ip: str, dest_port: int, echo_mode: int = 0x01,
+    downsample: int = 0, time_sync: int = 1,
+) -> bytes:
+    """The 138-byte ML30S heartbeat (§7.3, sent about once a second to UDP 55000).
+
+    Fields the table documents are filled (tag, version, serial, lidar IP, data port, time sync,
+    destination IP, subnet mask, echo mode, retro parameters, downsample mode); the diagnostic
+    words read 0xFF… as in the sample captures; the rest is zero.
+    """
+    import ipaddress
+
+    if len(serial) > 18:
+        raise ValueError(f"serial: {serial!r} is longer than 18 characters")
+    b = bytearray(HEARTBEAT_BYTES)
+    b[0:12] = b"ZVSHEARTBEAT"
+    b[12:14] = (1).to_bytes(2, "big")
+    b[14:32] = serial.encode("ascii").ljust(18, b"\x00")
+    b[32:36] = bytes([0x00, 0x01, 0x05, 0x00])  # FPGA version of the sample
+    b[48:52] = bytes([0x40, 0x00, 0x00, 0x19])  # embedded version of the sample
+    b[56] = 0xFF
+    b[57:61] = b"\xff\xff\xff\xff"
+    b[61] = 0xFF
+    b[64:68] = ipaddress.IPv4Address(lidar_ip).packed
+    b[68:72] = int(dest_port).to_bytes(4, "big")
+    b[72] = time_sync
+    b[73:77] = ipaddress.IPv4Address(dest_ip).packed
+    b[78:82] = ipaddress.IPv4Address("255.255.255.0").packed
+    b[92] = echo_mode
+    b[94], b[95] = 135, 40  # retro parameters of the sample
+    b[97] = downsample
+    return bytes(b)

@@ -147,5 +147,12 @@ class UdpPacer:
                 log.debug("udp send to %s: %s", self.dest, exc)
             self.sent += 1
 
+    def send_to(self, payload: bytes, dest: tuple[str, int]) -> None:
+        """One datagram now, to another port (the heartbeat)."""
+        try:
+            self._sock.sendto(payload, dest)
+        except OSError as exc:
+            log.debug("udp send to %s: %s", dest, exc)
+
     def close(self) -> None:
         self._sock.close()

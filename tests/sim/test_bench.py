@@ -198,13 +198,23 @@ def test_served_lidar_frames_decode_live_and_complete(shared_data):
 
     cal = shared_data / "ml30s" / "ML30S_A1_Default.cal"
     dev = Devices.build("open-room", seed=5, cal=cal)
+    from drivers.ml30s import parse_heartbeat
+
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
+    beats = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    beats.bind(("127.0.0.1", 0))
+    beats.settimeout(3.0)
     with open_source(port, cal=cal, host="127.0.0.1") as src, \
-            Bench(dev, lidar_dest=("127.0.0.1", port)) as bench:
+            Bench(dev, lidar_dest=("127.0.0.1", port),
+                  heartbeat_port=beats.getsockname()[1]) as bench:
         bench.start()
         frames = [f for f, _ in zip(src, range(3), strict=False)]
+        hb = parse_heartbeat(beats.recv(2048))
+    beats.close()
+    # The heartbeat names the data port the packets go to, as the device's does.
+    assert hb is not None and hb.model == "ML30S" and hb.data_port == port
     (cart,) = dev.truth["targets"]
     lo = np.asarray(cart["center_lidar"]) - np.asarray(cart["size_m"]) / 2 - 0.05
     hi = np.asarray(cart["center_lidar"]) + np.asarray(cart["size_m"]) / 2 + 0.05

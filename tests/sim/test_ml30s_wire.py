@@ -138,3 +138,17 @@ def test_simulated_frames_decode_into_the_real_pattern(tmp_path, rng, shared_dat
     assert set(np.unique(real.flags[~real.valid])) == {0x1800}
     assert set(np.unique(sim.flags[~sim.valid])) == {0x1800}
     assert raws[0].size == N_SLOTS
+
+
+def test_heartbeat_reads_back_with_the_project_parser():
+    from drivers.ml30s import parse_heartbeat
+    from sim.ml30s_wire import encode_heartbeat
+
+    beat = encode_heartbeat(serial="Z1AS010402MK070034", lidar_ip="192.168.1.200",
+                            dest_ip="127.0.0.1", dest_port=40123, downsample=2)
+    assert len(beat) == 138
+    hb = parse_heartbeat(beat, source=("127.0.0.1", 5))
+    assert (hb.model, hb.serial, hb.ip, hb.data_port) == (
+        "ML30S", "Z1AS010402MK070034", "192.168.1.200", 40123)
+    assert (hb.dest_ip, hb.time_sync, hb.downsample) == ("127.0.0.1", "PTP", 4)
+    assert "first" in hb.echo_mode
