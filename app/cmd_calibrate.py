@@ -65,7 +65,10 @@ def run(args: argparse.Namespace) -> int:
     doc = calibration.to_record(cal, metrics, heldout,
                                 size=None if camera is None else camera.size)
     body = (to_json(doc) + "\n").encode()
-    atomic_write(args.out, lambda f: f.write(body))
+    try:
+        atomic_write(args.out, lambda f: f.write(body))
+    except OSError as exc:
+        raise UsageError(f"--out {args.out}: cannot write ({exc.strerror or exc})") from None
 
     held = "n/a" if heldout is None else f"{heldout.matching_rate:.1%}"
     text = (

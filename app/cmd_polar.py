@@ -97,13 +97,20 @@ def run(args: argparse.Namespace) -> int:
         dop = polarization.debias_dop(s, svar, s0_floor=args.s0_floor)
 
     out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
     arrays = {"S0": s[0], "S1": s[1], "S2": s[2], "dop": dop, "aop": aop}
-    for name, arr in arrays.items():
-        np.save(out / f"{name}.npy", np.ascontiguousarray(arr, dtype=np.float32))
-    imageio.write_scalar_png(out / "S0.png", s[0], colormap="gray")
-    imageio.write_scalar_png(out / "dop.png", dop, lo=0.0, hi=1.0, colormap="viridis")
-    imageio.write_scalar_png(out / "aop.png", aop, lo=0.0, hi=180.0, colormap="twilight")
+    # An existing file, a read-only folder or a full disk is the user's to fix: one line naming
+    # --out, not a traceback.
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        for name, arr in arrays.items():
+            np.save(out / f"{name}.npy", np.ascontiguousarray(arr, dtype=np.float32))
+        imageio.write_scalar_png(out / "S0.png", s[0], colormap="gray")
+        imageio.write_scalar_png(out / "dop.png", dop, lo=0.0, hi=1.0, colormap="viridis")
+        imageio.write_scalar_png(out / "aop.png", aop, lo=0.0, hi=180.0, colormap="twilight")
+    except OSError as exc:
+        raise UsageError(f"--out {out}: cannot write ({exc.strerror or exc})") from None
 
     measured = np.isfinite(dop)
     payload = {

@@ -196,3 +196,21 @@ def test_demo_prints_the_table(capsys):
     assert "τ = 3 px" in out
     for label in ("dlt", "wls", "pnp-lm (default), K given", "paper-polar", "paper: optimised"):
         assert label in out
+
+
+def test_unwritable_out_exits_2_naming_out_not_a_traceback(tmp_path: Path, rng, capsys):
+    images = _polarized_images(rng)
+    files = [_write(tmp_path / f"i{i}.png", im) for i, im in enumerate(images)]
+    a_file = tmp_path / "afile"
+    a_file.write_text("")
+    assert main(["polar", *files, "--out", str(a_file)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--out" in err and "afile" in err and len(err.splitlines()) == 1, err
+    _, csv, _ = _calib_inputs(tmp_path, rng, n=20)
+    # A path below a regular file can never be created, whoever runs the test.
+    assert main(["calibrate", str(csv), "--out", str(a_file / "CALIB.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--out" in err and "afile" in err and len(err.splitlines()) == 1, err
+    assert main(["polar", *files, "--out", str(a_file / "sub")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--out" in err and len(err.splitlines()) == 1, err
