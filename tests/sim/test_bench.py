@@ -249,3 +249,29 @@ def test_sim_never_imports_fusion_or_app():
                 names = [node.module]
             for name in names:
                 assert name.split(".")[0] not in ("fusion", "app"), f"{path.name} imports {name}"
+
+
+def test_captured_angles_map_through_the_truths_zero_and_handedness(tmp_path, shared_data):
+    # physics.md §6.2 check 5: Stokes computed from the four captured images with their
+    # NOMINAL angles read the scene's AoP turned by −θ0 (handedness +1), the offset that
+    # truth.json records. Seed 3 draws θ0 = −1.66°, so a wrong sign would be off by 3.3°.
+    out = tmp_path / "oblique"
+    render_session(out, scene="glass-cart-oblique", seed=3, lux=1.0, frames_per_angle=4,
+                   cal=shared_data / "ml30s" / "ML30S_A1_Default.cal")
+    s = open_session(out)
+    truth = s.read_json("truth.json")
+    imgs = {a: s.read_image(f"capture/I{a:03d}.tiff").astype(np.float64) for a in (0, 45, 90, 135)}
+    S1, S2 = imgs[0] - imgs[90], imgs[45] - imgs[135]
+    arrays = s.read_npz("truth.npz")
+    pane = arrays["object_id"] == truth["object_names"].index("pane")
+    polarized = pane & (arrays["dop"] > 0.01)
+    assert polarized.sum() > 5000
+    measured = np.exp(1j * np.arctan2(S2, S1)[polarized])  # e^{2i·AoP}
+    ideal = np.exp(2j * np.radians(arrays["aop_deg"][polarized]))
+    turn_deg = np.degrees(np.angle(np.mean(measured / ideal)) / 2)
+    pol = truth["polarization"]
+    assert pol["handedness"] == 1
+    offsets = [pol["true_axis_deg"][k] - float(k) for k in ("0", "45", "90", "135")]
+    assert np.mean(offsets) == pytest.approx(pol["zero_offset_deg"], abs=0.1)
+    # Region-averaged AoP at DoP ≈ 0.02 and S0 ≈ 220 DN over 4 frames: noise ≈ 0.1°.
+    assert turn_deg == pytest.approx(-np.mean(offsets), abs=0.3)
