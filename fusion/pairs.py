@@ -111,8 +111,14 @@ def read_pairs_csv(path: str | Path) -> Pairs:
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such file")
-    with p.open(newline="") as fh:
-        rows = list(csv.reader(fh))
+    # utf-8-sig: spreadsheets save CSV with a byte-order mark, which would spoil the header.
+    try:
+        with p.open(newline="", encoding="utf-8-sig") as fh:
+            rows = list(csv.reader(fh))
+    except UnicodeDecodeError as exc:
+        raw = p.read_bytes()
+        lineno = raw[: exc.start].count(b"\n") + 1
+        raise ValueError(f"{p}: line {lineno}: not UTF-8 text (a CSV file is expected)") from None
     if not rows:
         raise ValueError(f"{p}: line 1: empty file, expected header {','.join(REQUIRED)}")
     header = [h.strip() for h in rows[0]]

@@ -64,3 +64,17 @@ def test_missing_file(tmp_path: Path):
 def test_column_lengths_must_agree():
     with pytest.raises(ValueError, match="sigma_px has 2 values for 3 pairs"):
         Pairs(np.zeros((3, 2)), np.zeros((3, 3)), sigma_px=np.ones(2))
+
+
+def test_spreadsheet_byte_order_mark_is_not_part_of_the_header(tmp_path: Path):
+    path = tmp_path / "excel.csv"
+    path.write_bytes(b"\xef\xbb\xbfu,v,x,y,z\r\n1,2,3,4,5\r\n6,7,8,9,10\r\n")
+    pairs = read_pairs_csv(path)
+    np.testing.assert_array_equal(pairs.uv_px, [[1, 2], [6, 7]])
+
+
+def test_binary_file_is_named_with_the_line_not_a_codec_error(tmp_path: Path):
+    path = tmp_path / "photo.csv"
+    path.write_bytes(b"u,v,x,y,z\n1,2,3,4,5\n\xff\xd8\xff\xe0 jpeg\n")
+    with pytest.raises(ValueError, match=r"photo\.csv: line 3: not UTF-8"):
+        read_pairs_csv(path)
