@@ -19,6 +19,7 @@ import os
 import queue
 import socket
 import struct
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -64,13 +65,12 @@ def open_udp_socket(
     try:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf_bytes)
-        got = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
-        # Linux reports twice the granted size (the other half is its bookkeeping).
-        if got < rcvbuf_bytes:
+        granted = granted_rcvbuf_bytes(sock)
+        if granted < rcvbuf_bytes:
             log.warning(
                 "udp port %d: receive buffer capped at %d B (asked for %d B) by "
                 "net.core.rmem_max; raise it: sysctl -w net.core.rmem_max=%d",
-                port, got // 2, rcvbuf_bytes, rcvbuf_bytes,
+                port, granted, rcvbuf_bytes, rcvbuf_bytes,
             )  # fmt: skip
         try:
             sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
@@ -92,6 +92,17 @@ def open_udp_socket(
         raise
     sock.settimeout(_POLL_S)
     return sock
+
+
+def granted_rcvbuf_bytes(sock: socket.socket) -> int:
+    """The receive buffer the kernel granted ``sock``, in the bytes ``SO_RCVBUF`` asks for.
+
+    Linux stores and reports twice the size asked for (the other half pays for its bookkeeping,
+    socket(7)), so the read-back is halved there; comparing the raw read-back with the request
+    would miss a cap anywhere between half the request and the request.
+    """
+    got = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    return got // 2 if sys.platform.startswith("linux") else got
 
 
 def _ancillary(anc: list[tuple[int, int, bytes]]) -> tuple[int | None, str | None]:
@@ -155,7 +166,7 @@ class UdpSource:
         )
         self.port: int = self._sock.getsockname()[1]
         self.url = f"udp://{host or '0.0.0.0'}:{self.port}"
-        self.rcvbuf_bytes = self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        self.rcvbuf_bytes = granted_rcvbuf_bytes(self._sock)
         self._writer = PcapWriter(record) if record is not None else None
         self._thread = threading.Thread(target=self._run, name=f"ml30s {self.url}", daemon=True)
         self._thread.start()

@@ -115,6 +115,21 @@ def test_capped_receive_buffer_warns_naming_rmem_max(caplog: pytest.LogCaptureFi
     assert "net.core.rmem_max" in caplog.text
 
 
+def test_buffer_capped_to_less_than_the_request_warns_even_above_half_of_it(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    # Linux reads SO_RCVBUF back doubled: a request of 1.5 × rmem_max reads back 2 × rmem_max,
+    # more than was asked, though the kernel granted only rmem_max.
+    rmem_max = int(Path("/proc/sys/net/core/rmem_max").read_text())
+    with caplog.at_level(logging.WARNING), UdpSource(0, rcvbuf_bytes=rmem_max * 3 // 2) as src:
+        assert src.rcvbuf_bytes == rmem_max
+    assert "net.core.rmem_max" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING), UdpSource(0, rcvbuf_bytes=rmem_max // 2) as src:
+        assert src.rcvbuf_bytes == rmem_max // 2  # granted whole: no warning
+    assert "rmem_max" not in caplog.text
+
+
 def test_discover_parses_real_heartbeats(shared_data: Path) -> None:
     beats = [
         d.payload
