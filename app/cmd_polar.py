@@ -65,6 +65,13 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--angles: {len(angles)} angles for {len(args.images)} images")
     if args.noise_dn is not None and not args.noise_dn > 0:
         raise UsageError(f"--noise-dn must be > 0, got {args.noise_dn}")
+    if args.noise_dn is not None and args.filter == "guided":
+        raise UsageError("--noise-dn: bias correction needs --filter none or gaussian (the "
+                         "guided filter's noise gain follows the image, so no variance is known)")
+    if args.filter == "gaussian" and not args.sigma_px > 0:
+        raise UsageError(f"--sigma-px must be > 0, got {args.sigma_px}")
+    if args.filter == "guided" and args.radius_px < 1:
+        raise UsageError(f"--radius-px must be >= 1, got {args.radius_px}")
 
     raw = [imageio.read_gray(path) for path in args.images]
     for path, im in zip(args.images, raw, strict=True):
@@ -88,12 +95,17 @@ def run(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise UsageError(f"--angles/--extinction-ratio: {exc}") from exc
+    raw_s = s
     s = polarization.filter_stokes(s, method=args.filter, sigma_px=args.sigma_px,
                                    radius_px=args.radius_px)
     dop, aop = polarization.dop_aop(s, s0_floor=args.s0_floor)
     if args.noise_dn is not None:
         var = np.full(images.shape, args.noise_dn**2, dtype=np.float32)
         svar = polarization.stokes_variance(var, angles, extinction_ratio=args.extinction_ratio)
+        # The smoothed planes carry less noise than the raw ones; correcting them with the raw
+        # variance would push DoP below the truth.
+        svar = polarization.filter_variance(svar, raw_s, method=args.filter,
+                                            sigma_px=args.sigma_px)
         dop = polarization.debias_dop(s, svar, s0_floor=args.s0_floor)
 
     out: Path = args.out

@@ -34,7 +34,8 @@ variance of the mean. :func:`stokes_variance` propagates it through ``A⁺``; at
 measured DoP is biased upward (the polarized intensity √(S1² + S2²) is Rice-distributed,
 physics.md §2.8), and :func:`debias_dop` removes that bias with the modified asymptotic estimator
 of Plazas, Montier & Boulanger (2014). :func:`filter_stokes` smooths the Stokes planes with the
-paper's Gaussian filter or with an edge-preserving guided filter steered by S0.
+paper's Gaussian filter or with an edge-preserving guided filter steered by S0; after the Gaussian,
+:func:`filter_variance` gives the smoothed planes' variance for the bias correction.
 """
 
 from __future__ import annotations
@@ -291,8 +292,9 @@ def debias_dop(stokes: np.ndarray, stokes_var: np.ndarray, *, s0_floor: float = 
 
         p_MAS = p̂ − σ²·(1 − exp(−p̂²/σ²)) / (2·p̂)
 
-    is continuous, never negative, and nearly unbiased for p/σ ≳ 1; at p = 0 it leaves a small
-    positive residue (median 0.86·σ) instead of 1.18·σ.
+    is continuous and never negative. Its mean is nearly unbiased for p/σ ≳ 2 (at p/σ = 2 a
+    fifth of the raw bias is left, at 3 about 1 %), but at p/σ = 1 half of it remains; at p = 0
+    it leaves a small positive residue (median 0.86·σ) instead of 1.18·σ.
 
     Parameters
     ----------
@@ -362,11 +364,10 @@ def filter_stokes(
     filled = np.where(bad, np.float32(0.0), s)
 
     if method == "gaussian":
-        if not sigma_px > 0:
-            raise ValueError(f"sigma_px must be > 0, got {sigma_px!r}")
+        kernel = _gaussian_kernel(sigma_px)
 
         def smooth(x: np.ndarray) -> np.ndarray:
-            return cv2.GaussianBlur(x, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
+            return _separable(x, kernel)
     else:
         if int(radius_px) < 1:
             raise ValueError(f"radius_px must be >= 1, got {radius_px!r}")
@@ -399,5 +400,74 @@ def filter_stokes(
                 a = cov / (var_g + reg)
                 b = m_p - a * m_g
                 out[i] = mean(a) * guide + mean(b)
+    out[:, bad] = np.nan
+    return out.astype(np.float32, copy=False)
+
+
+def _gaussian_kernel(sigma_px: float) -> np.ndarray:
+    """The 1-D unit-sum Gaussian (radius ⌈4σ⌉) that ``filter_stokes`` uses, float64."""
+    import cv2
+
+    if not sigma_px > 0:
+        raise ValueError(f"sigma_px must be > 0, got {sigma_px!r}")
+    radius = int(np.ceil(4.0 * sigma_px))
+    return np.asarray(cv2.getGaussianKernel(2 * radius + 1, sigma_px, cv2.CV_64F)).ravel()
+
+
+def _separable(x: np.ndarray, kernel: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return np.asarray(cv2.sepFilter2D(np.asarray(x, dtype=np.float32), -1, kernel, kernel,
+                                      borderType=cv2.BORDER_REFLECT))
+
+
+def filter_variance(
+    stokes_var: np.ndarray,
+    stokes: np.ndarray,
+    *,
+    method: FilterName = "gaussian",
+    sigma_px: float = 1.5,
+) -> np.ndarray:
+    """Variance of the Stokes planes after :func:`filter_stokes`, for :func:`debias_dop`.
+
+    Smoothing averages the noise down (a Gaussian of σ px keeps 1/(4π·σ²) of white noise's
+    variance), so the bias correction of filtered Stokes must use the filtered variance: the
+    unfiltered one over-corrects and pushes DoP below the truth. For the normalised Gaussian
+    ``out = G(x·m)/G(m)`` (m: measured pixels) this is ``G²(var·m)/G(m)²`` with G² the squared
+    kernel, exact for independent pixels away from the border; within 4σ of it the reflected
+    pixels count twice and the variance there is underestimated by up to a factor 2.
+
+    Parameters
+    ----------
+    stokes_var : ndarray (3, H, W), units² — variance of the unfiltered planes
+        (:func:`stokes_variance`).
+    stokes : ndarray (3, H, W) — the unfiltered Stokes image; its NaN pixels are left out, as
+        :func:`filter_stokes` leaves them out.
+    method : {"none", "gaussian"}
+        The guided filter is not linear in the data (its gain follows the local contrast of
+        S0), so its output variance has no closed form and it is refused.
+    sigma_px : float > 0, pixels — as given to :func:`filter_stokes`.
+
+    Returns
+    -------
+    ndarray (3, H, W), float32, units²; NaN where ``stokes`` is NaN.
+    """
+    var = np.asarray(stokes_var, dtype=np.float32)
+    if var.ndim != 3 or var.shape[0] != 3 or np.shape(stokes) != var.shape:
+        raise ValueError(f"stokes_var has shape {var.shape}, stokes has {np.shape(stokes)}; "
+                         "both must be (3, H, W)")
+    if method not in ("none", "gaussian"):
+        raise ValueError(f"method: the variance after the {method!r} filter is not known; "
+                         "bias correction needs method 'none' or 'gaussian'")
+    bad = np.isnan(stokes).any(axis=0)
+    if method == "none":
+        out = var.copy()
+    else:
+        kernel = _gaussian_kernel(sigma_px)
+        valid = np.asarray(~bad, dtype=np.float32)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            weight = _separable(valid, kernel)
+            out = np.stack([_separable(np.where(bad, 0.0, var[i]) * valid, kernel**2)
+                            for i in range(3)]) / (weight * weight)
     out[:, bad] = np.nan
     return out.astype(np.float32, copy=False)

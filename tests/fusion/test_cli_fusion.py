@@ -214,3 +214,35 @@ def test_unwritable_out_exits_2_naming_out_not_a_traceback(tmp_path: Path, rng, 
     assert main(["polar", *files, "--out", str(a_file / "sub")]) == 2
     err = capsys.readouterr().err.strip()
     assert "--out" in err and len(err.splitlines()) == 1, err
+
+
+def test_debias_after_gaussian_filter_does_not_overcorrect(tmp_path: Path, rng, capsys):
+    """--filter gaussian --noise-dn: the correction must use the smoothed planes' variance."""
+    # 600 × 600 px: the filter correlates pixels over ~2σ, leaving ~12 000 independent samples,
+    # so the mean DoP is known to ±0.0007, well inside the bounds below.
+    h, w = 600, 600
+    s0, p_true, sigma_dn = 100.0, 0.25, 30.0
+    angles = (0.0, 45.0, 90.0, 135.0)
+    files = []
+    for a in angles:
+        clean = 0.5 * s0 * (1 + p_true * np.cos(np.deg2rad(2 * a)))
+        noisy = (clean + rng.normal(0, sigma_dn, (h, w))).astype(np.float32)
+        files.append(_write(tmp_path / f"n{a:03.0f}.tiff", noisy))
+    out = tmp_path / "o"
+    common = [*files, "--filter", "gaussian", "--sigma-px", "1.5", "--s0-floor", "1"]
+    assert main(["polar", *common, "--out", str(out / "raw")]) == 0
+    assert main(["polar", *common, "--noise-dn", str(sigma_dn), "--out", str(out / "fix")]) == 0
+    inner = (slice(8, -8), slice(8, -8))
+    raw = np.load(out / "raw" / "dop.npy")[inner].mean()
+    fixed = np.load(out / "fix" / "dop.npy")[inner].mean()
+    # After the σ = 1.5 px Gaussian the per-component σ_p is √2·30/100·0.188 = 0.080 against
+    # p = 0.25 (p/σ ≈ 3, where the estimator is meant to work): the raw mean is biased up by
+    # ≈ 0.17·σ_p = 0.014. Corrected with the unfiltered variance (σ_p = 0.42) it would land
+    # far below the truth; with the filtered one the bias left is under a quarter of the raw
+    # bias (the criterion of the unfiltered debias tests).
+    assert raw - p_true > 0.008
+    assert abs(fixed - p_true) < 0.25 * (raw - p_true)
+    capsys.readouterr()
+    assert main(["polar", *files, "--filter", "guided", "--noise-dn", "3",
+                 "--out", str(out / "g")]) == 2
+    assert "--noise-dn" in capsys.readouterr().err

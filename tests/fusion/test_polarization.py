@@ -317,3 +317,30 @@ def test_dolp_statistics_of_real_scenes(shared_data: Path, name, median_ref, p90
     if median_ref is not None:
         assert np.median(measured) == pytest.approx(median_ref, abs=0.005)
     assert np.percentile(measured, 90) == pytest.approx(p90_ref, abs=0.01)
+
+
+def test_filtered_variance_matches_the_scatter_of_filtered_noise(rng):
+    from fusion.polarization import filter_variance
+
+    sigma_px, sigma_dn = 1.5, 5.0
+    shape = (96, 96)
+    angles = [0.0, 45.0, 90.0, 135.0]
+    clean = _render(np.full(shape, 100.0), np.full(shape, 10.0), np.zeros(shape), angles)
+    trials = np.stack([
+        filter_stokes(stokes((clean + rng.normal(0, sigma_dn, clean.shape)).astype(np.float32),
+                             angles), method="gaussian", sigma_px=sigma_px)
+        for _ in range(200)
+    ])
+    var_in = stokes_variance(np.full((4, *shape), sigma_dn**2, np.float32), angles)
+    predicted = filter_variance(var_in, trials[0], method="gaussian", sigma_px=sigma_px)
+    inner = (slice(None), slice(8, -8), slice(8, -8))  # away from the reflected border
+    # Closed form for white noise: var·1/(4π σ²) = 0.0354·var, S1's var = 2·25 DN².
+    assert predicted[inner][1].mean() == pytest.approx(50.0 / (4 * np.pi * sigma_px**2),
+                                                       rel=0.03)
+    # 200 trials give each pixel's variance to ±10 %; averaged over 6400 pixels (correlated over
+    # ~2σ, so ~400 independent) the mean is good to < 1 %: 3 % bounds it.
+    observed = trials.var(axis=0, ddof=1)
+    np.testing.assert_allclose(observed[inner].mean(axis=(1, 2)),
+                               predicted[inner].mean(axis=(1, 2)), rtol=0.03)
+    with pytest.raises(ValueError, match="guided"):
+        filter_variance(var_in, trials[0], method="guided")
