@@ -59,6 +59,17 @@ def test_c_unit_and_fuzz_tests_pass(target: str) -> None:
     assert "fuzz: 100000 strings + 2000 over-long lines" in out.stderr
 
 
+def test_usb_driver_tests_pass() -> None:
+    # ch32/usb_cdc.c against the USBD register model in firmware/tests/test_usb.cpp
+    out = _make("usb")
+    lines = out.stdout.strip().splitlines()
+    closing = re.fullmatch(r"(\d+) passed, (\d+) failed", lines[-1])
+    assert closing and closing.group(2) == "0", out.stdout + out.stderr
+    names = {line.split()[1] for line in lines if line.startswith(("ok ", "FAIL "))}
+    assert "usb_enumerates_and_sends_the_banner_on_dtr" in names
+    assert int(closing.group(1)) == len(names)
+
+
 def _header_errors() -> dict[int, tuple[str, str]]:
     text = (FIRMWARE / "core" / "pf_errors.h").read_text()
     rows = re.findall(r'X\((\d+),\s*(\w+),\s*"([^"]*)"\)', text)
