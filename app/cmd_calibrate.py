@@ -25,7 +25,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     )
     p.add_argument("pairs", type=Path, metavar="PAIRS.csv")
     p.add_argument("--K", dest="k_json", type=Path, metavar="K.json",
-                   help='known intrinsics {"K": 3x3, "dist": [k1,k2,p1,p2,k3], "size": [w, h]}')
+                   help='known intrinsics {"K": 3x3, "dist": [k1,k2,p1,p2,k3], "size": [w, h]}, '
+                   "from chessboard views; give it: without K the principal point trades "
+                   "against the rotation (about 0.15 deg at 60 pairs of 1 px, against 0.04 "
+                   "deg with K)")
     p.add_argument("--method", choices=METHOD_CHOICES, default="pnp-lm",
                    help="dlt: normalised DLT; wls: the paper's weighted, twice re-weighted LS; "
                    "pnp-lm (default, most accurate, robust): RANSAC then robust LM (PnP when K "
@@ -55,6 +58,10 @@ def run(args: argparse.Namespace) -> int:
     options = {"ransac_sigmas": args.ransac_sigmas}
     cal = calibration.calibrate(pairs, method=args.method, camera=camera, seed=args.seed,
                                 **options)
+    if camera is None:
+        log.warning("no --K: the intrinsics are estimated from the pairs, and the rotation is "
+                    "then limited by the principal point (about 0.15 deg at 60 pairs of 1 px); "
+                    "give K.json from chessboard views")
     metrics = calibration.evaluate(cal, pairs, tau_px=args.tau_px)
     try:
         heldout = calibration.kfold(pairs, method=args.method, camera=camera, seed=args.seed,

@@ -270,3 +270,59 @@ def test_pnp_lm_with_distortion_on_opencalib_lidar_points(shared_data: Path, rng
     # Ignoring the distortion the camera has costs accuracy: the same pairs without it.
     naive = calibrate(pairs, camera=Camera(K=camera.K))
     assert np.median(naive.residuals_px[clean]) > np.median(cal.residuals_px[clean])
+
+
+def _pixels_cv(params, xyz, r_true, k0, k_free):
+    """OpenCV's projection at the pose exp(ω)·R_true, t (and fx, fy, cx, cy when free)."""
+    import cv2
+
+    k = k0.copy()
+    if k_free:
+        k[0, 0], k[1, 1], k[0, 2], k[1, 2] = params[6:10]
+    r = cv2.Rodrigues(params[:3])[0] @ r_true
+    uv, _ = cv2.projectPoints(xyz, cv2.Rodrigues(r)[0], params[3:6], k, None)
+    return uv.ravel()
+
+
+def _rotation_crlb(scene, *, k_free: bool, sigma_px: float = 1.0) -> np.ndarray:
+    """Cramér–Rao covariance (3, 3), rad², of the rotation error ω of any unbiased solver.
+
+    The inverse Fisher information of the clean pairs' pixels (σ px per axis) with respect to
+    (ω, t[, fx, fy, cx, cy]), by central differences of OpenCV's projection, not ours.
+    """
+    xyz = scene.pairs.xyz_m[~scene.outlier]
+    k0 = scene.camera.K
+    p0 = np.concatenate([np.zeros(3), scene.t, [k0[0, 0], k0[1, 1], k0[0, 2], k0[1, 2]]])
+    n = 10 if k_free else 6
+    jac = np.empty((2 * len(xyz), n))
+    for j in range(n):
+        h = 1e-7 * max(1.0, abs(p0[j]))
+        hi, lo = p0.copy(), p0.copy()
+        hi[j] += h
+        lo[j] -= h
+        jac[:, j] = (_pixels_cv(hi, xyz, scene.R, k0, k_free)
+                     - _pixels_cv(lo, xyz, scene.R, k0, k_free)) / (2 * h)
+    return np.linalg.inv(jac.T @ jac / sigma_px**2)[:3, :3]
+
+
+def test_k_free_rotation_error_is_the_cramer_rao_limit_not_the_solver():
+    """60 pairs without K: ~0.14° of rotation error is what the data allow, K from a chessboard
+    is what brings it under 0.1° (the principal point trades against pan and tilt)."""
+    import cv2
+
+    d2, bound_free_deg, bound_given_deg = [], [], []
+    for seed in range(20):  # each scene seeds its own generator
+        scene = make_scene(np.random.default_rng(seed), n_pairs=60)
+        cov = _rotation_crlb(scene, k_free=True)
+        cal = calibrate(scene.pairs)
+        w = cv2.Rodrigues(cal.R @ scene.R.T)[0].ravel()
+        d2.append(float(w @ np.linalg.solve(cov, w)))
+        bound_free_deg.append(np.degrees(np.sqrt(np.trace(cov))))
+        bound_given_deg.append(np.degrees(np.sqrt(np.trace(_rotation_crlb(scene, k_free=False)))))
+    # An efficient solver's ωᵀC⁻¹ω is χ²(3): mean 3, and over 20 scenes s.d. √(6/20) = 0.55.
+    # 4.5 is 2.7 s.d. above; a solver 1.5× worse than the bound would give 6.75. (Measured: 2.9.)
+    assert np.mean(d2) < 4.5
+    # The bound itself: without K its RMS is above the issue's 0.1° (measured 0.175°), so no
+    # solver meets 0.1° without K; with K given it is well under (measured 0.047°).
+    assert np.median(bound_free_deg) > 0.1
+    assert np.median(bound_given_deg) < 0.06
