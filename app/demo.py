@@ -128,6 +128,29 @@ def make_scene(
     return Scene(pairs, cam, r_true, t_true, outlier)
 
 
+def _truth_row(scene: Scene, tau_px: float) -> tuple[str, dict[str, float]]:
+    """The generating pose scored on the same pairs: the floor the noise alone leaves."""
+    from fusion.calibration import Calibration, compose, evaluate, pair_errors
+
+    cam = scene.camera
+    truth = Calibration(K=cam.K, dist=cam.dist, R=scene.R, t=scene.t,
+                        M=compose(cam.K, scene.R, scene.t), method="truth",
+                        residuals_px=np.zeros(len(scene.pairs)), inliers=~scene.outlier)
+    fit = evaluate(truth, scene.pairs, tau_px=tau_px)
+    residuals, _ = pair_errors(truth, scene.pairs)
+    clean = ~scene.outlier
+    on_clean = evaluate(truth, scene.pairs.subset(clean), tau_px=tau_px)
+    nan = float("nan")
+    return ("truth (the generating pose)", {
+        "matching_rate": fit.matching_rate, "heldout_rate": nan,
+        "e_avg_px": fit.e_avg_px, "e_max_px": fit.e_max_px,
+        "e_avg_mm": fit.e_avg_mm, "e_max_mm": fit.e_max_mm,
+        "clean_e_avg_px": on_clean.e_avg_px, "clean_e_avg_mm": on_clean.e_avg_mm,
+        "clean_within_tau": float(np.mean(residuals[clean] <= tau_px)),
+        "outliers_rejected": nan, "rot_err_deg": 0.0, "trans_err_cm": 0.0, "solve_ms": nan,
+    })
+
+
 def _rows(scene: Scene, tau_px: float) -> list[tuple[str, dict[str, float]]]:
     from fusion.calibration import calibrate, evaluate, kfold, rotation_angle_deg
 
@@ -138,7 +161,7 @@ def _rows(scene: Scene, tau_px: float) -> list[tuple[str, dict[str, float]]]:
         ("pnp-lm (default), K given", "pnp-lm", scene.camera),
         ("paper-polar, K estimated", "paper-polar", None),
     ]
-    rows = []
+    rows = [_truth_row(scene, tau_px)]
     for label, method, cam in runs:
         t0 = time.perf_counter()
         cal = calibrate(scene.pairs, method=method, camera=cam)
@@ -171,14 +194,17 @@ def format_table(rows: list[tuple[str, dict[str, float]]], tau_px: float, n: int
              "(held-out: 5-fold); E over all pairs (the paper's definition),",
              "clean E over the pairs that are not outliers; rot/trans: error against the true "
              "pose; outl.rej: outliers the method marked as not inliers", head, "-" * len(head)]
+    def pct(x: float, width: int, digits: int) -> str:
+        return f"{'—':>{width}}" if np.isnan(x) else f"{x:>{width}.{digits}%}"
+
     for label, r in rows:
         lines.append(
-            f"{label:<30} {r['matching_rate']:>6.1%} {r['heldout_rate']:>8.1%} "
+            f"{label:<30} {r['matching_rate']:>6.1%} {pct(r['heldout_rate'], 8, 1)} "
             f"{r['e_avg_px']:>6.2f}/{r['e_avg_mm']:>7.1f} "
             f"{r['e_max_px']:>6.1f}/{r['e_max_mm']:>8.1f} "
             f"{r['clean_e_avg_px']:>5.2f}/{r['clean_e_avg_mm']:>7.1f} "
             f"{r['rot_err_deg']:>6.3f} {r['trans_err_cm']:>8.2f} {r['clean_within_tau']:>7.1%}"
-            f" {r['outliers_rejected']:>8.0%}"
+            f" {pct(r['outliers_rejected'], 8, 0)}"
         )
     lines.append("-" * len(head))
     for label, rate, e_avg, e_max in PAPER_ROWS:
@@ -186,6 +212,11 @@ def format_table(rows: list[tuple[str, dict[str, float]]], tau_px: float, n: int
                      f"{'—':>6}/{e_max:>8.1f}")
     lines.append("(paper rows: their own scene and unstated τ, errors in mm only, evaluated on "
                  "their fitting points)")
+    lines.append("K given is the bench workflow: K from chessboard views "
+                 "(fusion.camera.calibrate_chessboard) passed as `polarfuse calibrate --K K.json`.")
+    lines.append("K estimated: the principal point trades against the rotation; the Cramér–Rao "
+                 "bound on the rotation error is ≈ 0.15° median at 60 pairs (0.04° with K "
+                 "given), ≈ 0.08° at 200.")
     return "\n".join(lines)
 
 

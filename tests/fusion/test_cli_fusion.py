@@ -188,13 +188,14 @@ def test_calibrate_bad_inputs_exit_2_with_one_line(tmp_path: Path, rng, capsys):
     assert not (tmp_path / "x.json").exists()
 
 
-def test_demo_prints_the_table(capsys):
+def test_demo_prints_the_table_next_to_the_truth(capsys):
     from app import demo
 
     assert demo.main(["--pairs", "120"]) == 0
     out = capsys.readouterr().out
     assert "τ = 3 px" in out
-    for label in ("dlt", "wls", "pnp-lm (default), K given", "paper-polar", "paper: optimised"):
+    for label in ("truth", "dlt", "wls", "pnp-lm (default), K given", "paper-polar",
+                  "paper: optimised", "--K K.json"):
         assert label in out
 
 
@@ -246,3 +247,18 @@ def test_debias_after_gaussian_filter_does_not_overcorrect(tmp_path: Path, rng, 
     assert main(["polar", *files, "--filter", "guided", "--noise-dn", "3",
                  "--out", str(out / "g")]) == 2
     assert "--noise-dn" in capsys.readouterr().err
+
+
+def test_demo_truth_row_scores_the_generating_pose(rng):
+    from app import demo
+
+    scene = make_scene(rng, n_pairs=100)
+    label, row = demo._truth_row(scene, 3.0)
+    clean = ~scene.outlier
+    # The truth's clean residuals are the drawn pixel noise alone (1 px per axis, Rayleigh
+    # mean 1.2533 px), plus the range noise's parallax (≲ 0.1 px): 90 pairs give the mean
+    # to ±7 %, 15 % is ~2 s.d.
+    assert row["clean_e_avg_px"] == pytest.approx(1.2533, rel=0.15)
+    # Outliers sit ≥ 20 px off, so the truth matches exactly the clean pairs within τ.
+    assert row["matching_rate"] == pytest.approx(clean.mean() * row["clean_within_tau"])
+    assert row["rot_err_deg"] == 0.0 and label.startswith("truth")
