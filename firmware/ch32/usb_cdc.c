@@ -54,6 +54,7 @@ static struct {
     uint8_t configured;
     uint8_t rx_nak;         /* EP2 OUT held in NAK for lack of room */
     uint8_t tx_busy;        /* an EP2 IN packet is in flight */
+    uint8_t tx_open;        /* the last EP2 IN packet was full: the host's transfer is still open */
     uint8_t line_coding_out;
     uint8_t line_coding[7];
     uint8_t dtr;
@@ -203,6 +204,7 @@ static void open_data_endpoints(void)
     ep_open(2, EP_TYPE_BULK, EP_STAT_VALID, EP_STAT_NAK);
     usb.rx_nak = 0;
     usb.tx_busy = 0;
+    usb.tx_open = 0;
     usb.configured = 1;
 }
 
@@ -357,7 +359,9 @@ static void bulk_out(void)
 }
 
 /* Send the next IN packet if none is in flight. While no host has the port open (DTR low),
- * the bytes are dropped, so the device never waits for a reader. */
+ * the bytes are dropped, so the device never waits for a reader. A host driver hands bulk data on
+ * only when a transfer ends in a short packet (Linux cdc-acm reads 128 bytes at a time), so a
+ * burst that ends on a full packet is closed with a zero-length one (spec §5.4). */
 static void bulk_in_pump(void)
 {
     if (!usb.configured || usb.tx_busy) {
@@ -367,14 +371,16 @@ static void bulk_in_pump(void)
     if (!usb.dtr) {
         while (pf_core_tx_read(buf, sizeof(buf)) > 0) {
         }
+        usb.tx_open = 0;
         return;
     }
     size_t n = pf_core_tx_read(buf, sizeof(buf));
-    if (n == 0) {
+    if (n == 0 && !usb.tx_open) {
         return;
     }
     pma_write(PMA_EP2_TX, buf, (uint32_t)n);
     BT_COUNT_TX(2) = (uint32_t)n;
+    usb.tx_open = n == BULK_SIZE;
     usb.tx_busy = 1;
     ep_set_stat_tx(2, EP_STAT_VALID);
 }

@@ -415,10 +415,33 @@ static void test_usb_command_and_reply()
               host::delivered.c_str());
 }
 
+/* Regression: a reply whose length is a multiple of 64 went out as full packets only, so a host
+ * driver (Linux cdc-acm reads 128-byte transfers) kept it until the next reply. "@12345678 GET"
+ * is answered by exactly 64 bytes. */
+static void test_usb_reply_of_full_packets_is_delivered()
+{
+    power_on();
+    CHECK(enumerate_and_open());
+    host::delivered.clear();
+    CHECK(host::send_line("@12345678 GET\n"));
+    host::run();
+    const std::string want = "ok@12345678 vmax=3200 amax=160000 vhome=1600 zero=0.000 ncal=0\r\n";
+    CHECK(want.size() == 64);
+    CHECK_MSG(host::delivered == want, "delivered '%s', still open '%s'",
+              host::delivered.c_str(), host::open_transfer.c_str());
+    CHECK(host::open_transfer.empty());
+    /* and two of them back to back: 128 bytes, still ended by a short packet */
+    host::delivered.clear();
+    CHECK(host::send_line("@12345678 GET\n@12345678 GET\n"));
+    host::run();
+    CHECK(host::delivered == want + want && host::open_transfer.empty());
+}
+
 static const ptest_case tests_usb[] = {
     {"usb_enumerates_and_sends_the_banner_on_dtr", test_usb_enumerates_and_sends_the_banner_on_dtr},
     {"usb_line_coding_round_trip", test_usb_line_coding_round_trip},
     {"usb_command_and_reply", test_usb_command_and_reply},
+    {"usb_reply_of_full_packets_is_delivered", test_usb_reply_of_full_packets_is_delivered},
     {nullptr, nullptr},
 };
 
