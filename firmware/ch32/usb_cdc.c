@@ -397,6 +397,7 @@ static void bus_reset(void)
     usb.configured = 0;
     usb.pending_addr = 0;
     usb.tx_busy = 0;
+    usb.rx_nak = 0; /* the reset cleared EP2R: re-arming it now would make a second EP0 */
     if (usb.dtr) {
         set_line_state(0);
     }
@@ -459,7 +460,7 @@ void usb_init(void)
 void usb_poll(void)
 {
     uint32_t irq = hal_irq_save();
-    if (usb.rx_nak && pf_core_rx_free() >= BULK_SIZE) {
+    if (usb.configured && usb.rx_nak && pf_core_rx_free() >= BULK_SIZE) {
         usb.rx_nak = 0;
         ep_set_stat_rx(2, EP_STAT_VALID);
     }

@@ -437,11 +437,31 @@ static void test_usb_reply_of_full_packets_is_delivered()
     CHECK(host::delivered == want + want && host::open_transfer.empty());
 }
 
+/* Regression: an OUT endpoint held in NAK (receive ring full) across a bus reset was re-armed by
+ * the main loop on the cleared register, i.e. as a second endpoint answering address 0. */
+static void test_usb_rx_nak_does_not_survive_a_bus_reset()
+{
+    power_on();
+    CHECK(enumerate_and_open());
+    std::string junk(64, 'x');
+    int sent = 0;
+    while (host::out(2, (const uint8_t *)junk.data(), 64) == host::ACK && sent < 100) {
+        sent++; /* no main-loop pass: the ring fills until the driver NAKs */
+    }
+    CHECK(sent >= 1 && sent < 100);
+    host::bus_reset();
+    host::run(); /* the main loop drains the ring */
+    CHECK_MSG(usbd::epr[2] == 0, "EP2R = 0x%04x after the reset", usbd::epr[2]);
+    std::vector<uint8_t> d;
+    CHECK(host::control_in(0x80, 6, 0x0100, 0, 64, d) && d.size() == 18);
+}
+
 static const ptest_case tests_usb[] = {
     {"usb_enumerates_and_sends_the_banner_on_dtr", test_usb_enumerates_and_sends_the_banner_on_dtr},
     {"usb_line_coding_round_trip", test_usb_line_coding_round_trip},
     {"usb_command_and_reply", test_usb_command_and_reply},
     {"usb_reply_of_full_packets_is_delivered", test_usb_reply_of_full_packets_is_delivered},
+    {"usb_rx_nak_does_not_survive_a_bus_reset", test_usb_rx_nak_does_not_survive_a_bus_reset},
     {nullptr, nullptr},
 };
 
