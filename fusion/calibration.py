@@ -49,7 +49,8 @@ Methods (``method=``):
     ``M_polar = [M₃ₓ₃ | M₃ₓ₃·b̂·c_D | M₃ₓ₃·b̂·c_A/180 | M₃ₓ₃·b̂·c_I/255 | m₄ + M₃ₓ₃·b̂·c₀]``,
     which is reported; residuals use the exact per-ray model.
 
-With known intrinsics that include distortion, the DLT methods solve on undistorted pixels.
+With known intrinsics the DLT methods solve M on undistorted pixels and take the pose from
+K⁻¹·M (:func:`pose_given_k`); the reported K is the given one.
 """
 
 from __future__ import annotations
@@ -253,6 +254,19 @@ def decompose(m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     k = k / scale
     t = np.linalg.solve(k, m[:, 3]) / scale
     return k, r, t
+
+
+def pose_given_k(m: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R (proper rotation) and t (metres) of M when K is known: K⁻¹·M ≈ s·[R | t].
+
+    R is the rotation nearest (Frobenius) to K⁻¹·M[:, :3] / s, with s the mean of its singular
+    values. M must have positive depth for the scene (as :func:`normalise_m` leaves it).
+    """
+    a = np.linalg.solve(np.asarray(K, dtype=np.float64), np.asarray(m, dtype=np.float64))
+    u, sv, vt = np.linalg.svd(a[:, :3])
+    if np.linalg.det(u @ vt) < 0:
+        raise ValueError("M is mirrored (det M[:, :3] < 0): the pairs fit no real camera")
+    return u @ vt, a[:, 3] / sv.mean()
 
 
 def rotation_angle_deg(r_a: np.ndarray, r_b: np.ndarray) -> float:
@@ -519,9 +533,16 @@ def calibrate(
     if not robust:
         uv = pairs.uv_px if camera is None else undistort_points(pairs.uv_px, camera)
         m = dlt(uv, pairs.xyz_m) if method == "dlt" else _wls_m(uv, pairs.xyz_m, pairs.sigma)
-        k, r, t = _decompose_for(pairs, m)
-        dist = np.zeros(5) if camera is None else camera.dist
-        state = _State(K=k, dist=dist, R=r, t=t)
+        if camera is None:
+            k, r, t = _decompose_for(pairs, m)
+            state = _State(K=k, dist=np.zeros(5), R=r, t=t)
+        else:
+            # The given K is the one reported and used: only the pose comes from M.
+            try:
+                r, t = pose_given_k(m, camera.K)
+            except ValueError as exc:
+                raise ValueError(f"{pairs.source}: {exc}") from None
+            state = _State(K=camera.K, dist=camera.dist, R=r, t=t)
         inliers = np.ones(n, bool)
         res = _residuals_state(state, pairs)
         return _result(state, method, res, inliers, camera is not None, None)

@@ -326,3 +326,19 @@ def test_k_free_rotation_error_is_the_cramer_rao_limit_not_the_solver():
     # solver meets 0.1° without K; with K given it is well under (measured 0.047°).
     assert np.median(bound_free_deg) > 0.1
     assert np.median(bound_given_deg) < 0.06
+
+
+@pytest.mark.parametrize("method", ["dlt", "wls"])
+def test_linear_methods_with_k_given_report_the_given_k(rng, method):
+    """--K with dlt/wls once wrote the DLT's own K while saying K_given: true."""
+    scene = make_scene(rng, n_pairs=60, outlier_fraction=0.0)
+    cal = calibrate(scene.pairs, method=method, camera=scene.camera)
+    assert cal.K_given
+    np.testing.assert_array_equal(cal.K, scene.camera.K)
+    np.testing.assert_allclose(cal.M, compose(scene.camera.K, cal.R, cal.t), atol=1e-12)
+    np.testing.assert_allclose(cal.R @ cal.R.T, np.eye(3), atol=1e-12)
+    # No outliers, 1 px: the linear pose with K known is good to a few tenths of a degree
+    # (the robust pnp-lm on the same pairs reaches ~0.04°), and the residuals stay near the
+    # pixel noise (Rayleigh mean 1.25 px) rather than the tens of px of a wrong model.
+    assert rotation_angle_deg(cal.R, scene.R) < 0.5
+    assert np.median(cal.residuals_px) < 2.0
