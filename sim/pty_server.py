@@ -150,14 +150,22 @@ class PtyController:
                     if ready:
                         data = self._read(master)
                         if data:
+                            # Bring the MCU up to now before it gets the bytes: fed at the
+                            # bench time of the last pass (stale by however long this thread
+                            # was held up), it would act on them before the host sent them.
+                            vc.advance(self._bench_now())
                             vc.write(data)
             if master is None:
                 time.sleep(self.tick_s)
             with self.lock:
-                vc.advance(self._t0_bench + time.monotonic() - self._t0_wall)
+                vc.advance(self._bench_now())
                 out = vc.read()
                 if out and self._master is not None:
                     self._write(self._master, out)
+
+    def _bench_now(self) -> float:
+        """Bench time that corresponds to the wall clock now, seconds."""
+        return self._t0_bench + time.monotonic() - self._t0_wall
 
     def _read(self, master: int) -> bytes:
         try:

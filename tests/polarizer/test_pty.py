@@ -16,6 +16,7 @@ import pytest
 
 from drivers.errors import LinkLost
 from drivers.polarizer import Polarizer, Status
+from drivers.polarizer_protocol import move_duration_s
 from drivers.types import AngleReport
 from sim.controller import PtyController, VirtualController
 from tests.polarizer.conftest import NEAR_INDEX_USTEPS
@@ -115,3 +116,35 @@ def test_live_stream_and_completion_callback_on_the_reader_thread(homed):
     assert any(r.moving for r in reports) and not reports[-1].moving
     t_ns = np.array([r.t_ns for r in reports])
     assert np.all(np.diff(t_ns) >= 0)  # host arrival times, in order
+
+
+def test_a_line_held_up_in_the_server_is_not_acted_on_before_it_was_sent(homed, monkeypatch):
+    # A loaded machine can hold the serving thread up after its last pass, while the host writes.
+    # The MOVE must reach the MCU at the bench time it is read, not at the stale one of that
+    # last pass: else the move ends, by the host's clock, before its planned duration.
+    import select as select_module
+
+    import sim.pty_server as pty_server
+
+    real_select = select_module.select
+    hold_next, held = threading.Event(), threading.Event()
+
+    class HeldUpSelect:
+        @staticmethod
+        def select(r: list, w: list, x: list, timeout: float) -> tuple:
+            if hold_next.is_set():
+                hold_next.clear()
+                held.set()
+                time.sleep(0.3)  # the serving thread held up; the host writes meanwhile
+            return real_select(r, w, x, timeout)
+
+    _, _, pol = homed
+    monkeypatch.setattr(pty_server, "select", HeldUpSelect)
+    hold_next.set()
+    assert held.wait(timeout=2.0)
+    time.sleep(0.15)  # the server's last pass is now 0.15 s older than the line
+    result = pol.start_move(45.0).wait(timeout_s=3.0)
+    want_s = move_duration_s(1600, vmax=3200, amax=160_000)
+    # Causality, no tolerance: DONE cannot come sooner than the profile's T after MOVE was sent.
+    assert result.elapsed_s >= want_s, result
+    assert result.device_us == round(want_s * 1e6)
