@@ -44,6 +44,13 @@ class Camera:
             raise ValueError(f"K must be a finite 3x3 matrix, got {np.shape(self.K)}")
         if not (k[0, 0] > 0 and k[1, 1] > 0):
             raise ValueError(f"K: focal lengths must be positive, got fx={k[0, 0]}, fy={k[1, 1]}")
+        # The projection reads only fx, s, cx, fy, cy: any other layout (a transposed K has
+        # cx, cy in its last row) would be used silently wrong, so it is refused.
+        if abs(k[1, 0]) > 1e-9 * k[0, 0] or not np.allclose(k[2], [0.0, 0.0, 1.0], atol=1e-9):
+            raise ValueError(
+                "K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] row by row, got rows "
+                f"{k[1].tolist()} and {k[2].tolist()} (is it transposed?)"
+            )
         d = np.zeros(5)
         given = np.asarray(self.dist, dtype=np.float64).ravel()
         if given.size > 5 or not np.all(np.isfinite(given)):

@@ -148,3 +148,14 @@ def test_undistort_image_moves_content_to_the_ideal_pixels():
     inner = (slice(60, h - 60), slice(80, w - 80))  # away from where the map leaves the frame
     # Bilinear sampling of a smooth field, and OpenCV's fixed-point map (1/32 px): 0.05 px.
     np.testing.assert_allclose(out[inner], uu[inner], atol=0.05)
+
+
+def test_transposed_k_in_k_json_is_refused_not_used_wrong(tmp_path: Path):
+    path = tmp_path / "K.json"
+    path.write_text(json.dumps({"K": CAM.K.T.tolist(), "dist": [0, 0, 0, 0, 0]}))
+    with pytest.raises(ValueError, match=r"K\.json: K must be \[\[fx, s, cx\].*transposed"):
+        read_camera_json(path)
+    scaled = (2.0 * CAM.K).tolist()  # a homogeneous multiple is not a K either
+    path.write_text(json.dumps({"K": scaled}))
+    with pytest.raises(ValueError, match=r"K\.json: K must be"):
+        read_camera_json(path)
