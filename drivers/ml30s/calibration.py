@@ -230,8 +230,15 @@ class CalCollector:
         if self._expected is None:
             mode = buf[13] if buf[3:9].startswith(b"30S_") else 0
             self._expected = _PACKETS_FOR_MODE.get(mode, 400)
-        self._packets.setdefault(int.from_bytes(buf[9:11], "big"), buf)
-        if len(self._packets) < self._expected or max(self._packets) >= self._expected:
+        seq = int.from_bytes(buf[9:11], "big")
+        if seq >= self._expected:
+            # A stray from another set (or a corrupt seq): kept, it would hold the count at
+            # ``expected`` without ever completing the set.
+            log.debug("%s: CAL packet seq %d beyond the %d of the set; ignored",
+                      self.source, seq, self._expected)  # fmt: skip
+            return None
+        self._packets.setdefault(seq, buf)
+        if len(self._packets) < self._expected:
             return None
         data = b"".join(self._packets[i] for i in range(self._expected))
         self._packets.clear()

@@ -151,3 +151,17 @@ def test_tcp_b1_faults(a1: Capture, fault: str, error: type, match: str) -> None
 def test_unknown_model_lists_the_known_ones() -> None:
     with pytest.raises(ValueError, match="ML30S\\+ B1"):
         read_calibration_tcp("127.0.0.1", model="ML30X")
+
+
+def test_stray_cal_packet_beyond_the_set_does_not_block_the_table(a1: Capture) -> None:
+    from drivers.ml30s.calibration import CalCollector
+    from sim.ml30s_calserver import cal_packets, cal_pairs
+
+    packets = cal_packets(cal_pairs(a1.cal), code=b"30S_A1", mode=0)  # 400 of them
+    stray = packets[0][:9] + (400).to_bytes(2, "big") + packets[0][11:]  # seq 400 of 0…399
+    collector = CalCollector()
+    assert collector.add(packets[0]) is None
+    assert collector.add(stray) is None
+    got = [collector.add(p) for p in packets[1:]]
+    assert all(t is None for t in got[:-1]) and got[-1] is not None
+    _assert_same_table(got[-1], load_calibration(a1.cal))
