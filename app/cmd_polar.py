@@ -63,6 +63,8 @@ def run(args: argparse.Namespace) -> int:
         angles = list(NOMINAL_ANGLES_DEG)
     if len(angles) != len(args.images):
         raise UsageError(f"--angles: {len(angles)} angles for {len(args.images)} images")
+    if not args.s0_floor >= 0:
+        raise UsageError(f"--s0-floor must be >= 0, got {args.s0_floor}")
     if args.noise_dn is not None and not args.noise_dn > 0:
         raise UsageError(f"--noise-dn must be > 0, got {args.noise_dn}")
     if args.noise_dn is not None and args.filter == "guided":

@@ -189,7 +189,7 @@ def dop_aop(stokes: np.ndarray, *, s0_floor: float = 0.0) -> tuple[np.ndarray, n
     ----------
     stokes : ndarray of shape (3, H, W)
         S0, S1, S2 as from :func:`stokes`.
-    s0_floor : float
+    s0_floor : float ≥ 0
         Pixels with S0 at or below this (same units as S0) are NaN: their DoP is undefined.
 
     Returns
@@ -202,6 +202,9 @@ def dop_aop(stokes: np.ndarray, *, s0_floor: float = 0.0) -> tuple[np.ndarray, n
     s = np.asarray(stokes)
     if s.ndim != 3 or s.shape[0] != 3:
         raise ValueError(f"stokes must have shape (3, H, W), got {s.shape}")
+    if not s0_floor >= 0:
+        # Below 0 a pixel with S0 ≤ 0 would get a negative or infinite DoP.
+        raise ValueError(f"s0_floor must be >= 0, got {s0_floor!r}")
     s = s.astype(np.float32, copy=False)
     s0, s1, s2 = s[0], s[1], s[2]
     import cv2  # its SIMD magnitude is one pass where numpy's hypot is several

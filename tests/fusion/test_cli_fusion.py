@@ -95,7 +95,8 @@ def test_polar_black_level_filter_and_debias_options(tmp_path: Path, rng, capsys
     assert (raw_s0 - s0).mean() == pytest.approx(20.0, abs=0.5)
 
 
-@pytest.mark.parametrize("problem", ["shape", "dtype", "missing", "angles", "count"])
+@pytest.mark.parametrize("problem", ["shape", "dtype", "missing", "angles", "count", "floor",
+                                     "sigma"])
 def test_polar_bad_input_exits_2_naming_the_culprit(tmp_path: Path, rng, capsys, problem):
     images = _polarized_images(rng)
     files = [_write(tmp_path / f"i{i}.png", im) for i, im in enumerate(images)]
@@ -115,6 +116,12 @@ def test_polar_bad_input_exits_2_naming_the_culprit(tmp_path: Path, rng, capsys,
     elif problem == "angles":
         args += ["--angles", "0", "45", "90"]
         expect = "--angles: 3 angles for 4 images"
+    elif problem == "floor":
+        args += ["--s0-floor", "-1"]
+        expect = "--s0-floor must be >= 0"
+    elif problem == "sigma":
+        args += ["--filter", "gaussian", "--sigma-px", "0"]
+        expect = "--sigma-px must be > 0"
     else:
         args = ["polar", *files[:3], "--out", str(tmp_path / "o")]
         expect = "--angles"

@@ -344,3 +344,10 @@ def test_filtered_variance_matches_the_scatter_of_filtered_noise(rng):
                                predicted[inner].mean(axis=(1, 2)), rtol=0.03)
     with pytest.raises(ValueError, match="guided"):
         filter_variance(var_in, trials[0], method="guided")
+
+
+def test_negative_s0_floor_is_refused_it_would_give_negative_dop():
+    s = np.array([[[-1.0]], [[0.5]], [[0.0]]], np.float32)  # S0 < 0 after a black level
+    assert np.isnan(dop_aop(s)[0]).all()
+    with pytest.raises(ValueError, match="s0_floor must be >= 0"):
+        dop_aop(s, s0_floor=-5.0)
