@@ -9,14 +9,16 @@ from __future__ import annotations
 
 import ipaddress
 import logging
-import socket
 import time
 from dataclasses import asdict, dataclass
 from typing import Any
 
+from drivers.ml30s.live import open_udp_socket
+
 log = logging.getLogger(__name__)
 
 HEARTBEAT_PORT = 55000
+HEARTBEAT_RCVBUF_BYTES = 1 << 16
 MIN_LEN = 48  # the vendor SDK accepts any heartbeat of at least this length
 
 _TAGS = (  # longest first, so "ZVSML30S+" is not taken for a shorter tag
@@ -95,14 +97,18 @@ def discover(
     """Devices heard on the heartbeat port within ``timeout_s`` (one entry per serial and IP).
 
     Heartbeats come about once a second, so the default listens long enough for two of them.
+
+    Raises
+    ------
+    ValueError : ``timeout_s`` is not positive.
+    LinkLost : the port cannot be bound (the message names it).
     """
     if not timeout_s > 0:
         raise ValueError(f"timeout_s={timeout_s!r}: must be > 0")
     heard: dict[tuple[str, str], Heartbeat] = {}
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    with sock:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        sock.bind((host, port))
+    # The data port's socket setup, which names the port in LinkLost when it cannot be bound
+    # (another program holding it); a beat a second needs no more than a small buffer.
+    with open_udp_socket(port, host=host, rcvbuf_bytes=HEARTBEAT_RCVBUF_BYTES) as sock:
         deadline = time.monotonic() + timeout_s
         while (left := deadline - time.monotonic()) > 0:
             sock.settimeout(left)

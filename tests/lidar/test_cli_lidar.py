@@ -150,3 +150,14 @@ def test_device_ip_keeps_one_device_of_a_mixed_recording(a1: Capture, tmp_path: 
     assert both["packets"]["duplicated"] == 1600  # the same bytes twice: indistinguishable
     one = _json(capsys, ["lidar", "info", str(mixed), "--device-ip", "192.168.1.201", "--json"])
     assert one["packets"]["received"] == 1600 and one["packets"]["duplicated"] == 0
+
+
+def test_discover_on_a_port_another_program_holds_is_exit_3_naming_it(capsys) -> None:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as holder:
+        holder.bind(("", 0))  # no SO_REUSEADDR: the port is taken, as by the vendor's viewer
+        port = holder.getsockname()[1]
+        assert main(["lidar", "discover", "--port", str(port), "--seconds", "0.2"]) == 3
+    err = capsys.readouterr().err
+    assert f":{port}" in err and len(err.strip().splitlines()) == 1, err
