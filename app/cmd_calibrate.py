@@ -1,4 +1,5 @@
-"""``polarfuse calibrate``: LiDAR → camera calibration from a PAIRS.csv file."""
+"""``polarfuse calibrate`` (LiDAR → camera from PAIRS.csv) and ``polarfuse camera intrinsics``
+(the K.json it takes, from chessboard views)."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from app.common import UsageError, emit, to_json
+from app.common import UsageError, emit, group, to_json
 
 log = logging.getLogger(__name__)
 
@@ -26,9 +27,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("pairs", type=Path, metavar="PAIRS.csv")
     p.add_argument("--K", dest="k_json", type=Path, metavar="K.json",
                    help='known intrinsics {"K": 3x3, "dist": [k1,k2,p1,p2,k3], "size": [w, h]}, '
-                   "from chessboard views; give it: without K the principal point trades "
-                   "against the rotation (about 0.15 deg at 60 pairs of 1 px, against 0.04 "
-                   "deg with K)")
+                   "from chessboard views (polarfuse camera intrinsics); give it: without K "
+                   "the principal point trades against the rotation (about 0.15 deg at 60 "
+                   "pairs of 1 px, against 0.04 deg with K)")
     p.add_argument("--method", choices=METHOD_CHOICES, default="pnp-lm",
                    help="dlt: normalised DLT; wls: the paper's weighted, twice re-weighted LS; "
                    "pnp-lm (default, most accurate, robust): RANSAC then robust LM (PnP when K "
@@ -42,9 +43,28 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--out", required=True, type=Path, metavar="CALIB.json")
     p.set_defaults(func=run)
 
+    verbs = group(sub, "camera", help="the low-light camera", common=common)
+    q = verbs.add_parser(
+        "intrinsics",
+        parents=[common],
+        help="K.json (K, distortion, size) from chessboard views, for calibrate --K",
+        description="Intrinsics through OpenCV's chessboard calibration: K = [[fx, s, cx], "
+        "[0, fy, cy], [0, 0, 1]] and dist = (k1, k2, p1, p2, k3). Writes the K.json that "
+        "'polarfuse calibrate --K' reads, with the RMS reprojection error per view.",
+    )
+    q.add_argument("images", nargs="+", type=Path, metavar="IMG",
+                   help="8-bit grey views of the board (PNG, JPEG, TIFF), all the same size")
+    q.add_argument("--pattern", default="9x6", metavar="COLSxROWS",
+                   help="inner corners of the board, columns x rows (default 9x6)")
+    q.add_argument("--square-m", type=float, default=0.025,
+                   help="side of one square, metres (default 0.025)")
+    q.add_argument("--fix-aspect-ratio", action="store_true",
+                   help="hold fx = fy (square pixels)")
+    q.add_argument("--out", required=True, type=Path, metavar="K.json")
+    q.set_defaults(func=run_intrinsics)
+
 
 def run(args: argparse.Namespace) -> int:
-    from drivers.session import atomic_write
     from fusion import calibration
     from fusion.camera import read_camera_json
     from fusion.pairs import read_pairs_csv
@@ -61,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     if camera is None:
         log.warning("no --K: the intrinsics are estimated from the pairs, and the rotation is "
                     "then limited by the principal point (about 0.15 deg at 60 pairs of 1 px); "
-                    "give K.json from chessboard views")
+                    "give K.json from chessboard views ('polarfuse camera intrinsics')")
     metrics = calibration.evaluate(cal, pairs, tau_px=args.tau_px)
     try:
         heldout = calibration.kfold(pairs, method=args.method, camera=camera, seed=args.seed,
@@ -71,11 +91,7 @@ def run(args: argparse.Namespace) -> int:
         heldout = None
     doc = calibration.to_record(cal, metrics, heldout,
                                 size=None if camera is None else camera.size)
-    body = (to_json(doc) + "\n").encode()
-    try:
-        atomic_write(args.out, lambda f: f.write(body))
-    except OSError as exc:
-        raise UsageError(f"--out {args.out}: cannot write ({exc.strerror or exc})") from None
+    _write_json(args.out, doc)
 
     held = "n/a" if heldout is None else f"{heldout.matching_rate:.1%}"
     text = (
@@ -87,4 +103,56 @@ def run(args: argparse.Namespace) -> int:
     )
     emit(args, {"out": str(args.out), **doc["metrics"], "method": cal.method,
                 "inliers": int(cal.inliers.sum()), "pairs": len(pairs)}, text)
+    return 0
+
+
+def _pattern(text: str) -> tuple[int, int]:
+    cols, sep, rows = text.lower().partition("x")
+    if sep and cols.isdigit() and rows.isdigit() and int(cols) >= 2 and int(rows) >= 2:
+        return int(cols), int(rows)
+    raise UsageError(f"--pattern must be COLSxROWS inner corners (e.g. 9x6), got {text!r}")
+
+
+def _write_json(path: Path, doc: dict) -> None:
+    from drivers.session import atomic_write
+
+    body = (to_json(doc) + "\n").encode()
+    try:
+        atomic_write(path, lambda f: f.write(body))
+    except OSError as exc:
+        raise UsageError(f"--out {path}: cannot write ({exc.strerror or exc})") from None
+
+
+def run_intrinsics(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from fusion.camera import calibrate_chessboard
+    from fusion.imageio import read_gray
+
+    pattern = _pattern(args.pattern)
+    if not args.square_m > 0:
+        raise UsageError(f"--square-m must be > 0, got {args.square_m}")
+    images = [read_gray(path) for path in args.images]
+    for path, im in zip(args.images, images, strict=True):
+        if im.dtype != np.uint8:
+            raise UsageError(f"{path}: pixel type {im.dtype}; the corner finder needs 8-bit grey")
+        if im.shape != images[0].shape:
+            raise UsageError(f"{path}: shape {im.shape} differs from {args.images[0]}'s "
+                             f"{images[0].shape}")
+    result = calibrate_chessboard(images, pattern=pattern, square_m=args.square_m,
+                                  fix_aspect_ratio=args.fix_aspect_ratio)
+    unused = [str(p) for i, p in enumerate(args.images) if i not in result.used]
+    for name in unused:
+        log.warning("%s: no %dx%d chessboard found; view left out", name, *pattern)
+    doc = {
+        **result.camera.to_dict(),
+        "rms_px": result.rms_px,
+        "views": [str(args.images[i]) for i in result.used],
+        "per_view_rms_px": result.per_view_rms_px,
+    }
+    _write_json(args.out, doc)
+    k = result.camera.K
+    text = (f"{args.out}: fx {k[0, 0]:.2f} fy {k[1, 1]:.2f} cx {k[0, 2]:.2f} cy {k[1, 2]:.2f} px, "
+            f"RMS {result.rms_px:.3f} px over {len(result.used)}/{len(images)} views")
+    emit(args, {"out": str(args.out), **doc, "unused": unused}, text)
     return 0

@@ -212,8 +212,8 @@ def format_table(rows: list[tuple[str, dict[str, float]]], tau_px: float, n: int
                      f"{'—':>6}/{e_max:>8.1f}")
     lines.append("(paper rows: their own scene and unstated τ, errors in mm only, evaluated on "
                  "their fitting points)")
-    lines.append("K given is the bench workflow: K from chessboard views "
-                 "(fusion.camera.calibrate_chessboard) passed as `polarfuse calibrate --K K.json`.")
+    lines.append("K given is the bench workflow: K from chessboard views (`polarfuse camera "
+                 "intrinsics ... --out K.json`), then `polarfuse calibrate --K K.json`.")
     lines.append("K estimated: the principal point trades against the rotation; the Cramér–Rao "
                  "bound on the rotation error is ≈ 0.15° median at 60 pairs (0.04° with K "
                  "given), ≈ 0.08° at 200.")

@@ -26,9 +26,10 @@ Methods (``method=``):
     same robust refinement of fx, fy, cx, cy (zero skew, no distortion), R and t. Inliers are
     re-drawn from all pairs with the refined model (residual ≤ the RANSAC threshold).
 
-    Give K. On the bench it comes from chessboard views (:func:`fusion.camera.calibrate_chessboard`,
-    written as K.json and passed to ``polarfuse calibrate --K``). Without it the principal point
-    trades against the pan and tilt of R (a shift of cx looks like a turn about the camera's y
+    Give K. On the bench it comes from chessboard views
+    (:func:`fusion.camera.calibrate_chessboard`; ``polarfuse camera intrinsics`` writes the
+    K.json that ``polarfuse calibrate --K`` reads). Without it the principal point trades
+    against the pan and tilt of R (a shift of cx looks like a turn about the camera's y
     axis), and that is a limit of the data, not of the solver: for 60 pairs at 1 px over a
     720 × 576 view (10 % outliers, 3–12 m) the Cramér–Rao bound on the rotation error is
     ≈ 0.15° median, and this solver sits on it (0.14°), while with K given the bound and the

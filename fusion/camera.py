@@ -249,7 +249,11 @@ def calibrate_chessboard(
         raise ValueError(f"images: chessboard {pattern} found in {len(used)} images, need >= 3")
     flags = cv2.CALIB_FIX_ASPECT_RATIO if fix_aspect_ratio else 0
     k0 = np.eye(3)
-    rms, k, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, size, k0, None, flags=flags)
+    try:
+        rms, k, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, size, k0, None, flags=flags)
+    except cv2.error as exc:  # e.g. every view of the board seen face-on from one place
+        raise ValueError(f"images: OpenCV could not calibrate from {len(used)} views "
+                         f"({exc.err})") from None
     per_view = []
     for o, c, r, t in zip(obj, img, rvecs, tvecs, strict=True):
         proj, _ = cv2.projectPoints(o, r, t, k, dist)

@@ -269,3 +269,39 @@ def test_demo_truth_row_scores_the_generating_pose(rng):
     # Outliers sit ≥ 20 px off, so the truth matches exactly the clean pairs within τ.
     assert row["matching_rate"] == pytest.approx(clean.mean() * row["clean_within_tau"])
     assert row["rot_err_deg"] == 0.0 and label.startswith("truth")
+
+
+def test_camera_intrinsics_writes_the_k_json_calibrate_reads(shared_data: Path, tmp_path: Path,
+                                                             capsys):
+    from fusion.camera import read_camera_json
+
+    views = sorted((shared_data / "opencv-calib-left14").glob("left*.jpg"))
+    out = tmp_path / "K.json"
+    args = ["camera", "intrinsics", *map(str, views), "--pattern", "9x6", "--square-m", "0.025",
+            "--fix-aspect-ratio", "--out", str(out), "--json"]
+    assert main(args) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert len(report["views"]) == 13 and report["unused"] == []
+    cam = read_camera_json(out)
+    # OpenCV's published left_intrinsics.yml (fx = fy = 535.9157, cx 342.2832, cy 235.5708);
+    # corner refinement differs between OpenCV releases: the library test's 1 / 1.5 px.
+    assert cam.K[0, 0] == pytest.approx(535.9157, abs=1.0)
+    assert cam.K[0, 2] == pytest.approx(342.2832, abs=1.5)
+    assert cam.K[1, 2] == pytest.approx(235.5708, abs=1.5)
+    assert cam.size == (640, 480)
+    assert report["rms_px"] < 0.45
+
+
+def test_camera_intrinsics_bad_input_exits_2_with_one_line(tmp_path: Path, rng, capsys):
+    blank = _write(tmp_path / "blank.png", np.zeros((48, 64), np.uint8))
+    deep = _write(tmp_path / "deep.png", np.zeros((48, 64), np.uint16))
+    for args, expect in (
+        ([blank, "--pattern", "9"], "--pattern must be COLSxROWS"),
+        ([blank, "--square-m", "0"], "--square-m must be > 0"),
+        ([blank, deep], "deep.png: pixel type uint16"),
+        ([blank, blank, blank], "found in 0 images"),
+    ):
+        assert main(["camera", "intrinsics", *args, "--out", str(tmp_path / "K.json")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert expect in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "K.json").exists()
