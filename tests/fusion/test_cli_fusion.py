@@ -305,3 +305,21 @@ def test_camera_intrinsics_bad_input_exits_2_with_one_line(tmp_path: Path, rng, 
         err = capsys.readouterr().err.strip()
         assert expect in err and len(err.splitlines()) == 1, err
     assert not (tmp_path / "K.json").exists()
+
+
+def test_command_line_choices_are_the_librarys():
+    """The commands keep numpy-free tops, so their choice lists are copies: pin them."""
+    from app import cmd_calibrate
+    from app.cli import build_parser
+    from fusion import calibration, polarization
+
+    assert cmd_calibrate.METHOD_CHOICES == calibration.METHODS
+    parser = build_parser()
+    args = parser.parse_args(["calibrate", "p.csv", "--out", "c.json"])
+    assert args.method == calibration.DEFAULT_METHOD
+    assert args.tau_px == calibration.DEFAULT_TAU_PX
+    polar = parser.parse_args(["polar", "a", "b", "c", "d", "--out", "o"])
+    assert polar.filter == "none"
+    sub = next(a for a in parser._actions if a.dest == "command")
+    filt = next(a for a in sub.choices["polar"]._actions if a.dest == "filter")
+    assert tuple(filt.choices) == polarization.FILTERS
