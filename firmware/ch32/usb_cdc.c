@@ -208,6 +208,43 @@ static void open_data_endpoints(void)
     usb.configured = 1;
 }
 
+/* ENDPOINT_HALT of a data endpoint (wIndex: number | 0x80 for IN). SET_FEATURE stalls that
+ * direction; CLEAR_FEATURE un-stalls it and puts its data toggle back to DATA0, as the host does
+ * with its own (USB 2.0 §9.4.5), or the next packet each way would be taken for a repeat. */
+static int data_endpoint(uint32_t index)
+{
+    return usb.configured && (index == 0x81u || index == 0x02u || index == 0x82u);
+}
+
+static int ep_halted(uint32_t index)
+{
+    uint32_t r = USB_EPR(index & 0x0Fu);
+    return (index & 0x80u) ? (r & EP_STAT_TX) == (EP_STAT_STALL << 4)
+                           : (r & EP_STAT_RX) == (EP_STAT_STALL << 12);
+}
+
+static void ep_set_halt(uint32_t index, int halt)
+{
+    uint32_t ep = index & 0x0Fu;
+    uint32_t r = USB_EPR(ep);
+    uint32_t keep = (r & EP_RW_MASK) | EP_CTR_RX | EP_CTR_TX;
+    if (index & 0x80u) {
+        uint32_t stat = halt ? EP_STAT_STALL : EP_STAT_NAK;
+        uint32_t dtog = halt ? 0u : (r & EP_DTOG_TX); /* a written 1 clears a set toggle */
+        USB_EPR(ep) = keep | dtog | ((r & EP_STAT_TX) ^ (stat << 4));
+        if (ep == 2u) {
+            usb.tx_busy = (uint8_t)halt; /* halted, the pump waits; an armed packet is gone */
+            usb.tx_open = 0;
+        }
+        return;
+    }
+    uint32_t room = pf_core_rx_free() >= BULK_SIZE;
+    uint32_t stat = halt ? EP_STAT_STALL : room ? EP_STAT_VALID : EP_STAT_NAK;
+    uint32_t dtog = halt ? 0u : (r & EP_DTOG_RX);
+    USB_EPR(ep) = keep | dtog | ((r & EP_STAT_RX) ^ (stat << 12));
+    usb.rx_nak = !halt && !room;
+}
+
 static void set_line_state(uint32_t value)
 {
     usb.dtr = (uint8_t)(value & 1u);
@@ -218,9 +255,11 @@ static void ep0_setup(const uint8_t *s)
 {
     uint32_t type = s[0], req = s[1];
     uint32_t value = s[2] | (uint32_t)s[3] << 8;
+    uint32_t index = s[4] | (uint32_t)s[5] << 8;
     uint32_t length = s[6] | (uint32_t)s[7] << 8;
+    uint32_t to_endpoint = (type & 0x1Fu) == 2u;
     static const uint8_t zero2[2] = {0, 0};
-    static uint8_t one;
+    static uint8_t one, status[2];
     if ((type & 0x60u) == 0x20u) { /* class: CDC */
         switch (req) {
         case 0x20: /* SET_LINE_CODING: 7 bytes follow in the data stage */
@@ -243,11 +282,20 @@ static void ep0_setup(const uint8_t *s)
         }
     }
     switch (req) {
-    case 0x00: /* GET_STATUS */
-        ep0_send(zero2, 2, length);
+    case 0x00: /* GET_STATUS: bus-powered, no remote wake-up; an endpoint's halt bit */
+        status[0] = (uint8_t)(to_endpoint && data_endpoint(index) && ep_halted(index));
+        ep0_send(status, 2, length);
         return;
     case 0x01: /* CLEAR_FEATURE */
     case 0x03: /* SET_FEATURE */
+        if (to_endpoint && value == 0u && data_endpoint(index)) {
+            ep_set_halt(index, req == 0x03);
+        } else if (to_endpoint && (index & 0x7Fu) != 0u) {
+            ep0_stall(); /* no such endpoint */
+            return;
+        }
+        ep0_ack();
+        return;
     case 0x0B: /* SET_INTERFACE (alt 0 only) */
         ep0_ack();
         return;

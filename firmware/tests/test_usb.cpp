@@ -132,9 +132,12 @@ int ptest_failures;
 
 namespace host {
 
-enum Result { ACK, NAK, STALL, NO_ANSWER };
+enum Result { ACK, NAK, STALL, NO_ANSWER, DROPPED /* acknowledged, taken for a repeat */ };
 
 uint8_t addr; /* the address the host sends to */
+/* The host's data toggles of the data endpoints (DATA0 = 0), [number][0 = OUT, 1 = IN]: reset by
+ * SET_CONFIGURATION and by CLEAR_FEATURE(ENDPOINT_HALT), flipped by every acknowledged packet. */
+uint8_t toggle[8][2];
 
 /* The endpoint register that answers endpoint number ep at the host's address. */
 int find_ep(unsigned ep)
@@ -193,9 +196,15 @@ Result in(unsigned ep, std::vector<uint8_t> &data)
     for (uint32_t k = 0; k < n; k++) {
         data.push_back((uint8_t)(usbd::pma_half(tx + (k & ~1u)) >> (8u * (k & 1u))));
     }
+    uint8_t pid = (usbd::epr[i] & usbd::DTOG_TX) ? 1 : 0;
     usbd::epr[i] = (usbd::epr[i] ^ usbd::DTOG_TX) | usbd::CTR_TX;
     usbd::set_stat_tx(i, usbd::ST_NAK);
     interrupt();
+    if (ep != 0 && pid != toggle[ep][1]) {
+        data.clear(); /* the host takes a packet of the wrong toggle for a repeat and drops it */
+        return DROPPED;
+    }
+    toggle[ep][1] ^= 1;
     return ACK;
 }
 
@@ -212,6 +221,14 @@ Result out(unsigned ep, const uint8_t *data, uint32_t n)
     uint32_t rx = usbd::bt((unsigned)i, 2), count = usbd::bt((unsigned)i, 3);
     CHECK_MSG(n <= usbd::rx_capacity(count), "OUT of %u bytes into %u", n,
               usbd::rx_capacity(count));
+    if (ep != 0) {
+        uint8_t expected = (usbd::epr[i] & usbd::DTOG_RX) ? 1 : 0;
+        uint8_t pid = toggle[ep][0];
+        toggle[ep][0] ^= 1; /* the device acknowledges either way */
+        if (pid != expected) {
+            return ACK; /* a repeat to the device: acknowledged and dropped, no CTR_RX */
+        }
+    }
     for (uint32_t k = 0; k < n; k += 2) {
         usbd::pma_set_half(rx + k, data[k] | (k + 1 < n ? (uint32_t)data[k + 1] << 8 : 0u));
     }
@@ -228,6 +245,7 @@ void bus_reset()
     std::memset(usbd::epr, 0, sizeof(usbd::epr));
     usbd::daddr = 0;
     addr = 0;
+    std::memset(toggle, 0, sizeof(toggle));
     usbd::istr_flags |= usbd::ISTR_RESET;
     interrupt();
 }
@@ -281,7 +299,14 @@ std::string delivered, open_transfer;
 void poll_bulk_in()
 {
     std::vector<uint8_t> pkt;
-    for (int guard = 0; guard < 4096 && in(2, pkt) == ACK; guard++) {
+    for (int guard = 0; guard < 4096; guard++) {
+        Result r = in(2, pkt);
+        if (r == DROPPED) {
+            continue;
+        }
+        if (r != ACK) {
+            break;
+        }
         open_transfer.append(pkt.begin(), pkt.end());
         if (pkt.size() < 64) {
             delivered += open_transfer;
@@ -304,11 +329,14 @@ bool send_line(const std::string &text)
 {
     for (size_t k = 0; k < text.size(); k += 64) {
         size_t n = text.size() - k < 64 ? text.size() - k : 64;
-        int tries = 0;
-        while (out(2, (const uint8_t *)text.data() + k, (uint32_t)n) == NAK && tries++ < 100) {
-            run(1);
+        Result r = NAK;
+        for (int tries = 0; tries < 100 && r == NAK; tries++) {
+            r = out(2, (const uint8_t *)text.data() + k, (uint32_t)n);
+            if (r == NAK) {
+                run(1); /* the ring is full: let the main loop read it */
+            }
         }
-        if (tries > 100) {
+        if (r != ACK) {
             return false;
         }
     }
@@ -359,6 +387,7 @@ static bool enumerate_and_open()
     host::addr = 9;
     ok = ok && host::control_in(0x80, 6, 0x0200, 0, 255, d) && d.size() == 75;
     ok = ok && host::control_out(0x00, 9, 1, 0);
+    std::memset(host::toggle, 0, sizeof(host::toggle));
     ok = ok && host::control_out(0x21, 0x22, 0x0003, 0); /* DTR and RTS */
     host::run();
     return ok;
@@ -456,12 +485,47 @@ static void test_usb_rx_nak_does_not_survive_a_bus_reset()
     CHECK(host::control_in(0x80, 6, 0x0100, 0, 64, d) && d.size() == 18);
 }
 
+/* Regression: CLEAR_FEATURE(ENDPOINT_HALT) was acknowledged but left the endpoint's data toggle
+ * where it was, while the host resets its own to DATA0 (USB 2.0 §9.4.5): after an odd number of
+ * packets, the next one in each direction was taken for a repeat and dropped. */
+static void test_usb_clear_halt_resets_the_data_toggle()
+{
+    power_on();
+    CHECK(enumerate_and_open()); /* the banner went IN: one packet, the toggle is at DATA1 */
+    CHECK(host::send_line("@1 HELLO\n")); /* one packet OUT: DATA1 there too */
+    host::run();
+    CHECK(host::delivered.find("ok@1 proto=1\r\n") != std::string::npos);
+    /* halt both directions, as a host driver recovering a pipe does, then clear them */
+    for (uint16_t ep : {0x82, 0x02}) {
+        CHECK(host::control_out(0x02, 0x03, 0, ep)); /* SET_FEATURE */
+        std::vector<uint8_t> st;
+        CHECK(host::control_in(0x82, 0x00, 0, ep, 2, st) && st.size() == 2 && st[0] == 1);
+    }
+    CHECK(host::send_line("@9 STATUS\n") == false); /* the OUT endpoint stalls */
+    host::run(); /* the main loop must not re-arm a halted endpoint */
+    std::vector<uint8_t> pkt;
+    CHECK(host::in(2, pkt) == host::STALL);
+    CHECK(host::out(2, (const uint8_t *)"x", 1) == host::STALL);
+    for (uint16_t ep : {0x82, 0x02}) {
+        CHECK(host::control_out(0x02, 0x01, 0, ep)); /* CLEAR_FEATURE */
+        host::toggle[ep & 0xF][ep >> 7] = 0;
+        std::vector<uint8_t> st;
+        CHECK(host::control_in(0x82, 0x00, 0, ep, 2, st) && st.size() == 2 && st[0] == 0);
+    }
+    host::delivered.clear();
+    CHECK(host::send_line("@2 STATUS\n"));
+    host::run();
+    CHECK_MSG(host::delivered.rfind("ok@2 <IDLE|", 0) == 0, "delivered '%s'",
+              host::delivered.c_str());
+}
+
 static const ptest_case tests_usb[] = {
     {"usb_enumerates_and_sends_the_banner_on_dtr", test_usb_enumerates_and_sends_the_banner_on_dtr},
     {"usb_line_coding_round_trip", test_usb_line_coding_round_trip},
     {"usb_command_and_reply", test_usb_command_and_reply},
     {"usb_reply_of_full_packets_is_delivered", test_usb_reply_of_full_packets_is_delivered},
     {"usb_rx_nak_does_not_survive_a_bus_reset", test_usb_rx_nak_does_not_survive_a_bus_reset},
+    {"usb_clear_halt_resets_the_data_toggle", test_usb_clear_halt_resets_the_data_toggle},
     {nullptr, nullptr},
 };
 
