@@ -465,16 +465,20 @@ def _pnp_init(pairs: Pairs, camera: Camera, threshold_px: np.ndarray, seed: int)
     import cv2
 
     cv2.setRNGSeed(seed)
-    ok, rvec, tvec, idx = cv2.solvePnPRansac(
-        pairs.xyz_m.reshape(-1, 1, 3),
-        pairs.uv_px.reshape(-1, 1, 2),
-        camera.K,
-        camera.dist,
-        iterationsCount=2000,
-        reprojectionError=float(np.median(threshold_px)),
-        confidence=0.999,
-        flags=cv2.SOLVEPNP_SQPNP,
-    )
+    try:
+        ok, rvec, tvec, idx = cv2.solvePnPRansac(
+            pairs.xyz_m.reshape(-1, 1, 3),
+            pairs.uv_px.reshape(-1, 1, 2),
+            camera.K,
+            camera.dist,
+            iterationsCount=2000,
+            reprojectionError=float(np.median(threshold_px)),
+            confidence=0.999,
+            flags=cv2.SOLVEPNP_SQPNP,
+        )
+    except cv2.error as exc:  # degenerate sets (every pixel the same) trip its assertions
+        raise ValueError(f"{pairs.source}: PnP failed on these pairs (degenerate? "
+                         f"{exc.err})") from None
     if not ok or idx is None or len(idx) < MIN_PAIRS:
         raise ValueError(f"{pairs.source}: PnP found no consistent pose (too many outliers?)")
     return _State(K=camera.K, dist=camera.dist, R=_rodrigues(rvec), t=np.ravel(tvec))

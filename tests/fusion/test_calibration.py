@@ -342,3 +342,10 @@ def test_linear_methods_with_k_given_report_the_given_k(rng, method):
     # pixel noise (Rayleigh mean 1.25 px) rather than the tens of px of a wrong model.
     assert rotation_angle_deg(cal.R, scene.R) < 0.5
     assert np.median(cal.residuals_px) < 2.0
+
+
+def test_degenerate_pixels_with_k_are_a_value_error_naming_the_file_not_an_opencv_error(rng):
+    scene = _clean_scene(rng, n=20)
+    same = np.tile(scene.pairs.uv_px[:1], (20, 1))  # every pair labelled at one pixel
+    with pytest.raises(ValueError, match=r"f\.csv: PnP"):
+        calibrate(Pairs(same, scene.pairs.xyz_m, source="f.csv"), camera=scene.camera)
