@@ -22,6 +22,8 @@ def read_gray(path: str | Path) -> np.ndarray:
     import cv2
 
     p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{p}: is a folder, not an image file")
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such file")
     image = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)

@@ -108,7 +108,7 @@ def stokes_solver(
     sv = np.linalg.svd(a, compute_uv=False)
     if sv[-1] < 1e-6 * sv[0]:
         raise ValueError(
-            f"angles_deg {list(np.round(np.asarray(angles_deg, float), 3))} do not determine "
+            f"angles_deg {[round(float(a), 3) for a in np.ravel(angles_deg)]} do not determine "
             "the Stokes vector: need at least 3 distinct angles modulo 180°"
         )
     return np.linalg.pinv(a)

@@ -96,7 +96,7 @@ def test_polar_black_level_filter_and_debias_options(tmp_path: Path, rng, capsys
 
 
 @pytest.mark.parametrize("problem", ["shape", "dtype", "missing", "angles", "count", "floor",
-                                     "sigma"])
+                                     "sigma", "folder"])
 def test_polar_bad_input_exits_2_naming_the_culprit(tmp_path: Path, rng, capsys, problem):
     images = _polarized_images(rng)
     files = [_write(tmp_path / f"i{i}.png", im) for i, im in enumerate(images)]
@@ -116,6 +116,9 @@ def test_polar_bad_input_exits_2_naming_the_culprit(tmp_path: Path, rng, capsys,
     elif problem == "angles":
         args += ["--angles", "0", "45", "90"]
         expect = "--angles: 3 angles for 4 images"
+    elif problem == "folder":
+        args[2] = str(tmp_path)
+        expect = "is a folder, not an image file"
     elif problem == "floor":
         args += ["--s0-floor", "-1"]
         expect = "--s0-floor must be >= 0"

@@ -141,7 +141,7 @@ def test_repeated_angles_are_least_squares_averaging(rng):
         ([np.zeros((4, 4), np.uint8), np.zeros((4, 4), np.uint16), np.zeros((4, 4), np.uint8)],
          [0, 60, 120], r"images\[1\] has dtype uint16"),
         (np.zeros((2, 4, 4)), [0, 90], "at least 3"),
-        (np.zeros((3, 4, 4)), [0, 90, 180], "distinct angles"),
+        (np.zeros((3, 4, 4)), [0, 90, 180], r"angles_deg \[0\.0, 90\.0, 180\.0\] do not.*distinct"),
         (np.zeros((3, 4, 4)), [0, 45], "2 angles for 3 images"),
         (np.zeros((3, 4, 4)), [0, np.nan, 90], "finite"),
     ],
