@@ -5,7 +5,7 @@
 #                   against a USBD register model, then the cross build
 CORE_SRC := core/pf_core.c core/pf_cmds.c core/pf_motion.c core/pf_cal.c core/pf_fmt.c core/pf_ring.c
 HOST_SRC := host/hal_host.c
-CH32_SRC := ch32/hal_ch32.c ch32/flash.c ch32/usb_cdc.c ch32/vectors.c ch32/libc_min.c
+CH32_SRC := ch32/hal_ch32.c ch32/step_timer.c ch32/flash.c ch32/usb_cdc.c ch32/vectors.c ch32/libc_min.c
 CH32_ASM := ch32/startup.S
 
 B        := build

@@ -21,6 +21,9 @@ void flash_count_boot(void);
 void usb_init(void);
 void usb_poll(void);
 
+/* step_timer.c */
+void step_timer_init(void);
+
 /* vectors.c handlers call these */
 void step_timer_isr(void);
 void usb_isr(void);
