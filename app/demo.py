@@ -5,7 +5,7 @@ A known camera (PAL 720 × 576, f = 6 mm on the WAT-902H2's 1/2-inch CCD) and Li
 the ML-30S time-walk (physics.md §4.4), 10 % outlier pixels, points 3–12 m away — and every
 calibration method solves them. The table has the shape of the paper's Table 4 (method,
 matching rate, mean and max error) with the rotation and translation error against the truth,
-and the paper's own rows as the floor.
+the generating pose's own row (what the noise alone leaves), and the paper's rows as the floor.
 """
 
 from __future__ import annotations
