@@ -11,6 +11,7 @@ import argparse
 import logging
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 from app.common import UsageError, emit, group
@@ -41,6 +42,12 @@ def _port(text: str) -> int:
     if not 0 <= port <= 65535:
         raise argparse.ArgumentTypeError(f"{text!r} is not in 0..65535")
     return port
+
+
+def _check_out(path: str | None, flag: str) -> None:
+    """Refuse an output path whose folder does not exist, naming the option, before any work."""
+    if path is not None and not Path(path).parent.is_dir():
+        raise UsageError(f"{flag} {path}: no such directory {Path(path).parent}")
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -160,14 +167,13 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from drivers.ml30s import PcapSource, load_calibration
     from drivers.ml30s.export import FORMATS, export_frames
 
     out = Path(args.out)
     if out.suffix.lower() not in FORMATS:
         raise UsageError(f"--out {args.out}: expected a .ply, .pcd or .npz file")
+    _check_out(args.out, "--out")
     cal = load_calibration(args.cal)
     sel: slice = args.frames
     with PcapSource(
@@ -204,6 +210,7 @@ def _listen(args: argparse.Namespace) -> int:
     cal = load_calibration(args.cal) if args.cal else None
     if args.seconds is not None and not args.seconds > 0:
         raise UsageError(f"--seconds {args.seconds}: must be > 0")
+    _check_out(args.record, "--record")
     t0 = time.monotonic()
     with UdpSource(
         args.port, cal=cal, host=args.host, group=args.group, device_ip=args.device_ip,
@@ -265,6 +272,9 @@ def _discover(args: argparse.Namespace) -> int:
 def _calibration(args: argparse.Namespace) -> int:
     from drivers.ml30s import read_calibration_tcp, save_calibration
 
+    if not args.timeout > 0:
+        raise UsageError(f"--timeout {args.timeout}: must be > 0")
+    _check_out(args.out, "--out")
     cal = read_calibration_tcp(
         args.host, port=args.tcp_port, model=args.model, timeout_s=args.timeout
     )

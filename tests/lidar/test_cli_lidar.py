@@ -161,3 +161,22 @@ def test_discover_on_a_port_another_program_holds_is_exit_3_naming_it(capsys) ->
         assert main(["lidar", "discover", "--port", str(port), "--seconds", "0.2"]) == 3
     err = capsys.readouterr().err
     assert f":{port}" in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_output_in_a_missing_folder_is_exit_2_naming_the_option(
+    a1: Capture, tmp_path: Path, capsys
+) -> None:
+    # It used to fail late, naming a temporary file the user never asked for.
+    gone = tmp_path / "no" / "such"
+    cases = [
+        (["lidar", "export", str(a1.pcap), "--cal", str(a1.cal), "--out", str(gone / "f.npz")],
+         "--out"),
+        (["lidar", "listen", "--port", "0", "--seconds", "0.2", "--record", str(gone / "r.pcap")],
+         "--record"),
+        (["lidar", "calibration", "127.0.0.1", "--out", str(gone / "t.cal")], "--out"),
+        (["lidar", "calibration", "127.0.0.1", "--timeout", "-1", "--out", "t.cal"], "--timeout"),
+    ]  # fmt: skip
+    for argv, flag in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("polarfuse: error: " + flag) and len(err.splitlines()) == 1, err
