@@ -29,6 +29,16 @@ def _angle(text: str) -> float:
     return value
 
 
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not value > 0:  # also refuses NaN
+        raise argparse.ArgumentTypeError(f"{text!r} is not > 0")
+    return value
+
+
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     verbs = group(sub, "polarizer", help="the polarizer controller (USB-CDC)", common=common)
     port_help = "the controller's tty (default: find it by USB VID:PID 1209:0001)"
@@ -37,7 +47,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     # SUPPRESS: a --port given before the verb is not overwritten by the verb's default.
     port.add_argument("--port", default=argparse.SUPPRESS, help=port_help)
     port.add_argument(
-        "--timeout", type=float, default=None, metavar="S",
+        "--timeout", type=_seconds, default=None, metavar="S",
         help="seconds to wait for the move or homing to end (default: planned time + 1 s; 40 s)",
     )
     parents = [common, port]
@@ -91,7 +101,7 @@ def _status(args: argparse.Namespace) -> int:
 
 def _home(args: argparse.Namespace) -> int:
     with _open(args) as pol:
-        payload = pol.home(timeout_s=args.timeout or 40.0).as_dict()
+        payload = pol.home(timeout_s=40.0 if args.timeout is None else args.timeout).as_dict()
     emit(args, payload)
     return 0
 

@@ -95,3 +95,11 @@ def test_no_device_is_exit_3_with_one_line(tmp_path: Path):
 def test_bad_angle_is_exit_2_naming_it(deg: str):
     out = polarfuse("polarizer", "--port", "/dev/null", "move", deg)
     assert out.returncode == 2 and "DEG" in out.stderr
+
+
+@pytest.mark.parametrize("timeout", ["0", "-1", "nan", "soon"])
+def test_bad_timeout_is_exit_2_naming_it_before_any_device_is_opened(timeout: str):
+    # A timeout that is not > 0 used to reach the driver (exit 3, "no answer") or, as 0, to
+    # mean the 40 s default.
+    out = polarfuse("polarizer", "--port", "/dev/null", "home", "--timeout", timeout)
+    assert out.returncode == 2 and "argument --timeout" in out.stderr
