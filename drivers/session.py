@@ -79,7 +79,8 @@ class SessionWriter:
     path : the session folder; created if absent. An existing manifest there is refused unless
         ``overwrite`` (a new session must not silently merge with an old one).
     created : ISO 8601 creation time; now (UTC) when omitted.
-    overwrite : allow writing into a folder that already holds a manifest.
+    overwrite : replace the session already in the folder: every file its manifest lists is
+        removed first, so no stream of the old session is appended to and no stale file stays.
     """
 
     def __init__(
@@ -90,6 +91,8 @@ class SessionWriter:
             raise ValueError(f"{self.root / MANIFEST}: a session already exists here")
         if self.root.exists() and not self.root.is_dir():
             raise ValueError(f"{self.root}: not a folder")
+        if overwrite:
+            _remove_listed(self.root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.manifest: dict[str, Any] = {
             "schema": SCHEMA,
@@ -224,6 +227,27 @@ class SessionWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _remove_listed(root: Path) -> None:
+    """Remove the files an existing manifest in ``root`` lists (those inside it), then the manifest.
+
+    Streams are appended to, so a replaced session must not leave its old lines for the new one.
+    """
+    mpath = root / MANIFEST
+    if not mpath.is_file():
+        return
+    try:
+        listed = json.loads(mpath.read_text()).get("files", {})
+    except (json.JSONDecodeError, AttributeError) as exc:
+        raise ValueError(
+            f"{mpath}: not a session manifest; remove the folder to replace it") from exc
+    for rel in listed:
+        try:
+            (root / _check_rel(rel)).unlink(missing_ok=True)
+        except ValueError:
+            log.warning("%s: file %r lies outside the session; left alone", mpath, rel)
+    mpath.unlink()
 
 
 def _plain(value: Any) -> Any:

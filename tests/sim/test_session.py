@@ -77,3 +77,30 @@ def test_existing_session_is_not_overwritten_silently(tmp_path):
 def test_paths_outside_the_session_are_refused(tmp_path):
     with SessionWriter(tmp_path / "s") as w, pytest.raises(ValueError, match="inside the session"):
         w.write_bytes("../escape.txt", b"x")
+
+
+def test_overwrite_does_not_append_to_the_old_sessions_streams(tmp_path):
+    # A second render with --overwrite once appended its index rows to the first one's (two
+    # headers, stale rows) and left the first one's extra frames on disk, unlisted.
+    with SessionWriter(tmp_path / "s") as w:
+        w.append_line("streams/camera/index.csv", "seq,file")
+        for i in range(3):
+            w.write_image(f"streams/camera/{i:06d}.png", np.zeros((2, 2), np.uint8))
+            w.append_line("streams/camera/index.csv", f"{i},{i:06d}.png")
+    with SessionWriter(tmp_path / "s", overwrite=True) as w:
+        w.append_line("streams/camera/index.csv", "seq,file")
+        w.write_image("streams/camera/000000.png", np.ones((2, 2), np.uint8))
+        w.append_line("streams/camera/index.csv", "0,000000.png")
+    s = open_session(tmp_path / "s")
+    assert s.path("streams/camera/index.csv").read_text().splitlines() == ["seq,file",
+                                                                           "0,000000.png"]
+    assert sorted(p.name for p in s.path("streams/camera").glob("*.png")) == ["000000.png"]
+    assert verify(s) == []
+
+
+def test_overwrite_refuses_a_folder_whose_manifest_is_not_one(tmp_path):
+    (tmp_path / "session.json").write_text("[1, 2]")
+    (tmp_path / "keep.txt").write_text("x")
+    with pytest.raises(ValueError, match=r"session\.json: not a session manifest"):
+        SessionWriter(tmp_path, overwrite=True)
+    assert (tmp_path / "keep.txt").exists()
