@@ -513,7 +513,8 @@ def calibrate(
 
     Parameters
     ----------
-    pairs : Pairs, N ≥ 6 (non-coplanar unless ``camera`` is given and the method is pnp-lm).
+    pairs : Pairs, N ≥ 6 (non-coplanar unless ``camera`` is given and the method is
+        pnp-lm or paper-polar, which start from PnP).
     method : one of :data:`METHODS`.
     camera : known intrinsics (K, distortion), or None to estimate K.
     ransac_sigmas : inlier threshold of the robust methods, in units of each pair's σ (1 px when
