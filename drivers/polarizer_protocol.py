@@ -24,6 +24,7 @@ MAX_LINE_BYTES = 64  # host → device, before the line end
 MAX_DEVICE_LINE_BYTES = 160
 ERRORS_CSV = Path(__file__).resolve().parent.parent / "firmware" / "errors.csv"
 CTRL_X = b"\x18"  # real-time abort
+REALTIME_CHARS = frozenset("?!\x18")  # acted on wherever they appear, even inside a line
 
 
 @dataclass(frozen=True)
@@ -103,13 +104,20 @@ def checksum(body: bytes) -> int:
 def format_command(command: str, *, tag: int | None = None, with_checksum: bool = False) -> bytes:
     """One host → device line: ``[@TAG ]COMMAND[*HH]\\n``.
 
-    Raises ``ValueError`` when the line would be longer than 64 bytes or holds a byte the device
-    refuses (outside printable ASCII and tab).
+    Raises ``ValueError`` when the line would be longer than 64 bytes, holds a byte the device
+    refuses (outside printable ASCII and tab), or holds a real-time byte (``?``, ``!``): the
+    device acts on those wherever they appear and takes them out of the line (PROTOCOL.md §2).
     """
     body = command if tag is None else f"@{tag} {command}"
     if tag is not None and not 0 <= tag <= 999_999_999:
         raise ValueError(f"tag: {tag!r} is not in 0..999999999")
-    raw = body.encode("ascii", errors="replace")
+    if REALTIME_CHARS & set(command):
+        raise ValueError(f"command: {command!r} holds a real-time byte (? or !)")
+    try:
+        raw = body.encode("ascii")
+    except UnicodeEncodeError:
+        # Not "replace": its "?" is a real-time byte, so "MOVE 45°" would go out as "MOVE 45?".
+        raise ValueError(f"command: {command!r} holds a byte outside printable ASCII") from None
     if with_checksum:
         raw += f"*{checksum(raw):02X}".encode()
     if len(raw) > MAX_LINE_BYTES:

@@ -84,6 +84,14 @@ def test_commands_are_tagged_and_bounded():
         format_command("MOVE\x0145")
 
 
+@pytest.mark.parametrize("command", ["MOVE 45\u00b0", "GET ?", "STOP!", "MOVE\x1845"])
+def test_command_with_a_real_time_or_non_ascii_byte_is_refused(command: str):
+    # "MOVE 45°" used to go out as "MOVE 45?": the device takes "?" out as a status request and
+    # moves to 45; a "!" inside a line would stop the running move.
+    with pytest.raises(ValueError, match="command"):
+        format_command(command, tag=3)
+
+
 @pytest.mark.parametrize(("deg", "text"), [(0, "0.000"), (45, "45.000"), (359.9996, "0.000"),
                                             (12.3456, "12.346"), (0.0004, "0.000")])
 def test_angles_are_written_in_millidegrees(deg: float, text: str):
