@@ -2,7 +2,7 @@
 #   make            cross-build build/ch32/polarctl.{elf,bin,hex} and print flash/RAM use
 #   make host       build/host/libpolarcore.so, the core for the simulated controller
 #   make test       C unit tests + fuzz against the host HAL (plain and sanitized), the USB driver
-#                   against a USBD register model, then the cross build
+#                   and the step timer against register models, then the cross build
 CORE_SRC := core/pf_core.c core/pf_cmds.c core/pf_motion.c core/pf_cal.c core/pf_fmt.c core/pf_ring.c
 HOST_SRC := host/hal_host.c
 CH32_SRC := ch32/hal_ch32.c ch32/step_timer.c ch32/flash.c ch32/usb_cdc.c ch32/vectors.c ch32/libc_min.c
@@ -25,7 +25,7 @@ XLDFLAGS := -march=rv32imac -mabi=ilp32 -nostdlib -nostartfiles -T ch32/ch32v203
 FLASH_MAX := 65536
 RAM_MAX   := 20480
 
-.PHONY: all host test unit unit-san usb clean
+.PHONY: all host test unit unit-san usb step-timer clean
 
 all: $(B)/ch32/polarctl.bin $(B)/ch32/polarctl.hex size
 
@@ -50,22 +50,28 @@ $(B)/host/pf_tests_san: $(TEST_DEPS)
 	$(HOST_CC) $(HOST_CFLAGS) -O1 -fsanitize=address,undefined -fno-sanitize-recover=all \
 	    -fno-omit-frame-pointer -Itests -o $@ $(TEST_SRC) $(CORE_SRC) $(HOST_SRC) -lm
 
-# The USB-CDC driver of the chip build against a register model of USBD (tests/test_usb.cpp; C++
-# only to intercept register writes), with the real core behind it.
+# Chip HAL files on the PC against register models of their peripherals (C++ only to intercept
+# register writes), with the real core behind them: tests/test_usb.cpp (ch32/usb_cdc.c on USBD)
+# and tests/test_step_timer.cpp (ch32/step_timer.c on TIM3 and the step/dir driver).
 HOST_CXX ?= c++
-USB_CORE_OBJ := $(patsubst core/%.c,$(B)/host/usb/%.o,$(CORE_SRC))
+HOST_CXXFLAGS := -std=c++17 -O1 -g -Wall -Wextra -Werror -fsanitize=address,undefined \
+                 -fno-sanitize-recover=all -Icore -Ich32 -Itests
+CORE_OBJ := $(patsubst core/%.c,$(B)/host/core/%.o,$(CORE_SRC))
 
-$(B)/host/usb/%.o: core/%.c $(wildcard core/*.h) Makefile
+$(B)/host/core/%.o: core/%.c $(wildcard core/*.h) Makefile
 	@mkdir -p $(@D)
 	$(HOST_CC) $(HOST_CFLAGS) -c -o $@ $<
 
-$(B)/host/usb_tests: tests/test_usb.cpp tests/ptest.h ch32/usb_cdc.c $(wildcard ch32/*.h core/*.h) \
-                     $(USB_CORE_OBJ) Makefile
-	$(HOST_CXX) -std=c++17 -O1 -g -Wall -Wextra -Werror -fsanitize=address,undefined \
-	    -fno-sanitize-recover=all -Icore -Ich32 -Itests -o $@ tests/test_usb.cpp $(USB_CORE_OBJ)
+$(B)/host/usb_tests: tests/test_usb.cpp ch32/usb_cdc.c $(CORE_OBJ)
+$(B)/host/step_timer_tests: tests/test_step_timer.cpp ch32/step_timer.c $(B)/host/core/pf_motion.o
+$(B)/host/usb_tests $(B)/host/step_timer_tests: tests/ptest.h $(wildcard ch32/*.h core/*.h) Makefile
+	$(HOST_CXX) $(HOST_CXXFLAGS) -o $@ $(filter %.cpp %.o,$^)
 
 usb: $(B)/host/usb_tests
 	$(B)/host/usb_tests
+
+step-timer: $(B)/host/step_timer_tests
+	$(B)/host/step_timer_tests
 
 unit: $(B)/host/pf_tests
 	$(B)/host/pf_tests
@@ -73,7 +79,7 @@ unit: $(B)/host/pf_tests
 unit-san: $(B)/host/pf_tests_san
 	$(B)/host/pf_tests_san
 
-test: unit unit-san usb all
+test: unit unit-san usb step-timer all
 
 # ---- CH32V203 ----------------------------------------------------------------------------------
 CH32_OBJ := $(patsubst %.c,$(B)/ch32/%.o,$(notdir $(CORE_SRC) $(CH32_SRC))) \

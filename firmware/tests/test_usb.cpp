@@ -531,20 +531,6 @@ static const ptest_case tests_usb[] = {
 
 int main(int argc, char **argv)
 {
-    int passed = 0, failed = 0;
-    for (const ptest_case *c = tests_usb; c->name; c++) {
-        bool selected = argc < 2;
-        for (int i = 1; i < argc; i++) {
-            selected |= std::strstr(c->name, argv[i]) != nullptr;
-        }
-        if (!selected) {
-            continue;
-        }
-        ptest_failures = 0;
-        c->fn();
-        std::printf("%s %s\n", ptest_failures ? "FAIL" : "ok  ", c->name);
-        (ptest_failures ? failed : passed)++;
-    }
-    std::printf("%d passed, %d failed\n", passed, failed);
-    return failed != 0;
+    const ptest_case *tables[] = {tests_usb};
+    return ptest_main(tables, 1, argc, argv);
 }

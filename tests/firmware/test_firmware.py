@@ -59,14 +59,21 @@ def test_c_unit_and_fuzz_tests_pass(target: str) -> None:
     assert "fuzz: 100000 strings + 2000 over-long lines" in out.stderr
 
 
-def test_usb_driver_tests_pass() -> None:
-    # ch32/usb_cdc.c against the USBD register model in firmware/tests/test_usb.cpp
-    out = _make("usb")
+@pytest.mark.parametrize(
+    ("target", "case"),
+    [
+        ("usb", "usb_enumerates_and_sends_the_banner_on_dtr"),
+        ("step-timer", "step_timer_emits_the_closed_form_profile"),
+    ],
+)
+def test_chip_hal_against_register_models(target: str, case: str) -> None:
+    # ch32/usb_cdc.c and ch32/step_timer.c against the peripheral models in firmware/tests/*.cpp
+    out = _make(target)
     lines = out.stdout.strip().splitlines()
     closing = re.fullmatch(r"(\d+) passed, (\d+) failed", lines[-1])
     assert closing and closing.group(2) == "0", out.stdout + out.stderr
     names = {line.split()[1] for line in lines if line.startswith(("ok ", "FAIL "))}
-    assert "usb_enumerates_and_sends_the_banner_on_dtr" in names
+    assert case in names
     assert int(closing.group(1)) == len(names)
 
 
