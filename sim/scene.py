@@ -421,7 +421,8 @@ def make_scene(name: str, *, seed: int = 0) -> tuple[Scene, dict[str, Any]]:
     scene : the stimulus.
     truth : ``glass`` (corners_lidar (4, 3) m counter-clockwise as seen from the sensors,
         normal_lidar toward them; None without glass), ``targets`` (name, center_lidar m,
-        size_m [w, h, d] axis-aligned in the LiDAR frame, range_m), ``extrinsics`` (R, t).
+        size_m [w, h, d] m axis-aligned in the LiDAR frame: w along X, h along Z, d along Y;
+        range_m), ``extrinsics`` (R, t).
     """
     scene = load_scene(name) if name.endswith(".json") else scene_from_dict(
         scene_dict(name, seed=seed), where=f"scene {name}")
@@ -440,10 +441,11 @@ def scene_truth(scene: Scene) -> dict[str, Any]:
     for b in scene.boxes:
         if not b.target:
             continue
-        # Axis-aligned extent of the (possibly rotated) box in the LiDAR frame.
-        extent = np.abs(b.R_lidar_from_box) @ np.asarray(b.size_m)
+        # Axis-aligned extent of the (possibly rotated) box in the LiDAR frame, given as
+        # [w, h, d]: width along X (right), height along Z (up), depth along Y (boresight).
+        dx, dy, dz = np.abs(b.R_lidar_from_box) @ np.asarray(b.size_m)
         targets.append({"name": b.name, "center_lidar": np.asarray(b.center_m).tolist(),
-                        "size_m": extent.tolist(),
+                        "size_m": [float(dx), float(dz), float(dy)],
                         "range_m": float(np.linalg.norm(b.center_m))})
     truth: dict[str, Any] = {
         "scene": scene.name, "lux": scene.lux, "glass": glass, "targets": targets,

@@ -30,6 +30,15 @@ def glass_session(tmp_path_factory, shared_data):
     return out, summary
 
 
+def _target_box(target: dict) -> tuple[np.ndarray, np.ndarray]:
+    """A truth target's corners (lo, hi) in the LiDAR frame, 5 cm larger on every side for the
+    range noise and the mixed pixels at its edges. ``size_m`` is [w, h, d] = [ΔX, ΔZ, ΔY]."""
+    w, h, d = target["size_m"]
+    half = np.array([w, d, h]) / 2 + 0.05
+    c = np.asarray(target["center_lidar"])
+    return c - half, c + half
+
+
 def _lidar_frames(session_dir: Path):
     from drivers.ml30s import open_source
 
@@ -127,8 +136,7 @@ def test_cli_render_open_room_returns_the_cart(tmp_path, capsys, shared_data):
     truth = open_session(out).read_json("truth.json")
     assert truth["glass"] is None
     (cart,) = [t for t in truth["targets"] if t["name"] == "cart"]
-    lo = np.asarray(cart["center_lidar"]) - np.asarray(cart["size_m"]) / 2 - 0.05
-    hi = np.asarray(cart["center_lidar"]) + np.asarray(cart["size_m"]) / 2 + 0.05
+    lo, hi = _target_box(cart)
     for fr in _lidar_frames(out):
         xyz = fr.xyz[fr.valid]
         on_cart = np.all((xyz > lo) & (xyz < hi), axis=1)
@@ -216,8 +224,7 @@ def test_served_lidar_frames_decode_live_and_complete(shared_data):
     # The heartbeat names the data port the packets go to, as the device's does.
     assert hb is not None and hb.model == "ML30S" and hb.data_port == port
     (cart,) = dev.truth["targets"]
-    lo = np.asarray(cart["center_lidar"]) - np.asarray(cart["size_m"]) / 2 - 0.05
-    hi = np.asarray(cart["center_lidar"]) + np.asarray(cart["size_m"]) / 2 + 0.05
+    lo, hi = _target_box(cart)
     assert len(frames) == 3
     for fr in frames:
         assert fr.complete and fr.stats.received == 160 and fr.stats.out_of_order == 0

@@ -53,7 +53,8 @@ def test_seeds_move_the_cart_but_keep_it_behind_the_pane():
         centres.append(cart["center_lidar"])
         pane_y = np.mean(np.asarray(truth["glass"]["corners_lidar"])[:, 1])
         # 1–2 m behind the glass (the issue), measured to the cart's front face.
-        assert 1.0 <= cart["center_lidar"][1] - cart["size_m"][1] / 2 - pane_y <= 2.0
+        depth = cart["size_m"][2]  # [w, h, d]: d along the boresight
+        assert 1.0 <= cart["center_lidar"][1] - depth / 2 - pane_y <= 2.0
     assert len({tuple(c) for c in centres}) == 4
 
 
@@ -113,3 +114,23 @@ def test_oblique_pane_fills_the_opening_and_polarizes_more(table):
     first = np.asarray([names[i] for i in lid.first.obj])
     assert not np.isin(first, ["cart", "wall_far"]).any()
     assert (first == "pane").sum() > 1000
+
+
+def test_target_size_is_width_height_depth_in_the_lidar_frame():
+    # The contract's size_m is [w, h, d]; it once held the extents in X, Y, Z order, which
+    # read as a 0.5 m tall, 1.0 m deep cart. The cart is 0.7 m wide (X), 1.0 m tall (Z) and
+    # 0.5 m deep (Y), standing on the floor.
+    scene, truth = make_scene("glass-cart", seed=0)
+    (cart,) = truth["targets"]
+    assert cart["size_m"] == pytest.approx([0.7, 1.0, 0.5], abs=1e-12)
+    floor = next(b for b in scene.boxes if b.name == "floor")
+    floor_top = floor.center_m[2] + floor.size_m[2] / 2
+    assert cart["center_lidar"][2] - cart["size_m"][1] / 2 == pytest.approx(floor_top)
+    # A rotated target: the board turned 90° about Z shows its 0.02 m thickness as width and
+    # its 0.8 m length as depth.
+    d = scene_dict("calib-board", seed=0)
+    d["board_poses"] = [{"center_m": [0, 2, 0], "rotation_deg": [0, 0, 90]}]
+    from sim.scene import scene_from_dict, scene_truth
+
+    (board,) = [t for t in scene_truth(scene_from_dict(d))["targets"] if t["name"] == "board"]
+    assert board["size_m"] == pytest.approx([0.02, 0.56, 0.8], abs=1e-12)
