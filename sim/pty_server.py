@@ -36,6 +36,7 @@ class PtyController:
     ----------
     controller : the simulated MCU and shaft; its bench clock is driven from here.
     link : a symlink kept pointing at the current pty; None: the pty's own name is the port.
+        ``ValueError`` when it names something other than a symlink, or a missing folder.
     tick_s : longest the server sleeps between bench-clock updates, seconds.
 
     The serving thread drives ``controller``; hold ``lock`` to read it from another thread
@@ -48,6 +49,13 @@ class PtyController:
     ) -> None:
         self.controller = controller
         self.link = Path(link) if link is not None else None
+        if self.link is not None:
+            # The link is replaced on every replug and removed on stop: never do that to a file
+            # of the user's (a symlink left by an earlier run is fair game).
+            if self.link.exists() and not self.link.is_symlink():
+                raise ValueError(f"{self.link}: exists and is not a symlink; not replacing it")
+            if not self.link.parent.is_dir():
+                raise ValueError(f"{self.link}: no such directory {self.link.parent}")
         self.tick_s = tick_s
         self.lock = threading.Lock()
         self._lock = self.lock  # the name the bench (sim.bench) already holds it by

@@ -148,3 +148,25 @@ def test_a_line_held_up_in_the_server_is_not_acted_on_before_it_was_sent(homed, 
     # Causality, no tolerance: DONE cannot come sooner than the profile's T after MOVE was sent.
     assert result.elapsed_s >= want_s, result
     assert result.device_us == round(want_s * 1e6)
+
+
+def test_link_onto_a_users_file_is_refused_and_the_file_kept(tmp_path: Path):
+    # The link is replaced on replug and removed on stop: pointed at a regular file, it used to
+    # delete it.
+    precious = tmp_path / "notes.txt"
+    precious.write_text("keep me")
+    vc = VirtualController(seed=5)
+    try:
+        with pytest.raises(ValueError, match=r"notes\.txt: exists and is not a symlink"):
+            PtyController(vc, precious)
+        with pytest.raises(ValueError, match="no such directory"):
+            PtyController(vc, tmp_path / "gone" / "ttyPOL")
+        stale = tmp_path / "ttyOLD"
+        stale.symlink_to("/dev/pts/nothing")  # left by a killed earlier run: replaced
+        server = PtyController(vc, stale)
+        server.start()
+        assert Path(server.path).resolve() != Path("/dev/pts/nothing")
+        server.stop()
+    finally:
+        vc.close()
+    assert precious.read_text() == "keep me"
