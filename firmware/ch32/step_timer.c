@@ -49,6 +49,12 @@ void hal_motion_start(int8_t dir, uint32_t interval_us)
 void hal_motion_stop(void)
 {
     TIM_CTLR1(TIM3_BASE) &= ~TIM_CEN;
+    /* A pulse that has begun (the count at or past the compare value), or has ended with its
+     * update interrupt still pending, has reached the driver: count it as the interrupt would,
+     * or an abort leaves the position one microstep off. */
+    if ((TIM_INTFR(TIM3_BASE) & TIM_UIF) || TIM_CNT(TIM3_BASE) >= TIM_CH1CVR(TIM3_BASE)) {
+        (void)pf_motion_on_step();
+    }
     TIM_INTFR(TIM3_BASE) = 0;
 }
 

@@ -196,8 +196,34 @@ static void test_step_timer_emits_the_closed_form_profile()
     }
 }
 
+/* Regression: an abort (Ctrl-X) stopped the timer without counting a pulse that had already
+ * reached the driver: one that had begun (count at or past the compare value) or whose update
+ * interrupt was still pending. The position was then one microstep off. Abort at every tick of
+ * one cruise period and compare the step count with the driver's. */
+static void test_abort_counts_a_pulse_already_sent()
+{
+    int off = 0, tried = 0;
+    for (uint32_t at = 0; at < 320; at++) {
+        power_on();
+        CHECK(pf_motion_start(1, 1600, V, A, PF_EDGE_IGNORE) == 0);
+        /* into the cruise (from 0.5 s on the profile), then 'at' µs further */
+        while (tim::now_us < 1000 + 300000 + at) {
+            tim::tick();
+        }
+        pf_motion_abort();
+        tried++;
+        for (int k = 0; k < 400; k++) {
+            tim::tick(); /* nothing more may come out */
+        }
+        off += pf_mot.pos != tim::driver_usteps;
+        CHECK(!pf_mot.running);
+    }
+    CHECK_MSG(off == 0, "the count was off after %d of %d aborts", off, tried);
+}
+
 static const ptest_case tests_step_timer[] = {
     {"step_timer_emits_the_closed_form_profile", test_step_timer_emits_the_closed_form_profile},
+    {"abort_counts_a_pulse_already_sent", test_abort_counts_a_pulse_already_sent},
     {nullptr, nullptr},
 };
 
