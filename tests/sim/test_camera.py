@@ -122,8 +122,38 @@ def test_moving_polarizer_during_an_exposure_changes_the_image(glass_cart):
     # And the delivered image differs where the scene is polarized (the floor, the bin).
     pol = np.hypot(cam.A[1], cam.A[2]) > 0.05 * cam.A[0]
     assert pol.sum() > 1000
-    diff = moving.image[0::2].astype(float) - still.image[0::2].astype(float)
-    assert abs(diff[pol[0::2]].mean()) > 0
+    _delivered_change_is_the_predicted_one(cam, moving, still, fields, pol)
+
+
+def _delivered_change_is_the_predicted_one(cam, moving, still, fields, pol):
+    """Mean DN change, moving − still frame, over the polarized samples of each field, against
+    the noise-free prediction. Two frames' noise (≈19 DN per sample, 5500 samples per field)
+    leaves a standard error of ≈0.25 DN; 4 of them, plus 0.1 DN for the clip at Y = 1 (under 1 %
+    of these ≈34 DN samples reach it), is the tolerance. The sweep's predicted change (≈3.2 DN,
+    13 standard errors) is far outside it, so an image the sweep did not change fails."""
+    want = cam.frame_dn(fields, noise=False) - cam.frame_dn(_static(45.0), noise=False)
+    diff = moving.image.astype(float) - still.image.astype(float)
+    for rows in (slice(0, None, 2), slice(1, None, 2)):  # field 1 swept, field 2 still
+        d, w = diff[rows][pol[rows]], want[rows][pol[rows]]
+        sem = d.std() / math.sqrt(d.size)
+        assert abs(d.mean() - w.mean()) < 4 * sem + 0.1, (d.mean(), w.mean(), sem)
+    swept = want[0::2][pol[0::2]].mean()
+    assert abs(swept) > 8 * diff[0::2][pol[0::2]].std() / math.sqrt(pol[0::2].sum())
+
+
+def test_a_frame_that_did_not_see_the_sweep_fails_the_change_check(glass_cart):
+    # The check above once asserted only that two noisy frames differ, which any two do.
+    cam = CameraSim(glass_cart.with_lux(0.05), seed=6)
+
+    def sweep(t: np.ndarray) -> np.ndarray:
+        return 45.0 * np.clip(t / 0.02, 0.0, 1.0)
+
+    fields = [field_angles(sweep, 0.0), field_angles(sweep, 0.02)]
+    pol = np.hypot(cam.A[1], cam.A[2]) > 0.05 * cam.A[0]
+    a = cam.make_frame(seq=0, t0_s=0.0, angle_at=lambda _t: 45.0, host_t0_ns=0)
+    b = cam.make_frame(seq=1, t0_s=0.0, angle_at=lambda _t: 45.0, host_t0_ns=0)
+    with pytest.raises(AssertionError):
+        _delivered_change_is_the_predicted_one(cam, a, b, fields, pol)
 
 
 def test_pixel_rays_project_back_onto_their_pixels(glass_cart):
