@@ -205,12 +205,23 @@ class UdpSource:
             if not self._stop.is_set():
                 self._error = LinkLost(f"{self.url}: {exc.strerror or exc}")
                 log.error("%s", self._error)
+        except ValueError as exc:  # an angle table that does not fit the packets: bad input
+            log.error("%s: receiver stopped: %s", self.url, exc)
+            self._error = exc
         except Exception as exc:  # a receiver must not die silently: the reader hears of it
             log.exception("%s: receiver stopped", self.url)
             self._error = LinkLost(f"{self.url}: receiver stopped: {exc}")
         finally:
-            self._deliver(self.assembler.finish())
-            self._done.set()
+            try:
+                self._deliver(self.assembler.finish())
+            except Exception as exc:
+                # The open frames fail as the last one did (a bad table): the error already
+                # stands; what must not fail is telling the reader the stream has ended.
+                log.debug("%s: open frames not delivered: %s", self.url, exc)
+                if self._error is None:
+                    self._error = LinkLost(f"{self.url}: receiver stopped: {exc}")
+            finally:
+                self._done.set()
 
     def _deliver(self, frames: list[LidarFrame]) -> None:
         for frame in frames:
@@ -236,6 +247,8 @@ class UdpSource:
         ------
         DeviceTimeout : none within ``timeout_s``.
         LinkLost : the source was closed or the socket failed.
+        ValueError : the angle table does not fit the packets (the message names its file);
+            the receiver stopped at the first frame it could not decode.
         """
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:

@@ -130,6 +130,24 @@ def test_buffer_capped_to_less_than_the_request_warns_even_above_half_of_it(
     assert "rmem_max" not in caplog.text
 
 
+def test_table_that_does_not_fit_the_packets_ends_the_stream_with_its_error(
+    a1: Capture, shared_data: Path
+) -> None:
+    # The decode error used to strike again while the dying receiver delivered its open frames,
+    # so the stream never ended: the reader waited out timeouts for ever, told nothing.
+    wrong = load_calibration(shared_data / "ml30s" / "ML30S_A1_downsample_1_2.cal")
+    packets = [d.payload for d in read_udp(a1.pcap, port=2368)][:200]  # one frame and a bit
+    with UdpSource(0, host="127.0.0.1", cal=wrong) as src:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            for p in packets:
+                s.sendto(p, ("127.0.0.1", src.port))
+                time.sleep(1 / DEVICE_RATE)  # the device's pace: nothing lost on loopback
+        with pytest.raises(ValueError, match=r"downsample_1_2\.cal: table has 3200 rows"):
+            src.read(timeout_s=5)
+        with pytest.raises(ValueError):  # and iterating ends with it too, rather than hanging
+            next(iter(src))
+
+
 def test_discover_parses_real_heartbeats(shared_data: Path) -> None:
     beats = [
         d.payload
