@@ -605,7 +605,12 @@ class Polarizer:
                 callbacks.extend(self._dispatch(msg))
             self._cv.notify_all()
         for cb in callbacks:  # outside the lock: a callback may call back into the driver
-            cb()
+            try:
+                cb()
+            except Exception:
+                # A caller's callback that raises must not take the reader thread with it: every
+                # later reply would go unread and each command time out, the cause unseen.
+                log.exception("%s: an angle or move callback raised; ignored", self.port)
 
     def _dispatch(self, msg: Reply | StatusFrame | Event | Banner) -> list[Callable[[], None]]:
         if isinstance(msg, Reply):

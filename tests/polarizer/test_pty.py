@@ -170,3 +170,19 @@ def test_link_onto_a_users_file_is_refused_and_the_file_kept(tmp_path: Path):
     finally:
         vc.close()
     assert precious.read_text() == "keep me"
+
+
+def test_a_callback_that_raises_does_not_stop_the_reader_thread(homed, caplog):
+    # It used to kill the reader thread: the move's DONE and every later reply went unread.
+    _, _, pol = homed
+
+    def broken(_report: AngleReport) -> None:
+        raise RuntimeError("a bug in the caller's callback")
+
+    pol.on_angle(broken)
+    pol.stream(50)
+    time.sleep(0.1)
+    assert pol.move_to(45.0) == 45.0
+    assert pol.status().deg == 45.0
+    pol.stream(0)
+    assert "callback raised" in caplog.text
