@@ -2,7 +2,7 @@
 #   make            cross-build build/ch32/polarctl.{elf,bin,hex} and print flash/RAM use
 #   make host       build/host/libpolarcore.so, the core for the simulated controller
 #   make test       C unit tests + fuzz against the host HAL (plain and sanitized), the USB driver
-#                   and the step timer against register models, then the cross build
+#                   the step timer and the flash code against register models, then the cross build
 CORE_SRC := core/pf_core.c core/pf_cmds.c core/pf_motion.c core/pf_cal.c core/pf_fmt.c core/pf_ring.c
 HOST_SRC := host/hal_host.c
 CH32_SRC := ch32/hal_ch32.c ch32/step_timer.c ch32/flash.c ch32/usb_cdc.c ch32/vectors.c ch32/libc_min.c
@@ -25,7 +25,7 @@ XLDFLAGS := -march=rv32imac -mabi=ilp32 -nostdlib -nostartfiles -T ch32/ch32v203
 FLASH_MAX := 65536
 RAM_MAX   := 20480
 
-.PHONY: all host test unit unit-san usb step-timer clean
+.PHONY: all host test unit unit-san usb step-timer flash clean
 
 all: $(B)/ch32/polarctl.bin $(B)/ch32/polarctl.hex size
 
@@ -52,7 +52,8 @@ $(B)/host/pf_tests_san: $(TEST_DEPS)
 
 # Chip HAL files on the PC against register models of their peripherals (C++ only to intercept
 # register writes), with the real core behind them: tests/test_usb.cpp (ch32/usb_cdc.c on USBD)
-# and tests/test_step_timer.cpp (ch32/step_timer.c on TIM3 and the step/dir driver).
+# tests/test_step_timer.cpp (ch32/step_timer.c on TIM3 and the step/dir driver) and
+# tests/test_flash.cpp (ch32/flash.c on the FLASH controller and the two data sectors).
 HOST_CXX ?= c++
 HOST_CXXFLAGS := -std=c++17 -O1 -g -Wall -Wextra -Werror -fsanitize=address,undefined \
                  -fno-sanitize-recover=all -Icore -Ich32 -Itests
@@ -64,7 +65,8 @@ $(B)/host/core/%.o: core/%.c $(wildcard core/*.h) Makefile
 
 $(B)/host/usb_tests: tests/test_usb.cpp ch32/usb_cdc.c $(CORE_OBJ)
 $(B)/host/step_timer_tests: tests/test_step_timer.cpp ch32/step_timer.c $(B)/host/core/pf_motion.o
-$(B)/host/usb_tests $(B)/host/step_timer_tests: tests/ptest.h $(wildcard ch32/*.h core/*.h) Makefile
+$(B)/host/flash_tests: tests/test_flash.cpp ch32/flash.c
+$(B)/host/usb_tests $(B)/host/step_timer_tests $(B)/host/flash_tests: tests/ptest.h $(wildcard ch32/*.h core/*.h) Makefile
 	$(HOST_CXX) $(HOST_CXXFLAGS) -o $@ $(filter %.cpp %.o,$^)
 
 usb: $(B)/host/usb_tests
@@ -73,13 +75,16 @@ usb: $(B)/host/usb_tests
 step-timer: $(B)/host/step_timer_tests
 	$(B)/host/step_timer_tests
 
+flash: $(B)/host/flash_tests
+	$(B)/host/flash_tests
+
 unit: $(B)/host/pf_tests
 	$(B)/host/pf_tests
 
 unit-san: $(B)/host/pf_tests_san
 	$(B)/host/pf_tests_san
 
-test: unit unit-san usb step-timer all
+test: unit unit-san usb step-timer flash all
 
 # ---- CH32V203 ----------------------------------------------------------------------------------
 CH32_OBJ := $(patsubst %.c,$(B)/ch32/%.o,$(notdir $(CORE_SRC) $(CH32_SRC))) \

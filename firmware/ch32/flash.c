@@ -16,7 +16,15 @@
 #define SETTINGS_BYTES 256u
 #define TALLY_FIRST 2u /* half-words 0 and 1 hold the count carried over from the last erase */
 #define TALLY_END (SECTOR_BYTES / 2u)
-#define ERASED 0xFFFFu
+#define MARK 0x0000u
+
+/* An erased CH32V203 sector reads 0xE339 in every half-word, not 0xFFFF (armink/EasyFlash issue
+ * #178, quoting the reference manual; azhel12/Zhele PR #45; cnlohr/ch32fun PR #932). Both count
+ * as blank, so the tally works whichever a part shows. */
+static int blank(uint16_t v)
+{
+    return v == 0xE339u || v == 0xFFFFu;
+}
 
 static uint32_t boot_count;
 
@@ -63,17 +71,15 @@ static int flash_write(uint32_t sector, int erase, uint32_t first, const uint16_
 
 void flash_count_boot(void)
 {
-    uint32_t carried = *half(BOOT_SECTOR, 0) | (uint32_t)*half(BOOT_SECTOR, 1) << 16;
-    if (carried == 0xFFFFFFFFu) {
-        carried = 0; /* never written */
-    }
+    uint16_t lo = *half(BOOT_SECTOR, 0), hi = *half(BOOT_SECTOR, 1);
+    uint32_t carried = blank(lo) && blank(hi) ? 0u : lo | (uint32_t)hi << 16; /* 0: never written */
     uint32_t marks = 0;
-    while (TALLY_FIRST + marks < TALLY_END && *half(BOOT_SECTOR, TALLY_FIRST + marks) != ERASED) {
+    while (TALLY_FIRST + marks < TALLY_END && !blank(*half(BOOT_SECTOR, TALLY_FIRST + marks))) {
         marks++;
     }
     boot_count = carried + marks + 1u;
     if (TALLY_FIRST + marks < TALLY_END) {
-        static const uint16_t mark = 0;
+        static const uint16_t mark = MARK;
         (void)flash_write(BOOT_SECTOR, 0, TALLY_FIRST + marks, &mark, 1);
     } else {
         uint16_t base[2] = {(uint16_t)boot_count, (uint16_t)(boot_count >> 16)};
@@ -88,7 +94,7 @@ uint32_t hal_boot_count(void)
 
 void hal_flash_read(void *dst, size_t len)
 {
-    uint8_t *d = dst;
+    uint8_t *d = (uint8_t *)dst;
     for (size_t i = 0; i < len && i < SETTINGS_BYTES; i++) {
         d[i] = *(volatile const uint8_t *)(uintptr_t)(SETTINGS_SECTOR + i);
     }
@@ -97,7 +103,7 @@ void hal_flash_read(void *dst, size_t len)
 int hal_flash_write(const void *src, size_t len)
 {
     uint16_t image[SETTINGS_BYTES / 2u];
-    const uint8_t *s = src;
+    const uint8_t *s = (const uint8_t *)src;
     if (len > SETTINGS_BYTES) {
         return -1;
     }

@@ -64,10 +64,11 @@ def test_c_unit_and_fuzz_tests_pass(target: str) -> None:
     [
         ("usb", "usb_enumerates_and_sends_the_banner_on_dtr"),
         ("step-timer", "step_timer_emits_the_closed_form_profile"),
+        ("flash", "boot_tally_counts_from_one_on_either_erased_value"),
     ],
 )
 def test_chip_hal_against_register_models(target: str, case: str) -> None:
-    # ch32/usb_cdc.c and ch32/step_timer.c against the peripheral models in firmware/tests/*.cpp
+    # ch32/usb_cdc.c, step_timer.c and flash.c against the peripheral models in firmware/tests/*.cpp
     out = _make(target)
     lines = out.stdout.strip().splitlines()
     closing = re.fullmatch(r"(\d+) passed, (\d+) failed", lines[-1])
