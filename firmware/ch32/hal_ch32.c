@@ -14,7 +14,10 @@ static void clocks_96mhz(void)
     while (!(RCC_CTLR & RCC_HSERDY) && ++n < HSE_TIMEOUT) {
     }
     if (!(RCC_CTLR & RCC_HSERDY)) {
-        return; /* no crystal: stay on HSI 8 MHz; USB will not enumerate, motion still works */
+        /* No crystal: stay on HSI 8 MHz. USB then has no clock (it comes from the PLL), so the
+         * board cannot be reached, and the step timer and device time, whose dividers assume
+         * 96 MHz, would run 12 times slow: a board to repair, not one to use. */
+        return;
     }
     /* AHB /1, APB2 /1, APB1 /2; PLL = HSE × 12; USB = PLL / 2 = 48 MHz */
     uint32_t cfg = RCC_CFGR0;
