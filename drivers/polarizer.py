@@ -534,9 +534,12 @@ class Polarizer:
                 try:
                     self._wait(lambda: self._replies.get(tag) is not None, wait_s, command)
                     break
-                except DeviceTimeout:
+                except DeviceTimeout as exc:
                     if attempt == self.retries:
-                        raise
+                        raise DeviceTimeout(
+                            f"{self.port}: no answer to {command} "
+                            f"(sent {attempt + 1} times, {wait_s:g} s each)"
+                        ) from exc
             with self._cv:
                 reply = self._replies[tag]
         finally:

@@ -243,5 +243,6 @@ def test_silent_device_times_out_naming_the_port(vc: VirtualController):
             return b""
 
     pol.link = Mute(vc)
-    with pytest.raises(DeviceTimeout, match=r"virtual:.*HELLO"):
+    # The message counts every send: it used to give one wait (0.2 s) for three of them.
+    with pytest.raises(DeviceTimeout, match=r"virtual:.*HELLO \(sent 2 times, 0\.2 s each\)"):
         pol.connect()
