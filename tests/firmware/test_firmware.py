@@ -237,6 +237,44 @@ def test_reset_jump_and_vector_table_layout(elf: Path) -> None:
     assert re.search(r"\.stack\s+[0-9a-f]+\s+[0-9a-f]+[^\n]*\n\s+ALLOC\n", headers)
 
 
+def _sections(elf: Path) -> dict[str, tuple[int, int, int]]:
+    """Section name -> (size, VMA, LMA) from ``objdump -h``."""
+    out = {}
+    for m in re.finditer(
+        r"^\s*\d+\s+(\S+)\s+([0-9a-f]+)\s+([0-9a-f]+)\s+([0-9a-f]+)",
+        _tool("objdump", "-h", str(elf)),
+        re.M,
+    ):
+        out[m.group(1)] = (int(m.group(2), 16), int(m.group(3), 16), int(m.group(4), 16))
+    return out
+
+
+def test_startup_symbols_bound_the_sections(elf: Path) -> None:
+    # startup.S copies .data word by word from _data_lma to [_data_vma, _edata), zeroes
+    # [_sbss, _ebss) and sets sp to _eusrstack: the symbols must be the sections' real bounds.
+    sec = _sections(elf)
+    sym = {}
+    for line in _tool("nm", "--defined-only", str(elf)).splitlines():
+        addr, _, name = line.split()
+        sym[name] = int(addr, 16)
+    size, vma, lma = sec[".data"]
+    assert (sym["_data_vma"], sym["_edata"]) == (vma, vma + size)
+    text_size, text_vma, _ = sec[".text"]
+    # the initial values sit right after the code, inside the flash image (objdump gives an
+    # empty section no load address of its own, so that one is compared only when it has bytes)
+    assert sym["_data_lma"] == text_vma + text_size
+    assert sym["_data_lma"] + size == (elf.parent / "polarctl.bin").stat().st_size
+    assert size == 0 or lma == sym["_data_lma"]
+    size, vma, _ = sec[".bss"]
+    assert (sym["_sbss"], sym["_ebss"]) == (vma, vma + size)
+    assert all(sym[k] % 4 == 0 for k in ("_data_vma", "_edata", "_data_lma", "_sbss", "_ebss"))
+    stack_size, stack_vma, _ = sec[".stack"]
+    assert sym["_eusrstack"] == stack_vma + stack_size == 0x2000_0000 + RAM_LIMIT
+    assert sym["_ebss"] <= stack_vma
+    # gp reaches .sdata/.sbss with 12-bit offsets: it sits 0x800 past the small-data start
+    assert sym["__global_pointer$"] - 0x800 in range(sec[".data"][1], sec[".data"][1] + 0x800 + 1)
+
+
 def test_size_check_fails_past_the_limit(elf: Path) -> None:
     # the same ELF against a 4 KB part: the build must refuse it
     out = subprocess.run(
