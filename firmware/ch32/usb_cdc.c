@@ -281,6 +281,10 @@ static void ep0_setup(const uint8_t *s)
             return;
         }
     }
+    if ((type & 0x60u) != 0u) {
+        ep0_stall(); /* vendor or reserved: none here */
+        return;
+    }
     switch (req) {
     case 0x00: /* GET_STATUS: bus-powered, no remote wake-up; an endpoint's halt bit */
         status[0] = (uint8_t)(to_endpoint && data_endpoint(index) && ep_halted(index));

@@ -519,6 +519,20 @@ static void test_usb_clear_halt_resets_the_data_toggle()
               host::delivered.c_str());
 }
 
+/* Regression: a vendor request was served as the standard request of the same number (0x06
+ * answered with the device descriptor); only standard and class requests are known here. */
+static void test_usb_vendor_requests_stall()
+{
+    power_on();
+    CHECK(enumerate_and_open());
+    CHECK(host::setup(host::setup_packet(0xC0, 0x06, 0x0100, 0, 64).data()) == host::ACK);
+    std::vector<uint8_t> pkt;
+    CHECK(host::in(0, pkt) == host::STALL);
+    CHECK(!host::control_out(0x40, 0x09, 1, 0));
+    std::vector<uint8_t> d;
+    CHECK(host::control_in(0x80, 6, 0x0100, 0, 64, d) && d.size() == 18); /* EP0 still works */
+}
+
 static const ptest_case tests_usb[] = {
     {"usb_enumerates_and_sends_the_banner_on_dtr", test_usb_enumerates_and_sends_the_banner_on_dtr},
     {"usb_line_coding_round_trip", test_usb_line_coding_round_trip},
@@ -526,6 +540,7 @@ static const ptest_case tests_usb[] = {
     {"usb_reply_of_full_packets_is_delivered", test_usb_reply_of_full_packets_is_delivered},
     {"usb_rx_nak_does_not_survive_a_bus_reset", test_usb_rx_nak_does_not_survive_a_bus_reset},
     {"usb_clear_halt_resets_the_data_toggle", test_usb_clear_halt_resets_the_data_toggle},
+    {"usb_vendor_requests_stall", test_usb_vendor_requests_stall},
     {nullptr, nullptr},
 };
 
