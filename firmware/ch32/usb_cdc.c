@@ -245,6 +245,17 @@ static void ep_set_halt(uint32_t index, int halt)
     usb.rx_nak = !halt && !room;
 }
 
+/* Back to the address state: the data endpoints answer nothing until configured again. */
+static void close_data_endpoints(void)
+{
+    ep_open(1, EP_TYPE_INTERRUPT, EP_STAT_DISABLED, EP_STAT_DISABLED);
+    ep_open(2, EP_TYPE_BULK, EP_STAT_DISABLED, EP_STAT_DISABLED);
+    usb.configured = 0;
+    usb.rx_nak = 0;
+    usb.tx_busy = 0;
+    usb.tx_open = 0;
+}
+
 static void set_line_state(uint32_t value)
 {
     usb.dtr = (uint8_t)(value & 1u);
@@ -337,7 +348,7 @@ static void ep0_setup(const uint8_t *s)
         if ((value & 0xFFu) == 1u) {
             open_data_endpoints();
         } else {
-            usb.configured = 0;
+            close_data_endpoints();
         }
         ep0_ack();
         return;

@@ -533,6 +533,29 @@ static void test_usb_vendor_requests_stall()
     CHECK(host::control_in(0x80, 6, 0x0100, 0, 64, d) && d.size() == 18); /* EP0 still works */
 }
 
+/* Regression: SET_CONFIGURATION(0) (the host unbinding the device) said "not configured" but left
+ * the data endpoints taking OUT packets and feeding the core. */
+static void test_usb_configuration_zero_closes_the_data_endpoints()
+{
+    power_on();
+    CHECK(enumerate_and_open());
+    CHECK(host::control_out(0x00, 9, 0, 0));
+    std::vector<uint8_t> d;
+    CHECK(host::control_in(0x80, 8, 0, 0, 1, d) && d.size() == 1 && d[0] == 0);
+    CHECK(host::out(2, (const uint8_t *)"@1 HELLO\n", 9) == host::NO_ANSWER);
+    std::vector<uint8_t> pkt;
+    CHECK(host::in(2, pkt) == host::NO_ANSWER);
+    /* configured again: the port works as before */
+    CHECK(host::control_out(0x00, 9, 1, 0));
+    std::memset(host::toggle, 0, sizeof(host::toggle));
+    host::delivered.clear();
+    CHECK(host::send_line("@2 HELLO\n"));
+    host::run();
+    CHECK_MSG(host::delivered.find("ok@2 proto=1\r\n") != std::string::npos, "got '%s'",
+              host::delivered.c_str());
+    CHECK(host::delivered.find("ok@1") == std::string::npos);
+}
+
 static const ptest_case tests_usb[] = {
     {"usb_enumerates_and_sends_the_banner_on_dtr", test_usb_enumerates_and_sends_the_banner_on_dtr},
     {"usb_line_coding_round_trip", test_usb_line_coding_round_trip},
@@ -541,6 +564,8 @@ static const ptest_case tests_usb[] = {
     {"usb_rx_nak_does_not_survive_a_bus_reset", test_usb_rx_nak_does_not_survive_a_bus_reset},
     {"usb_clear_halt_resets_the_data_toggle", test_usb_clear_halt_resets_the_data_toggle},
     {"usb_vendor_requests_stall", test_usb_vendor_requests_stall},
+    {"usb_configuration_zero_closes_the_data_endpoints",
+     test_usb_configuration_zero_closes_the_data_endpoints},
     {nullptr, nullptr},
 };
 
