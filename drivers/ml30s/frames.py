@@ -11,7 +11,8 @@ lands in its own frame; the older one is delivered once the newer holds ``hold_p
 Accounting (DESIGN.md; counts per frame in ``LidarFrame.stats``, for the stream in ``totals``):
 
 * received — distinct packets placed in a frame;
-* duplicated — a packet whose slot already holds the same bytes;
+* duplicated — a packet whose slot already holds the same bytes (also when the repeat comes
+  after its frame was delivered, up to the last frame delivered);
 * out_of_order — a packet that arrived after a packet its device sent later (counted once for
   the packet that came late, also across a frame boundary);
 * missing — an empty slot between the first and the last packet of the stream; the stream's
@@ -128,6 +129,7 @@ class FrameAssembler:
         self._tables: dict[Layout, tuple[SlotTables, np.ndarray]] = {}
         self._layouts: dict[tuple[int, int, int], Layout] = {}
         self._last_t_min: int | None = None  # device time of the last frame delivered
+        self._last_delivered: _Open | None = None  # its packets, to know a late repeat
         self._profile: dict[Layout, np.ndarray] = {}
         self._cal_stream = CalCollector(source="CAL packets on the data port")
         self.frames_lost = 0
@@ -160,12 +162,7 @@ class FrameAssembler:
         t = packet_time_ns(payload, gps_year_base=self.gps_year_base)
         out: list[LidarFrame] = []
         for frame in (self._prev, self._cur):
-            if (
-                frame is not None
-                and frame.layout == layout
-                and frame.filled[seq]
-                and frame.buf[seq].tobytes() == payload
-            ):
+            if frame is not None and self._holds(frame, layout, seq, payload):
                 frame.stats.duplicated += 1
                 self.totals.duplicated += 1
                 return out
@@ -183,7 +180,14 @@ class FrameAssembler:
             and t >= self._last_t_min - FRAME_PERIOD_NS
         ):
             # A packet of a frame already delivered: too late to place. (Anything older is a
-            # device clock stepping back, and starts a new frame below.)
+            # device clock stepping back, and starts a new frame below.) A repeat of a packet
+            # that frame holds is a duplicate, not a late packet; either is counted on the
+            # frame now open, the delivered one's counts being already handed out.
+            last = self._last_delivered
+            if last is not None and self._holds(last, layout, seq, payload):
+                cur.stats.duplicated += 1
+                self.totals.duplicated += 1
+                return out
             log.warning("packet seq %d arrived too late for its frame; dropped", seq)
             cur.stats.out_of_order += 1
             self.totals.out_of_order += 1
@@ -260,6 +264,13 @@ class FrameAssembler:
         return frame
 
     @staticmethod
+    def _holds(frame: _Open, layout: Layout, seq: int, payload: bytes) -> bool:
+        """Whether ``frame`` already holds exactly this packet (so ``payload`` is a repeat)."""
+        return frame.layout == layout and bool(frame.filled[seq]) and (
+            frame.buf[seq].tobytes() == payload
+        )
+
+    @staticmethod
     def _fits(frame: _Open, layout: Layout, seq: int, t: int) -> bool:
         if frame.layout != layout or frame.filled[seq]:
             return False
@@ -324,6 +335,7 @@ class FrameAssembler:
             partial=bool(lo > 0 or hi < len(filled) - 1),
         )
         self._last_t_min = frame.t_min
+        self._last_delivered = frame
         self.frames_delivered += 1
         if lf.complete:
             self.complete_frames += 1

@@ -229,3 +229,20 @@ def test_table_broadcast_on_the_data_port_gives_xyz(a1: Capture, tmp_path) -> No
             w.write_udp(p, t)
     (frame,) = list(open_source(path))
     np.testing.assert_allclose(frame.xyz, ref[0].xyz, atol=1e-5)
+
+
+def test_repeat_arriving_after_its_frame_was_delivered_is_a_duplicate_not_late(a1: Capture):
+    clean = a1.payloads()[:480]
+    # A repeat of frame 0's seq 150 comes 40 packets into frame 1: frame 0 is delivered by then
+    # (32 packets held). It used to be counted as a late packet.
+    arrivals = [*clean[:200], clean[150], *clean[200:]]
+    frames, asm = _run(None, arrivals)
+    assert asm.totals.as_dict() == {
+        "received": 480, "missing": 0, "duplicated": 1, "out_of_order": 0, "malformed": 0,
+    }  # fmt: skip
+    assert [f.stats.duplicated for f in frames] == [0, 1, 0]
+    # A packet that really is late, with bytes the delivered frame does not hold, stays late.
+    late = bytearray(clean[150][1])
+    late[100] ^= 0xFF
+    frames, asm = _run(None, [*clean[:150], *clean[151:200], (0, bytes(late)), *clean[200:]])
+    assert (asm.totals.out_of_order, asm.totals.duplicated, asm.totals.missing) == (1, 0, 1)
