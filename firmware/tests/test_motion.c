@@ -121,6 +121,30 @@ static void test_profile_matches_closed_form(void)
     }
 }
 
+/* PF_MOTION_MAX_STEPS is where the 64-bit products of the closed form would start to overflow:
+ * at the limit, with the extreme speeds and accelerations the keys allow (and the unreachable
+ * cruise speed a STOP ramp plans with), every time is still within the 1 µs of its rounding. */
+static void test_profile_exact_at_the_step_limit(void)
+{
+    const uint32_t d = PF_MOTION_MAX_STEPS;
+    const uint32_t speeds[] = {PF_VMAX_MIN, PF_VMAX_MAX, UINT32_MAX / 4u};
+    const uint32_t accels[] = {PF_AMAX_MIN, PF_AMAX_MAX};
+    for (unsigned j = 0; j < sizeof(speeds) / sizeof(speeds[0]); j++) {
+        for (unsigned m = 0; m < sizeof(accels) / sizeof(accels[0]); m++) {
+            uint32_t v = speeds[j], a = accels[m];
+            pf_profile p;
+            pf_profile_plan(&p, d, v, a);
+            double worst = 0;
+            for (uint32_t k = 1; k <= d + 996u; k += 997u) { /* every 997th step, then the last */
+                uint32_t kk = k < d ? k : d;
+                double err = fabs((double)pf_profile_t_us(&p, kk) - 1e6 * ideal_t_s(kk, d, v, a));
+                worst = err > worst ? err : worst;
+            }
+            CHECK_MSG(worst <= 1.0 + 1e-6, "D=%u V=%u A=%u: off by %.3f us", d, v, a, worst);
+        }
+    }
+}
+
 static void test_default_move_time(void)
 {
     /* 45° at the defaults: T = 1600/3200 + 3200/160000 s, the example of PROTOCOL.md §5 */
@@ -200,6 +224,7 @@ const ptest_case tests_motion[] = {
     {"format_mdeg_round_trip", test_format_mdeg_round_trip},
     {"isqrt", test_isqrt},
     {"profile_matches_closed_form", test_profile_matches_closed_form},
+    {"profile_exact_at_the_step_limit", test_profile_exact_at_the_step_limit},
     {"default_move_time", test_default_move_time},
     {"angle_conversions", test_angle_conversions},
     {"every_microstep_is_a_move_target", test_every_microstep_is_a_move_target},
