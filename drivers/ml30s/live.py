@@ -78,8 +78,11 @@ def open_udp_socket(
         except OSError:
             log.info("udp port %d: no kernel timestamps; using the clock at receive", port)
         if group is not None:
-            g = ipaddress.IPv4Address(group)
-            if not g.is_multicast:
+            try:
+                g = ipaddress.IPv4Address(group)
+            except ValueError:
+                g = None  # not even an address: the same answer as a unicast one
+            if g is None or not g.is_multicast:
                 raise ValueError(f"group={group!r}: not an IPv4 multicast address")
             mreq = struct.pack("4s4s", g.packed, socket.inet_aton(iface))
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)

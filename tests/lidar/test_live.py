@@ -148,6 +148,14 @@ def test_table_that_does_not_fit_the_packets_ends_the_stream_with_its_error(
             next(iter(src))
 
 
+@pytest.mark.parametrize("group", ["10.0.0.1", "lidar-group", "239.1.2"])
+def test_group_that_is_not_multicast_names_the_option(group: str) -> None:
+    # A string that is no address at all used to surface ipaddress's own message, naming neither
+    # the option nor what was expected.
+    with pytest.raises(ValueError, match=rf"group='{group}': not an IPv4 multicast address"):
+        UdpSource(0, group=group)
+
+
 def test_discover_parses_real_heartbeats(shared_data: Path) -> None:
     beats = [
         d.payload
