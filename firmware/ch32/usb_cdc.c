@@ -192,7 +192,9 @@ static uint32_t string_desc(uint32_t index)
     return n;
 }
 
-static void open_data_endpoints(void)
+/* SET_CONFIGURATION: 1 opens the data endpoints (DATA0, OUT ready, IN waiting for data), 0 goes
+ * back to the address state, where they answer nothing. */
+static void set_data_endpoints(int open)
 {
     BT_ADDR_TX(1) = PMA_EP1_TX;
     BT_COUNT_TX(1) = 0;
@@ -200,12 +202,13 @@ static void open_data_endpoints(void)
     BT_COUNT_TX(2) = 0;
     BT_ADDR_RX(2) = PMA_EP2_RX;
     BT_COUNT_RX(2) = COUNT_RX_64;
-    ep_open(1, EP_TYPE_INTERRUPT, EP_STAT_DISABLED, EP_STAT_NAK);
-    ep_open(2, EP_TYPE_BULK, EP_STAT_VALID, EP_STAT_NAK);
+    uint32_t in = open ? EP_STAT_NAK : EP_STAT_DISABLED;
+    ep_open(1, EP_TYPE_INTERRUPT, EP_STAT_DISABLED, in);
+    ep_open(2, EP_TYPE_BULK, open ? EP_STAT_VALID : EP_STAT_DISABLED, in);
     usb.rx_nak = 0;
     usb.tx_busy = 0;
     usb.tx_open = 0;
-    usb.configured = 1;
+    usb.configured = (uint8_t)(open != 0);
 }
 
 /* ENDPOINT_HALT of a data endpoint (wIndex: number | 0x80 for IN). SET_FEATURE stalls that
@@ -243,17 +246,6 @@ static void ep_set_halt(uint32_t index, int halt)
     uint32_t dtog = halt ? 0u : (r & EP_DTOG_RX);
     USB_EPR(ep) = keep | dtog | ((r & EP_STAT_RX) ^ (stat << 12));
     usb.rx_nak = !halt && !room;
-}
-
-/* Back to the address state: the data endpoints answer nothing until configured again. */
-static void close_data_endpoints(void)
-{
-    ep_open(1, EP_TYPE_INTERRUPT, EP_STAT_DISABLED, EP_STAT_DISABLED);
-    ep_open(2, EP_TYPE_BULK, EP_STAT_DISABLED, EP_STAT_DISABLED);
-    usb.configured = 0;
-    usb.rx_nak = 0;
-    usb.tx_busy = 0;
-    usb.tx_open = 0;
 }
 
 static void set_line_state(uint32_t value)
@@ -345,11 +337,7 @@ static void ep0_setup(const uint8_t *s)
         ep0_send(&one, 1, length);
         return;
     case 0x09: /* SET_CONFIGURATION */
-        if ((value & 0xFFu) == 1u) {
-            open_data_endpoints();
-        } else {
-            close_data_endpoints();
-        }
+        set_data_endpoints((value & 0xFFu) == 1u);
         ep0_ack();
         return;
     case 0x0A: /* GET_INTERFACE */
