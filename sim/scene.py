@@ -360,6 +360,11 @@ def _room_scene(name: str, *, seed: int, glass: bool, yaw_deg: float = 0.0) -> d
          "material": "wood"},
         {"name": "bin", "center_m": [1.3, 2.4, -0.95], "size_m": [0.4, 0.4, 0.5],
          "material": "black_plastic"},
+        # The desk and the bin stand outside the camera's ±22° view; this one stands inside
+        # it, right of the window (its inner edge clear of the sight lines through the pane),
+        # so both sensors see something in front of the glass.
+        {"name": "cabinet", "center_m": [0.85, 2.8, -0.6], "size_m": [0.4, 0.4, 1.2],
+         "material": "wood"},
     ]
     panes = []
     if glass:

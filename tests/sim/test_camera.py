@@ -39,10 +39,13 @@ def test_noise_free_stokes_is_the_truth(glass_cart):
 
 
 def test_high_light_stokes_from_noisy_exposures_within_1pct_of_s0(glass_cart):
-    # Fixed gain (AGC at 0 dB) and 0.6 lx: walls near 75 DN per analyzer image, far from the
-    # clips. 16 frames per angle, compared on 8 × 8 blocks; the remaining noise there is
-    # ≈0.1 DN against the 1 % of S0 (≈1.5 DN) the issue allows.
-    cam = CameraSim(glass_cart.with_lux(0.6), params=CameraParams(agc_db=0.0, agc="fixed"),
+    # Fixed gain (AGC at 0 dB) and 1 lx: walls near 125 DN per analyzer image, the brightest
+    # sample 163 DN, clear of the white clip. 16 frames per angle, compared on 8 × 8 blocks;
+    # the remaining noise there is ≈0.1 DN against the 1 % of S0 the issue allows. The light
+    # must be high enough that the fixed pattern, which a real measurement carries too, stays
+    # inside that 1 % in the dimmest block (the pane over the cart): a hot pixel's dark excess
+    # adds ≈0.25 DN to a block's S0, which at 0.6 lx (S0 ≈ 30 DN there) was 1.2 %.
+    cam = CameraSim(glass_cart.with_lux(1.0), params=CameraParams(agc_db=0.0, agc="fixed"),
                     seed=4)
     black = cam.params.black_dn
     mean = {}
@@ -126,19 +129,21 @@ def test_moving_polarizer_during_an_exposure_changes_the_image(glass_cart):
 
 
 def _delivered_change_is_the_predicted_one(cam, moving, still, fields, pol):
-    """Mean DN change, moving − still frame, over the polarized samples of each field, against
-    the noise-free prediction. Two frames' noise (≈19 DN per sample, 5500 samples per field)
-    leaves a standard error of ≈0.25 DN; 4 of them, plus 0.1 DN for the clip at Y = 1 (under 1 %
-    of these ≈34 DN samples reach it), is the tolerance. The sweep's predicted change (≈3.2 DN,
-    13 standard errors) is far outside it, so an image the sweep did not change fails."""
+    """The DN change, moving − still frame, on the polarized samples, against the noise-free
+    prediction w. The sweep changes samples of different AoP by different signs, so the change
+    is fitted as k·w (k = Σd·w / Σw²) rather than averaged: k must be 1 within 4 of its standard
+    errors (two frames' noise, ≈19 DN per sample) plus 0.02 for the clip at Y = 1, and its
+    standard error must be small enough (< 1/8) that an unchanged image (k = 0) fails. In the
+    second field, still in both frames, the change must average to 0 within 4 standard errors."""
     want = cam.frame_dn(fields, noise=False) - cam.frame_dn(_static(45.0), noise=False)
     diff = moving.image.astype(float) - still.image.astype(float)
-    for rows in (slice(0, None, 2), slice(1, None, 2)):  # field 1 swept, field 2 still
-        d, w = diff[rows][pol[rows]], want[rows][pol[rows]]
-        sem = d.std() / math.sqrt(d.size)
-        assert abs(d.mean() - w.mean()) < 4 * sem + 0.1, (d.mean(), w.mean(), sem)
-    swept = want[0::2][pol[0::2]].mean()
-    assert abs(swept) > 8 * diff[0::2][pol[0::2]].std() / math.sqrt(pol[0::2].sum())
+    d, w = diff[0::2][pol[0::2]], want[0::2][pol[0::2]]
+    k = float(d @ w / (w @ w))
+    k_sem = float((d - w).std() / math.sqrt(w @ w))
+    assert k_sem < 1 / 8, k_sem
+    assert abs(k - 1) < 4 * k_sem + 0.02, (k, k_sem)
+    d2 = diff[1::2][pol[1::2]]
+    assert abs(d2.mean()) < 4 * d2.std() / math.sqrt(d2.size), d2.mean()
 
 
 def test_a_frame_that_did_not_see_the_sweep_fails_the_change_check(glass_cart):

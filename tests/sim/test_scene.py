@@ -134,3 +134,32 @@ def test_target_size_is_width_height_depth_in_the_lidar_frame():
 
     (board,) = [t for t in scene_truth(scene_from_dict(d))["targets"] if t["name"] == "board"]
     assert board["size_m"] == pytest.approx([0.02, 0.56, 0.8], abs=1e-12)
+
+
+def test_objects_in_front_of_the_glass_are_seen_by_both_sensors(table):
+    # The glass-cart has "a few objects in front of the glass"; the desk and the bin
+    # once stood outside the camera's view, which then saw only the wall, the pane and the cart.
+    scene, truth = make_scene("glass-cart", seed=0)
+    pane_y = np.min(np.asarray(truth["glass"]["corners_lidar"])[:, 1])
+    room = {"floor", "ceiling", "pane", "cart"} | {b.name for b in scene.boxes if "wall" in b.name}
+    front = [b.name for b in scene.boxes if b.name not in room and b.center_m[1] < pane_y]
+    assert len(front) >= 3
+    cam = CameraSim(scene, seed=0)
+    lid = LidarSim(scene, table, seed=0)
+    seen_cam = {n: int((cam.object_id == cam.names.index(n)).sum()) for n in front}
+    seen_lidar = {n: int((lid.first.obj == lid.tracer.names.index(n)).sum()) for n in front}
+    # A few thousand pixels (a 0.4 m face at 2.6 m is ≈140 px wide) and a hundred fires
+    # (0.2° spacing) make an object usable for projection checks.
+    both = [n for n in front if seen_cam[n] > 5000 and seen_lidar[n] > 100]
+    assert both, (seen_cam, seen_lidar)
+    # And none of them hides any of the pane from either sensor: the pane's share of fires
+    # and of pixels is the same with them removed.
+    import dataclasses
+
+    bare = dataclasses.replace(scene, boxes=tuple(b for b in scene.boxes if b.name not in front))
+    pane_bare = len(bare.boxes)  # panes follow the boxes in the tracer's object list
+    hits = Tracer(bare).cast(np.zeros(3), lid.dirs)
+    pane_lidar, pane_cam = lid.tracer.names.index("pane"), cam.names.index("pane")
+    assert (hits.obj == pane_bare).sum() == (lid.first.obj == pane_lidar).sum()
+    cam_bare = CameraSim(bare, seed=0)
+    assert (cam_bare.object_id == pane_bare).sum() == (cam.object_id == pane_cam).sum()
