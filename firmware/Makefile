@@ -66,8 +66,11 @@ $(B)/host/core/%.o: core/%.c $(wildcard core/*.h) Makefile
 $(B)/host/usb_tests: tests/test_usb.cpp ch32/usb_cdc.c $(CORE_OBJ)
 $(B)/host/step_timer_tests: tests/test_step_timer.cpp ch32/step_timer.c $(B)/host/core/pf_motion.o
 $(B)/host/flash_tests: tests/test_flash.cpp ch32/flash.c
-$(B)/host/usb_tests $(B)/host/step_timer_tests $(B)/host/flash_tests: tests/ptest.h $(wildcard ch32/*.h core/*.h) Makefile
+$(B)/host/usb_tests $(B)/host/step_timer_tests $(B)/host/flash_tests: tests/ptest.h $(wildcard ch32/*.h core/*.h) Makefile | host-cxx
 	$(HOST_CXX) $(HOST_CXXFLAGS) -o $@ $(filter %.cpp %.o,$^)
+
+host-cxx:
+	@command -v $(HOST_CXX) >/dev/null 2>&1 || sh ../.ci/system-deps g++
 
 usb: $(B)/host/usb_tests
 	$(B)/host/usb_tests
@@ -125,4 +128,4 @@ toolchain:
 clean:
 	rm -rf $(B)
 
-.PHONY: size toolchain
+.PHONY: size toolchain host-cxx
