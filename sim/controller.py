@@ -9,7 +9,7 @@ Three layers, each usable on its own:
   that would wait advances the bench clock instead of sleeping. The real driver
   (``drivers.polarizer.Polarizer``) runs over it faster than real time.
 - ``PtyController``: a ``VirtualController`` served in real time behind a pseudo-terminal, with a
-  stable symlink that survives a simulated unplug or MCU reset (``sim.pty``).
+  stable symlink that survives a simulated unplug or MCU reset (``sim.pty_server``).
 """
 
 from __future__ import annotations
