@@ -374,21 +374,22 @@ class CameraSim:
                          + self.A[2, rows] * f.mean_sin2)
         return out
 
+    def _luma(self, a: np.ndarray) -> np.ndarray:
+        """The card's horizontal luma low-pass (physics.md §1.6), the same for frames and truth."""
+        import cv2
+
+        kern = self.params.luma_kernel()
+        if kern.size == 1:
+            return a
+        return cv2.filter2D(a, -1, kern[None, :], borderType=cv2.BORDER_REFLECT)
+
     def frame_dn(self, fields: Sequence[FieldAngles], *, noise: bool = True) -> np.ndarray:
         """One frame as the card delivers it: uint8 (H, W); or, with ``noise=False``, the float
         expected value of V (DN above black, before rounding and clipping)."""
-        import cv2
-
         p, rng = self.params, self._rng
         g = self.gain_dn_per_e
         lam = self.expected_electrons(fields)
-        kern = p.luma_kernel()
-
-        def luma(a: np.ndarray) -> np.ndarray:
-            if kern.size == 1:
-                return a
-            return cv2.filter2D(a, -1, kern[None, :], borderType=cv2.BORDER_REFLECT)
-
+        luma = self._luma
         if not noise:
             return luma(g * lam)
         sig = lam * self.prnu_map
@@ -409,16 +410,7 @@ class CameraSim:
         """Noise-free Stokes in DN (3, H, W) float32 [S0, S1, S2], DoP, AoP (degrees, camera
         convention), depth (camera z, m, NaN where no hit), object ids of the first surface and
         of the surface behind a pane (-1 = none)."""
-        p = self.params
-        kern = p.luma_kernel()
-        import cv2
-
-        def luma(a: np.ndarray) -> np.ndarray:
-            if kern.size == 1:
-                return a
-            return cv2.filter2D(a, -1, kern[None, :], borderType=cv2.BORDER_REFLECT)
-
-        S = np.stack([luma(2 * self.gain_dn_per_e * a) for a in self.A]).astype(np.float32)
+        S = np.stack([self._luma(2 * self.gain_dn_per_e * a) for a in self.A]).astype(np.float32)
         with np.errstate(invalid="ignore", divide="ignore"):
             dop = np.where(S[0] > 0, np.hypot(S[1], S[2]) / S[0], 0.0)
         aop = np.degrees(0.5 * np.arctan2(S[2], S[1])) % 180.0
