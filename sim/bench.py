@@ -301,6 +301,7 @@ def render_session(
     true_axis: dict[str, float] = {}
     per_angle_frames: dict[str, list[int]] = {}
     with PcapWriter(pcap_path) as pcap:
+        writer.add_file("streams/lidar.pcap")  # listed at once, as the byte log is
         rec = _Recorder(dev, writer, clock, vc.true_angle_deg, t_start, pcap)
         for a in angles_deg:
             handle = pol.start_move(a)

@@ -282,3 +282,31 @@ def test_captured_angles_map_through_the_truths_zero_and_handedness(tmp_path, sh
     assert np.mean(offsets) == pytest.approx(pol["zero_offset_deg"], abs=0.1)
     # Region-averaged AoP at DoP ≈ 0.02 and S0 ≈ 220 DN over 4 frames: noise ≈ 0.1°.
     assert turn_deg == pytest.approx(-np.mean(offsets), abs=0.3)
+
+
+def test_a_render_that_dies_midway_leaves_its_streams_listed_and_readable(tmp_path, monkeypatch,
+                                                                          shared_data):
+    # A crash mid-capture must leave the session readable with everything received so far;
+    # the pcap was once listed in the manifest only after the last packet.
+    import sim.bench as bench
+
+    real_encode = bench.encode_frame
+    calls = []
+
+    def encode_then_die(*args, **kwargs):
+        if len(calls) == 3:
+            raise RuntimeError("unplugged")
+        calls.append(1)
+        return real_encode(*args, **kwargs)
+
+    monkeypatch.setattr(bench, "encode_frame", encode_then_die)
+    out = tmp_path / "crashed"
+    with pytest.raises(RuntimeError, match="unplugged"):
+        render_session(out, scene="open-room", seed=1, frames_per_angle=1,
+                       cal=shared_data / "ml30s" / "ML30S_A1_Default.cal")
+    s = open_session(out)
+    assert {"streams/lidar.pcap", "streams/polarizer.jsonl",
+            "streams/camera/index.csv"} <= set(s.files)
+    assert len(_lidar_frames(out)) == 3  # every frame written before the crash
+    rows = s.camera_index()
+    assert rows and all(s.path(f"streams/camera/{r['file']}").is_file() for r in rows)
