@@ -201,25 +201,30 @@ def test_mret_check_catches_a_handler_that_returns_with_ret(tmp_path: Path) -> N
     assert handlers_not_ending_in_mret(out) == ["plain"]
 
 
+def _chip_cflags() -> list[str]:
+    """The compile flags of the chip build, as firmware/Makefile sets them."""
+    out = _make("--eval=print-xcflags: ; @echo $(XCFLAGS)", "-s", "print-xcflags")
+    return out.stdout.split()
+
+
 def test_build_flags_reject_the_wch_fast_interrupt_attribute(tmp_path: Path) -> None:
-    src = tmp_path / "fast.c"
-    src.write_text('__attribute__((interrupt("WCH-Interrupt-fast"))) void h(void) { }\n')
-    out = subprocess.run(
-        [
-            CROSS + "gcc",
-            "-march=rv32imac_zicsr",
-            "-mabi=ilp32",
-            "-Werror=attributes",
-            "-c",
-            "-o",
-            str(tmp_path / "fast.o"),
-            str(src),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert out.returncode != 0 and "attribute" in out.stderr
+    # with the build's own flags (not a copy of them): the WCH-only attribute is an error, the
+    # standard one compiles
+    flags = _chip_cflags()
+    assert "-Werror=attributes" in flags
+    results = {}
+    for name, attr in (("fast", 'interrupt("WCH-Interrupt-fast")'), ("plain", "interrupt")):
+        src = tmp_path / f"{name}.c"
+        src.write_text(f"__attribute__(({attr})) void h(void);\nvoid h(void) {{ }}\n")
+        results[name] = subprocess.run(
+            [CROSS + "gcc", *flags, "-c", "-o", str(tmp_path / f"{name}.o"), str(src)],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            cwd=FIRMWARE,
+        )
+    assert results["fast"].returncode != 0 and "attribute" in results["fast"].stderr
+    assert results["plain"].returncode == 0, results["plain"].stderr
 
 
 def test_reset_jump_and_vector_table_layout(elf: Path) -> None:
