@@ -395,7 +395,8 @@ class Polarizer:
         """``MOVE deg`` and return at once; ``on_done(handle)`` runs when it ends.
 
         On a real port ``on_done`` runs on the reader thread; over a virtual-time link it runs
-        inside whichever later call pumps the link (``poll()``, a wait).
+        inside whichever later call pumps the link (``poll()``, a wait). Either way it may send
+        commands, e.g. start the next move.
         """
         text = format_angle(deg, name="deg")
         handle = MoveHandle(float(text), text, on_done=on_done)
@@ -460,7 +461,7 @@ class Polarizer:
         """Let ``duration_s`` pass on the link's clock while taking the device's lines."""
         deadline = self.link.monotonic_s() + duration_s
         while (remaining := deadline - self.link.monotonic_s()) > 0:
-            if self._thread is None:
+            if self._reads_here():
                 self._pump(min(remaining, _PUMP_S))
             else:
                 self.link.sleep(min(remaining, _PUMP_S))
@@ -563,10 +564,15 @@ class Polarizer:
                 remaining = deadline - self.link.monotonic_s()
                 if remaining <= 0:
                     raise DeviceTimeout(f"{self.port}: no answer to {what} in {timeout_s:g} s")
-                if self._thread is None:
+                if self._reads_here():
                     self._pump(min(remaining, _PUMP_S))
                 else:
                     self._cv.wait(min(remaining, _PUMP_S))
+
+    def _reads_here(self) -> bool:
+        """Whether the calling thread must read the link itself: there is no reader thread, or
+        it is the reader thread (a callback sending a command), which waiting would deadlock."""
+        return self._thread is None or self._thread is threading.current_thread()
 
     def _pump(self, timeout_s: float) -> None:
         try:

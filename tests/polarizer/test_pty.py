@@ -186,3 +186,20 @@ def test_a_callback_that_raises_does_not_stop_the_reader_thread(homed, caplog):
     assert pol.status().deg == 45.0
     pol.stream(0)
     assert "callback raised" in caplog.text
+
+
+def test_next_move_started_from_a_completion_callback_runs(homed):
+    # The callback runs on the reader thread; a command sent from it used to wait for a reply
+    # only that thread could read, and time out after three sends.
+    vc, server, pol = homed
+    second_done = threading.Event()
+    chained: list = []
+
+    def next_move(_first: object) -> None:
+        chained.append(pol.start_move(90.0, on_done=lambda _h: second_done.set()))
+
+    pol.start_move(45.0, on_done=next_move)
+    assert second_done.wait(timeout=3.0)
+    assert chained[0].result is not None and chained[0].result.reached_deg == 90.0
+    with server.lock:
+        assert vc.shaft.position_usteps == 3200  # 90°: both moves ran, each once
