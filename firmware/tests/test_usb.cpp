@@ -444,6 +444,25 @@ static void test_usb_command_and_reply()
               host::delivered.c_str());
 }
 
+/* 2 KB of commands in 64-byte packets, eight times what the receive ring holds: the driver NAKs
+ * what would not fit and takes it again once the main loop has read the ring, so every line
+ * arrives and is answered, in order. */
+static void test_usb_no_received_byte_is_lost()
+{
+    power_on();
+    CHECK(enumerate_and_open());
+    host::delivered.clear();
+    std::string lines, want;
+    for (int i = 100; lines.size() < 2048; i++) {
+        lines += "@" + std::to_string(i) + " GET vmax\n";
+        want += "ok@" + std::to_string(i) + " vmax=3200\r\n";
+    }
+    CHECK(host::send_line(lines));
+    host::run(64);
+    CHECK_MSG(host::delivered == want, "%zu of %zu reply bytes", host::delivered.size(),
+              want.size());
+}
+
 /* Regression: a reply whose length is a multiple of 64 went out as full packets only, so a host
  * driver (Linux cdc-acm reads 128-byte transfers) kept it until the next reply. "@12345678 GET"
  * is answered by exactly 64 bytes. */
@@ -560,6 +579,7 @@ static const ptest_case tests_usb[] = {
     {"usb_enumerates_and_sends_the_banner_on_dtr", test_usb_enumerates_and_sends_the_banner_on_dtr},
     {"usb_line_coding_round_trip", test_usb_line_coding_round_trip},
     {"usb_command_and_reply", test_usb_command_and_reply},
+    {"usb_no_received_byte_is_lost", test_usb_no_received_byte_is_lost},
     {"usb_reply_of_full_packets_is_delivered", test_usb_reply_of_full_packets_is_delivered},
     {"usb_rx_nak_does_not_survive_a_bus_reset", test_usb_rx_nak_does_not_survive_a_bus_reset},
     {"usb_clear_halt_resets_the_data_toggle", test_usb_clear_halt_resets_the_data_toggle},
