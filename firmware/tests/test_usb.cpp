@@ -444,6 +444,31 @@ static void test_usb_command_and_reply()
               host::delivered.c_str());
 }
 
+/* PROTOCOL.md §6: with DTR low the device discards what it would send (it never waits for a
+ * reader) and stops streaming; the next DTR rising edge starts with a fresh banner. */
+static void test_usb_dtr_low_discards_and_rising_edge_sends_a_banner()
+{
+    power_on();
+    CHECK(enumerate_and_open());
+    CHECK(host::send_line("@1 STREAM 50\n"));
+    host::run();
+    CHECK(host::control_out(0x21, 0x22, 0x0000, 0)); /* the port closed: DTR low */
+    host::delivered.clear();
+    for (int i = 0; i < 200; i++) { /* 200 commands, 4 s of frames: far more than the TX ring */
+        CHECK(host::send_line("@" + std::to_string(i) + " GET\n"));
+        fake_us += 20000;
+        host::run(1);
+    }
+    CHECK(host::delivered.empty());
+    CHECK(pf_core_tx_pending() == 0);
+    CHECK(host::control_out(0x21, 0x22, 0x0001, 0)); /* opened again */
+    host::run();
+    CHECK_MSG(host::delivered.rfind("POLCTL fw=", 0) == 0, "got '%s'", host::delivered.c_str());
+    fake_us += 1000000;
+    host::run();
+    CHECK(host::delivered.find('<') == std::string::npos); /* the stream stopped with DTR */
+}
+
 /* 2 KB of commands in 64-byte packets, eight times what the receive ring holds: the driver NAKs
  * what would not fit and takes it again once the main loop has read the ring, so every line
  * arrives and is answered, in order. */
@@ -579,6 +604,8 @@ static const ptest_case tests_usb[] = {
     {"usb_enumerates_and_sends_the_banner_on_dtr", test_usb_enumerates_and_sends_the_banner_on_dtr},
     {"usb_line_coding_round_trip", test_usb_line_coding_round_trip},
     {"usb_command_and_reply", test_usb_command_and_reply},
+    {"usb_dtr_low_discards_and_rising_edge_sends_a_banner",
+     test_usb_dtr_low_discards_and_rising_edge_sends_a_banner},
     {"usb_no_received_byte_is_lost", test_usb_no_received_byte_is_lost},
     {"usb_reply_of_full_packets_is_delivered", test_usb_reply_of_full_packets_is_delivered},
     {"usb_rx_nak_does_not_survive_a_bus_reset", test_usb_rx_nak_does_not_survive_a_bus_reset},
