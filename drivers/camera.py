@@ -32,7 +32,6 @@ from urllib.parse import urlparse
 import numpy as np
 
 from drivers.errors import DeviceTimeout, LinkLost
-from drivers.ml30s.calibration import _recv_exact as recv_exact
 from drivers.types import Frame, FrameSource
 
 log = logging.getLogger(__name__)
@@ -49,7 +48,8 @@ class TcpFrameSource:
     Parameters
     ----------
     host, port : where the frame server listens.
-    timeout_s : longest wait for the next frame before ``DeviceTimeout``.
+    timeout_s : longest wait for the next frame before ``DeviceTimeout``. A timeout in the
+        middle of a record keeps the bytes already received, so the next ``read`` resumes it.
     """
 
     is_live = True
@@ -65,23 +65,40 @@ class TcpFrameSource:
             raise LinkLost(f"{self.url}: cannot connect ({exc.strerror or exc})") from exc
         self._sock.settimeout(timeout_s)
         self._closed = False
+        self._pending = bytearray()  # received bytes not yet returned as a frame
 
-    def _read_exact(self, n: int) -> bytes:
-        # The same exact-read as the ML-30S TCP table reader: DeviceTimeout, LinkLost on EOF.
-        return recv_exact(self._sock, n, self.url)
+    def _fill(self, n: int) -> None:
+        """Receive until ``n`` bytes are pending; a timeout leaves what came in pending."""
+        while len(self._pending) < n:
+            try:
+                chunk = self._sock.recv(max(n - len(self._pending), 1 << 16))
+            except TimeoutError as exc:
+                raise DeviceTimeout(f"{self.url}: no answer within {self.timeout_s} s "
+                                    f"({len(self._pending)} of {n} B of a frame)") from exc
+            except OSError as exc:
+                raise LinkLost(f"{self.url}: {exc}") from exc
+            if not chunk:
+                raise LinkLost(f"{self.url}: connection closed after {len(self._pending)} of "
+                               f"{n} B of a frame")
+            self._pending += chunk
 
     def read(self) -> Frame:
         """The next frame; raises ``DeviceTimeout``, ``LinkLost``, or ``ValueError`` (bad data)."""
-        magic, version, _, w, h, seq, t_ns, meta_len = HEADER.unpack(self._read_exact(HEADER.size))
+        self._fill(HEADER.size)
+        magic, version, _, w, h, seq, t_ns, meta_len = HEADER.unpack_from(self._pending)
         if magic != MAGIC:
             raise ValueError(f"{self.url}: not a frame stream (magic {magic!r})")
         if version != VERSION:
             raise ValueError(f"{self.url}: frame stream version {version}, this reader reads 1")
         if meta_len > MAX_META_BYTES:
             raise ValueError(f"{self.url}: frame {seq}: metadata of {meta_len} bytes")
-        meta = json.loads(self._read_exact(meta_len)) if meta_len else {}
-        image = np.frombuffer(self._read_exact(w * h), np.uint8).reshape(h, w)
-        return Frame(image, t_ns, seq, meta)
+        end = HEADER.size + meta_len + w * h
+        self._fill(end)
+        rec = bytes(self._pending[:end])
+        del self._pending[:end]
+        meta = json.loads(rec[HEADER.size : HEADER.size + meta_len]) if meta_len else {}
+        image = np.frombuffer(rec, np.uint8, count=w * h, offset=HEADER.size + meta_len)
+        return Frame(image.reshape(h, w), t_ns, seq, meta)
 
     def __iter__(self) -> Iterator[Frame]:
         while not self._closed:

@@ -74,3 +74,26 @@ def test_pacer_sends_every_packet_in_order():
     assert [g[3] for g in got] == list(range(40)) and pacer.sent == 40
     pacer.close()
     rx.close()
+
+
+def test_a_timeout_inside_a_frame_record_resumes_on_the_next_read(rng):
+    # The reader once dropped the bytes it had when a timeout struck mid-record, so the next
+    # read started inside the image and failed as "not a frame stream".
+    from sim.wires import encode_frame_record
+
+    frames = [Frame(rng.integers(0, 256, (576, 720), dtype=np.uint8), 1_700_000_000 + k, k,
+                    {"k": k}) for k in range(2)]
+    rec = b"".join(encode_frame_record(f) for f in frames)
+    cut = 26 + 9 + 1000  # header, the first frame's metadata and part of its luma
+    with socket.create_server(("127.0.0.1", 0)) as srv:
+        cam = open_camera(f"tcp://127.0.0.1:{srv.getsockname()[1]}", timeout_s=0.2)
+        conn, _ = srv.accept()
+        with conn, cam:
+            conn.sendall(rec[:cut])
+            with pytest.raises(DeviceTimeout, match="of a frame"):
+                cam.read()
+            conn.sendall(rec[cut:])
+            for f in frames:
+                got = cam.read()
+                np.testing.assert_array_equal(got.image, f.image)
+                assert (got.seq, got.t_ns, got.meta) == (f.seq, f.t_ns, f.meta)
