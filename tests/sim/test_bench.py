@@ -310,3 +310,22 @@ def test_a_render_that_dies_midway_leaves_its_streams_listed_and_readable(tmp_pa
     assert len(_lidar_frames(out)) == 3  # every frame written before the crash
     rows = s.camera_index()
     assert rows and all(s.path(f"streams/camera/{r['file']}").is_file() for r in rows)
+
+
+def test_rendered_pcap_decodes_to_the_simulated_ranges_to_the_quantum(glass_session,
+                                                                        shared_data):
+    # The Done-when item on the sim's own frames (the wire tests use random words): the same
+    # seed redraws the LiDAR frames the render encoded; the project's decoder must give back
+    # each slot's simulated range on the 1.5 mm quantum (exact but for float32 rounding, below
+    # 4 µm at the 40 m cap), its reflectivity and its flags, in every frame of the session.
+    out, summary = glass_session
+    dev = Devices.build("glass-cart", seed=11, cal=shared_data / "ml30s" / "ML30S_A1_Default.cal")
+    frames = _lidar_frames(out)
+    assert len(frames) == summary["lidar_frames"]
+    for fr in frames:
+        shot = dev.lidar.frame()
+        assert fr.complete
+        np.testing.assert_array_equal(fr.valid, shot.raw19 > 0)
+        np.testing.assert_allclose(fr.distance, shot.distance_m, rtol=0, atol=1e-5)
+        np.testing.assert_array_equal(fr.reflectivity, shot.reflectivity)
+        np.testing.assert_array_equal(fr.flags, shot.flags13)
