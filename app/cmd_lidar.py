@@ -218,9 +218,9 @@ def _listen(args: argparse.Namespace) -> int:
     ) as src:  # fmt: skip
         try:
             while args.seconds is None or time.monotonic() - t0 < args.seconds:
-                time.sleep(
-                    min(1.0, args.seconds - (time.monotonic() - t0)) if args.seconds else 1.0
-                )
+                # Never negative: the deadline may pass between the loop's test and this line.
+                left_s = 1.0 if args.seconds is None else args.seconds - (time.monotonic() - t0)
+                time.sleep(min(1.0, max(0.0, left_s)))
                 c = src.counters()
                 if not args.json:
                     sys.stdout.write(f"{time.monotonic() - t0:6.1f} s  {_counter_line(c)}\n")

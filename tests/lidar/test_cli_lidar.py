@@ -180,3 +180,27 @@ def test_output_in_a_missing_folder_is_exit_2_naming_the_option(
         assert main(argv) == 2, argv
         err = capsys.readouterr().err.strip()
         assert err.startswith("polarfuse: error: " + flag) and len(err.splitlines()) == 1, err
+
+
+def test_listen_deadline_passing_between_test_and_sleep_is_not_an_error(monkeypatch, capsys):
+    # The loop tested the deadline, then slept for what was left, read again: a deadline passed
+    # in between made a negative sleep, a ValueError, exit 2 instead of the listen's answer.
+    import time as real_time
+
+    import app.cmd_lidar as cmd_lidar
+
+    readings = iter([0.0, 0.3 - 1e-6, 0.3 + 1e-6])
+
+    class Clock:
+        @staticmethod
+        def monotonic() -> float:
+            return next(readings, 0.31)
+
+        @staticmethod
+        def sleep(seconds: float) -> None:
+            real_time.sleep(seconds)  # raises ValueError on a negative length, as ever
+
+    monkeypatch.setattr(cmd_lidar, "time", Clock)
+    argv = ["lidar", "listen", "--host", "127.0.0.1", "--port", "0", "--seconds", "0.3", "--json"]
+    assert main(argv) == 3  # heard nothing: a device error, the listen's real answer
+    assert "no packets" in capsys.readouterr().err
