@@ -345,6 +345,8 @@ def verify(session: Session, *, only: Iterable[str] | None = None) -> list[str]:
         p = session.path(rel)
         if not p.is_file():
             problems.append(f"{rel}: missing")
+        elif entry.get("sha256") is None:
+            problems.append(f"{rel}: stream never closed, no sha256 recorded")
         elif entry.get("sha256") != _sha256(p):
             problems.append(f"{rel}: sha256 differs from the manifest")
     return problems

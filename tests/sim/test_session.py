@@ -58,6 +58,8 @@ def test_session_readable_mid_capture_with_every_line_written(tmp_path):
     assert "streams/camera/index.csv" in s.files
     lines = s.path("streams/camera/index.csv").read_text().splitlines()
     assert lines == [f"{i},{1000 + i}" for i in range(5)]
+    # Said as what it is, not as a changed file.
+    assert verify(s) == ["streams/camera/index.csv: stream never closed, no sha256 recorded"]
     w.close()
     assert verify(open_session(tmp_path / "s")) == []
 
@@ -65,6 +67,9 @@ def test_session_readable_mid_capture_with_every_line_written(tmp_path):
 def test_other_schema_is_refused_naming_its_version(tmp_path):
     (tmp_path / "session.json").write_text(json.dumps({"schema": "polarfuse.session/0"}))
     with pytest.raises(ValueError, match=r"'polarfuse.session/0' is not supported"):
+        open_session(tmp_path)
+    (tmp_path / "session.json").write_text(json.dumps({"schema": "polarfuse.session/2"}))
+    with pytest.raises(ValueError, match=r"session\.json: session schema 'polarfuse.session/2'"):
         open_session(tmp_path)
 
 
