@@ -34,6 +34,7 @@ from drivers.errors import DeviceError, DeviceTimeout, DriverError, LinkLost
 from drivers.polarizer_link import ByteLog, PolarizerLink, SerialLink, find_ports
 from drivers.polarizer_protocol import (
     ERRORS_CSV,
+    MAX_CAL_ENTRIES,
     PROTOCOL_VERSION,
     USB_PID,
     USB_VID,
@@ -491,8 +492,16 @@ class Polarizer:
         return table
 
     def set_calibration(self, table: Mapping[float, float], *, save: bool = False) -> None:
-        """Replace the correction table (``CLEAR CAL``, then ``SET CAL T C`` per entry)."""
+        """Replace the correction table (``CLEAR CAL``, then ``SET CAL T C`` per entry).
+
+        Raises ``ValueError`` (before anything is sent) for more than 8 entries or a correction
+        outside −5…5°.
+        """
         entries = [(format_angle(t, name="target"), float(c)) for t, c in table.items()]
+        if len(entries) > MAX_CAL_ENTRIES:
+            # Checked before CLEAR CAL: the device would take the first 8 and refuse the rest,
+            # leaving a table that is neither the old one nor the new.
+            raise ValueError(f"table: {len(entries)} entries, the device holds {MAX_CAL_ENTRIES}")
         for _, corr in entries:
             if not -5.0 <= corr <= 5.0:
                 raise ValueError(f"correction: {corr!r} is not in -5..5 degrees")

@@ -22,6 +22,7 @@ USTEPS_PER_REV = 12_800
 DEG_PER_USTEP = 0.028125
 MAX_LINE_BYTES = 64  # host → device, before the line end
 MAX_DEVICE_LINE_BYTES = 160
+MAX_CAL_ENTRIES = 8  # correction table size (PROTOCOL.md §4, err:12 beyond)
 ERRORS_CSV = Path(__file__).resolve().parent.parent / "firmware" / "errors.csv"
 CTRL_X = b"\x18"  # real-time abort
 REALTIME_CHARS = frozenset("?!\x18")  # acted on wherever they appear, even inside a line

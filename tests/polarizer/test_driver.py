@@ -246,3 +246,12 @@ def test_silent_device_times_out_naming_the_port(vc: VirtualController):
     # The message counts every send: it used to give one wait (0.2 s) for three of them.
     with pytest.raises(DeviceTimeout, match=r"virtual:.*HELLO \(sent 2 times, 0\.2 s each\)"):
         pol.connect()
+
+
+def test_oversized_calibration_table_is_refused_before_the_old_one_is_cleared(pol: Polarizer):
+    # The device holds 8 entries: a 9-entry table used to clear the old one, write 8 and fail on
+    # the ninth, leaving neither table.
+    pol.set_calibration({0.0: 0.01, 90.0: -0.02})
+    with pytest.raises(ValueError, match="9 entries"):
+        pol.set_calibration({float(t): 0.0 for t in range(0, 360, 40)})
+    assert pol.calibration() == {0.0: 0.01, 90.0: -0.02}
