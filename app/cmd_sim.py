@@ -45,6 +45,19 @@ def _positive_float(value: str) -> float:
     return v
 
 
+SEED_MAX = 2**32 - 1
+
+
+def _seed(value: str) -> int:
+    try:
+        v = int(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"not an integer: {value!r}") from exc
+    if not 0 <= v <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"must be in 0..{SEED_MAX}, got {value!r}")
+    return v
+
+
 def _positive_int(value: str) -> int:
     try:
         v = int(value)
@@ -62,7 +75,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                          description="Write a simulated session folder (virtual time).")
     p.add_argument("--scene", type=_scene_arg, default="glass-cart", help=SCENES_HELP)
     p.add_argument("--out", required=True, help="session folder to create")
-    p.add_argument("--seed", type=int, default=0, help="seed of the scene and every device")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the scene and every device")
     p.add_argument("--lux", type=_positive_float, default=None,
                    help="scene illuminance, lx (default: the scene's, 1e-3 for glass-cart)")
     p.add_argument("--frames-per-angle", type=_positive_int, default=4,
@@ -75,7 +88,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     s = verbs.add_parser("serve", parents=[common], help="run the devices on their wires",
                          description="Run the simulated devices in real time on their wires.")
     s.add_argument("--scene", type=_scene_arg, default="glass-cart", help=SCENES_HELP)
-    s.add_argument("--seed", type=int, default=0, help="seed of the scene and every device")
+    s.add_argument("--seed", type=_seed, default=0, help="seed of the scene and every device")
     s.add_argument("--lux", type=_positive_float, default=None, help="scene illuminance, lx")
     s.add_argument("--lidar-port", type=int, default=0,
                    help="UDP port on 127.0.0.1 the LiDAR sends to (default: a free one)")

@@ -115,6 +115,8 @@ class Devices:
     @classmethod
     def build(cls, scene_name: str, *, seed: int = 0, lux: float | None = None,
               pose: int | None = None, cal: str | os.PathLike[str] | None = None) -> Devices:
+        if not 0 <= seed < 2**32:
+            raise ValueError(f"seed: must be an integer in 0..{2**32 - 1}, got {seed}")
         scene, _ = make_scene(scene_name, seed=seed)
         if lux is not None:
             scene = scene.with_lux(lux)

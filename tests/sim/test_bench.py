@@ -329,3 +329,16 @@ def test_rendered_pcap_decodes_to_the_simulated_ranges_to_the_quantum(glass_sess
         np.testing.assert_allclose(fr.distance, shot.distance_m, rtol=0, atol=1e-5)
         np.testing.assert_array_equal(fr.reflectivity, shot.reflectivity)
         np.testing.assert_array_equal(fr.flags, shot.flags13)
+
+
+def test_out_of_range_seeds_are_usage_errors_naming_the_argument(tmp_path, capsys):
+    # A negative seed once failed with numpy's bare "expected non-negative integer", and one
+    # beyond 64 bits with a traceback from the texture hash.
+    for bad in ("-1", str(2**70)):
+        with pytest.raises(SystemExit) as exc:
+            main(["sim", "render", "--out", str(tmp_path / "s"), "--seed", bad])
+        assert exc.value.code == 2
+        assert f"argument --seed: must be in 0..{2**32 - 1}" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="seed: must be an integer"):
+        Devices.build("glass-cart", seed=-1)
+    assert not (tmp_path / "s").exists()
