@@ -188,7 +188,10 @@ R_CAM_AXES = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 def _vec(d: dict[str, Any], key: str, where: str, n: int = 3) -> np.ndarray:
     if key not in d:
         raise ValueError(f"{where}: missing {key!r}")
-    v = np.asarray(d[key], dtype=float)
+    try:
+        v = np.asarray(d[key], dtype=float)
+    except (TypeError, ValueError):
+        v = np.full(0, np.nan)
     if v.shape != (n,) or not np.all(np.isfinite(v)):
         raise ValueError(f"{where}: {key!r} must be {n} finite numbers, got {d[key]!r}")
     return v
@@ -205,25 +208,58 @@ def _num(d: dict[str, Any], key: str, where: str, default: float | None = None) 
     return float(v)
 
 
+def _positive(d: dict[str, Any], key: str, where: str, default: float | None = None) -> float:
+    v = _num(d, key, where, default)
+    if not v > 0:
+        raise ValueError(f"{where}: {key!r} must be positive, got {v}")
+    return v
+
+
+def _fraction(d: dict[str, Any], key: str, where: str, default: float | None) -> float:
+    v = _num(d, key, where, default)
+    if not 0 <= v <= 1:
+        raise ValueError(f"{where}: {key!r} must be in 0..1, got {v}")
+    return v
+
+
+def _non_negative(d: dict[str, Any], key: str, where: str) -> float:
+    v = _num(d, key, where, 0.0)
+    if v < 0:
+        raise ValueError(f"{where}: {key!r} must not be negative, got {v}")
+    return v
+
+
+def _objects(d: dict[str, Any], key: str, where: str) -> list[dict[str, Any]]:
+    """``d[key]``: a list of JSON objects (empty when absent)."""
+    items = d.get(key, [])
+    if not isinstance(items, list) or not all(isinstance(i, dict) for i in items):
+        raise ValueError(f"{where}: {key!r} must be a list of objects")
+    return items
+
+
 def scene_from_dict(d: dict[str, Any], *, where: str = "scene") -> Scene:
     """Build and check a :class:`Scene` from its JSON form; errors name ``where`` and the field."""
     if not isinstance(d, dict):
         raise ValueError(f"{where}: a scene is a JSON object")
     materials = dict(DEFAULT_MATERIALS)
-    for name, m in d.get("materials", {}).items():
+    given = d.get("materials", {})
+    if not isinstance(given, dict) or not all(isinstance(m, dict) for m in given.values()):
+        raise ValueError(f"{where}: 'materials' must be an object of objects")
+    for name, m in given.items():
         w = f"{where}: materials.{name}"
-        rho = m.get("rho")
-        if not (isinstance(rho, list) and len(rho) == 3):
-            raise ValueError(f"{w}: 'rho' must be 3 numbers (VIS, NIR1, NIR2)")
+        rho = _vec(m, "rho", w) if "rho" in m else np.full(0, np.nan)
+        if rho.shape != (3,) or not np.all((rho >= 0) & (rho <= 1)):
+            raise ValueError(f"{w}: 'rho' must be 3 reflectances in 0..1 (VIS, NIR1, NIR2)")
         materials[name] = Material(
-            tuple(float(r) for r in rho),  # type: ignore[arg-type]
-            _num(m, "rho_905", w),
-            n=_num(m, "n", w, 1.5),
-            texture_sigma_ln=_num(m, "texture_sigma_ln", w, 0.5),
+            (float(rho[0]), float(rho[1]), float(rho[2])),
+            _fraction(m, "rho_905", w, None),
+            n=_positive(m, "n", w, 1.5),
+            texture_sigma_ln=_non_negative(m, "texture_sigma_ln", w) if "texture_sigma_ln" in m
+            else 0.5,
             retro=bool(m.get("retro", False)),
         )
     boxes = []
-    for i, b in enumerate(d.get("boxes", [])):
+    for i, b in enumerate(_objects(d, "boxes", where)):
         w = f"{where}: boxes[{i}]"
         mat = b.get("material")
         if mat not in materials:
@@ -243,33 +279,44 @@ def scene_from_dict(d: dict[str, Any], *, where: str = "scene") -> Scene:
                 mat,
                 rotation_deg(*rot),
                 bool(b.get("target", False)),
-                _num(b, "checker_m", w, 0.0),
+                _non_negative(b, "checker_m", w),
                 dark,
             )
         )
     panes = []
-    for i, p in enumerate(d.get("panes", [])):
+    for i, p in enumerate(_objects(d, "panes", where)):
         w = f"{where}: panes[{i}]"
         kw: dict[str, Any] = {}
-        for key in ("thickness_mm", "n_vis", "n_905", "t_905", "rho_d_905",
-                    "specular_half_angle_deg", "yaw_deg"):
+        for key in ("thickness_mm", "n_vis", "n_905", "specular_half_angle_deg"):
             if key in p:
-                kw[key] = _num(p, key, w)
+                kw[key] = _positive(p, key, w)
+        for key in ("t_905", "rho_d_905"):
+            if key in p:
+                kw[key] = _fraction(p, key, w, 0.0)
+        if "yaw_deg" in p:
+            kw["yaw_deg"] = _num(p, "yaw_deg", w)
         if "t_cam" in p:
-            kw["t_cam"] = tuple(float(v) for v in _vec(p, "t_cam", w))
+            t_cam = _vec(p, "t_cam", w)
+            # The internal transmittance is solved for a slab that transmits something.
+            if not np.all((t_cam > 0) & (t_cam <= 1)):
+                raise ValueError(f"{w}: 't_cam' must be 3 numbers in (0, 1], got {p['t_cam']!r}")
+            kw["t_cam"] = tuple(float(v) for v in t_cam)
+        # A negative width or height would flip the corners' order and the normal's sense.
         panes.append(
             Pane(str(p.get("name", f"pane{i}")), _vec(p, "center_m", w),
-                 _num(p, "width_m", w), _num(p, "height_m", w), **kw)
+                 _positive(p, "width_m", w), _positive(p, "height_m", w), **kw)
         )
     lux = _num(d, "lux", where, 1e-3)
     if lux <= 0:
         raise ValueError(f"{where}: 'lux' must be positive, got {lux}")
     cam = d.get("camera", {})
+    if not isinstance(cam, dict):
+        raise ValueError(f"{where}: 'camera' must be an object")
     pos = _vec(cam, "position_m", f"{where}: camera") if "position_m" in cam else np.zeros(3)
     rot = _vec(cam, "rotation_deg", f"{where}: camera") if "rotation_deg" in cam else np.zeros(3)
     R = rotation_deg(*rot) @ R_CAM_AXES
     poses = []
-    for i, bp in enumerate(d.get("board_poses", [])):
+    for i, bp in enumerate(_objects(d, "board_poses", where)):
         w = f"{where}: board_poses[{i}]"
         poses.append((rotation_deg(*_vec(bp, "rotation_deg", w)), _vec(bp, "center_m", w)))
     if poses and not any(b.name == "board" for b in boxes):

@@ -163,3 +163,31 @@ def test_objects_in_front_of_the_glass_are_seen_by_both_sensors(table):
     assert (hits.obj == pane_bare).sum() == (lid.first.obj == pane_lidar).sum()
     cam_bare = CameraSim(bare, seed=0)
     assert (cam_bare.object_id == pane_bare).sum() == (cam.object_id == pane_cam).sum()
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ('{"materials": {"x": 5}}', r"'materials' must be an object of objects"),
+    ('{"materials": {"x": {"rho": [0.5, 0.5, "a"], "rho_905": 0.5}}}',
+     r"materials\.x: 'rho' must be 3 finite numbers"),
+    ('{"materials": {"x": {"rho": [0.5, 0.5, 1.5], "rho_905": 0.5}}}',
+     r"materials\.x: 'rho' must be 3 reflectances in 0\.\.1"),
+    ('{"boxes": [5]}', r"'boxes' must be a list of objects"),
+    ('{"boxes": [{"material": "wood", "center_m": [0, 2, 0], "size_m": [1, 1, 1], '
+     '"rotation_deg": "a"}]}', r"boxes\[0\]: 'rotation_deg' must be 3 finite numbers"),
+    ('{"boxes": [{"material": "wood", "center_m": [0, 2, 0], "size_m": [1, 1, 1], '
+     '"checker_m": -0.1, "checker_dark": "wood"}]}', r"boxes\[0\]: 'checker_m' must not be"),
+    ('{"panes": [{"center_m": [0, 3, 0], "width_m": -1.2, "height_m": 1}]}',
+     r"panes\[0\]: 'width_m' must be positive"),
+    ('{"panes": [{"center_m": [0, 3, 0], "width_m": 1.2, "height_m": 1, "t_905": 2}]}',
+     r"panes\[0\]: 't_905' must be in 0\.\.1"),
+    ('{"panes": [{"center_m": [0, 3, 0], "width_m": 1.2, "height_m": 1, '
+     '"t_cam": [0.9, 0, 0.1]}]}', r"panes\[0\]: 't_cam' must be 3 numbers in \(0, 1\]"),
+    ('{"camera": [0, 0, 0]}', r"'camera' must be an object"),
+])
+def test_malformed_scene_files_are_refused_naming_the_field(tmp_path, text, message):
+    # These once ended in AttributeError tracebacks, an unnamed float() error, or (a negative
+    # pane width) a pane whose corners ran clockwise with its normal facing away.
+    path = tmp_path / "bad.json"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=r"bad\.json: " + message):
+        load_scene(path)
