@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 import time
 from pathlib import Path
@@ -53,7 +54,12 @@ def _check_out(path: str | None, flag: str) -> None:
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     verbs = group(sub, "lidar", help="the ZVISION ML-30S LiDAR (UDP, pcap)", common=common)
     data_port = argparse.ArgumentParser(add_help=False)
-    data_port.add_argument("--port", type=_port, default=2368, help="data port (default 2368)")
+    data_port.add_argument(
+        "--port",
+        type=_port,
+        default=None,
+        help="data port (default: 2368 live; in a recording, the port its point packets are on)",
+    )
     data_port.add_argument(
         "--device-ip",
         default=None,
@@ -203,39 +209,53 @@ def _export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _read_until(src: Any, until_mono_s: float) -> None:
+    """Take frames off ``src`` until the monotonic time ``until_mono_s``, then what is queued."""
+    from drivers.errors import DeviceTimeout
+
+    while True:
+        try:
+            src.read(timeout_s=max(0.0, until_mono_s - time.monotonic()))
+        except DeviceTimeout:
+            if time.monotonic() >= until_mono_s:
+                return
+
+
 def _listen(args: argparse.Namespace) -> int:
     from drivers.errors import DeviceTimeout
     from drivers.ml30s import UdpSource, load_calibration
+    from drivers.ml30s.live import DATA_PORT
 
     cal = load_calibration(args.cal) if args.cal else None
     if args.seconds is not None and not args.seconds > 0:
         raise UsageError(f"--seconds {args.seconds}: must be > 0")
     _check_out(args.record, "--record")
+    port = DATA_PORT if args.port is None else args.port
     t0 = time.monotonic()
     with UdpSource(
-        args.port, cal=cal, host=args.host, group=args.group, device_ip=args.device_ip,
+        port, cal=cal, host=args.host, group=args.group, device_ip=args.device_ip,
         record=args.record,
     ) as src:  # fmt: skip
         try:
-            while args.seconds is None or time.monotonic() - t0 < args.seconds:
-                # Never negative: the deadline may pass between the loop's test and this line.
-                left_s = 1.0 if args.seconds is None else args.seconds - (time.monotonic() - t0)
-                time.sleep(min(1.0, max(0.0, left_s)))
-                c = src.counters()
-                if not args.json:
-                    sys.stdout.write(f"{time.monotonic() - t0:6.1f} s  {_counter_line(c)}\n")
-                    sys.stdout.flush()
+            next_print = t0 + 1.0
+            end = math.inf if args.seconds is None else t0 + args.seconds
+            while time.monotonic() < end:
+                # Take the frames as they come, so the bounded queue never fills and "frames
+                # dropped" counts only frames this host could not keep up with.
+                _read_until(src, min(next_print, end))
+                if time.monotonic() >= next_print:
+                    next_print += 1.0
+                    if not args.json:
+                        line = _counter_line(src.counters())
+                        sys.stdout.write(f"{time.monotonic() - t0:6.1f} s  {line}\n")
+                        sys.stdout.flush()
         except KeyboardInterrupt:
             pass
-        # Drain what the receiver queued so the frame counts are final.
-        while True:
-            try:
-                src.read(timeout_s=0)
-            except DeviceTimeout:
-                break
+        # What the receiver queued, so the frame counts are final.
+        _read_until(src, time.monotonic())
         counters = src.counters()
     if counters["datagrams"] == 0:
-        raise DeviceTimeout(f"udp port {args.port}: no packets in {time.monotonic() - t0:.1f} s")
+        raise DeviceTimeout(f"udp port {port}: no packets in {time.monotonic() - t0:.1f} s")
     counters["seconds"] = round(time.monotonic() - t0, 3)
     if args.record:
         counters["record"] = args.record

@@ -18,6 +18,7 @@ from drivers.ml30s.calibration import CalCollector, Calibration, load_calibratio
 from drivers.ml30s.frames import FrameAssembler
 from drivers.ml30s.heartbeat import HEARTBEAT_PORT, Heartbeat, parse_heartbeat
 from drivers.ml30s.live import DATA_PORT, UdpSource
+from drivers.ml30s.packet import PACKET_LEN
 from drivers.pcap import read_udp
 from drivers.types import LidarFrame
 
@@ -49,7 +50,8 @@ class PcapSource:
     cal : angle table (None: frames with NaN xyz).
     realtime : replay at the recorded pace (host timestamps), else as fast as possible.
     speed : with ``realtime``, how many times faster than recorded.
-    port : the data port in the recording.
+    port : the data port in the recording; None: the port that carries its point packets
+        (:func:`data_port_in_file`), since a recording made on a re-routed port keeps that port.
     device_ip : keep packets from this address only (a recording of several devices).
     table_from_file : with no ``cal``, look for the device's own table in the file first (CAL
         packets on any port, as the vendor SDK does, spec §4.2).
@@ -67,7 +69,7 @@ class PcapSource:
         cal: Calibration | None = None,
         realtime: bool = False,
         speed: float = 1.0,
-        port: int = DATA_PORT,
+        port: int | None = DATA_PORT,
         device_ip: str | None = None,
         table_from_file: bool = True,
         **assembler: Any,
@@ -79,7 +81,7 @@ class PcapSource:
             raise FileNotFoundError(f"{self.path}: no such capture file")
         self.realtime = realtime
         self.speed = speed
-        self.port = port
+        self.port = data_port_in_file(self.path) if port is None else port
         self.device_ip = device_ip
         if cal is None and table_from_file:
             cal = table_in_file(self.path)
@@ -119,6 +121,27 @@ class PcapSource:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def data_port_in_file(path: str | os.PathLike[str], *, scan: int = 4000) -> int:
+    """The UDP port that carries most point-packet-sized datagrams among the first ``scan``.
+
+    The device sends to 2368, but a bench that re-routes the stream (or the simulated bench on
+    loopback) records another port; reading it with 2368 would show an empty capture. Falls
+    back to 2368 when the file holds no datagram of a point packet's length.
+    """
+    counts: dict[int, int] = {}
+    for i, d in enumerate(read_udp(path)):
+        if i >= scan:
+            break
+        if len(d.payload) == PACKET_LEN and d.dst[1] != HEARTBEAT_PORT:
+            counts[d.dst[1]] = counts.get(d.dst[1], 0) + 1
+    if not counts:
+        return DATA_PORT
+    port = max(counts, key=lambda k: counts[k])
+    if port != DATA_PORT:
+        log.info("%s: point packets on UDP port %d", path, port)
+    return port
 
 
 def table_in_file(path: str | os.PathLike[str]) -> Calibration | None:

@@ -112,6 +112,47 @@ def test_listen_counts_and_records(a1: Capture, tmp_path: Path, capsys) -> None:
     assert (info["frames"], info["complete_frames"]) == (10, 10)
 
 
+def _free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+def test_listen_takes_frames_so_none_is_dropped_past_the_queue(a1: Capture, capsys) -> None:
+    # listen used to sleep between its counter lines without reading: once the receiver's
+    # 16-frame queue was full every new frame was "dropped", 10 a second at the device's rate.
+    port = _free_udp_port()
+    sender = [sys.executable, "-m", "tests.lidar.sender", str(a1.pcap), "127.0.0.1", str(port),
+              "--rate", "8000", "--repeat", "3"]  # fmt: skip
+    t = threading.Thread(
+        target=lambda: (threading.Event().wait(0.5),
+                        subprocess.run(sender, cwd=REPO, check=True, capture_output=True)),
+    )  # fmt: skip
+    t.start()
+    argv = ["lidar", "listen", "--host", "127.0.0.1", "--port", str(port), "--seconds", "4"]
+    got = _json(capsys, [*argv, "--json"])
+    t.join()
+    assert got["datagrams"] == 4800  # 30 frames, more than the queue holds
+    assert got["frames_dropped"] == 0
+
+
+def test_info_finds_the_data_port_a_recording_was_made_on(a1: Capture, tmp_path: Path, capsys):
+    # A stream re-routed to another port (the simulated bench sends to a free loopback port)
+    # read as an empty capture with the default 2368.
+    from drivers.pcap import PcapWriter, read_udp
+
+    moved = tmp_path / "moved.pcap"
+    with PcapWriter(moved) as w:
+        for d in read_udp(a1.pcap, port=2368):
+            w.write_udp(d.payload, d.t_ns, src=d.src, dst=(d.dst[0], 50123))
+    got = _json(capsys, ["lidar", "info", str(moved), "--json"])
+    assert (got["frames"], got["complete_frames"], got["packets"]["received"]) == (10, 10, 1600)
+    empty = _json(capsys, ["lidar", "info", str(moved), "--port", "2368", "--json"])
+    assert empty["frames"] == 0  # an explicit port is still obeyed
+
+
 def test_listen_hearing_nothing_is_a_device_error(capsys) -> None:
     assert main(["lidar", "listen", "--host", "127.0.0.1", "--port", "0", "--seconds", "0.3"]) == 3
     assert "no packets" in capsys.readouterr().err
