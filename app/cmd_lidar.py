@@ -15,9 +15,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from app.common import UsageError, emit, group
+from app.common import UsageError, emit, group, number_arg
 
 log = logging.getLogger(__name__)
+
+_port = number_arg(int, lo=0, hi=65535)
 
 
 def _frame_range(text: str) -> slice:
@@ -33,16 +35,6 @@ def _frame_range(text: str) -> slice:
     if sel.start < 0 or (sel.stop is not None and sel.stop < 0):
         raise argparse.ArgumentTypeError(f"--frames {text!r}: frame numbers count from 0")
     return sel
-
-
-def _port(text: str) -> int:
-    try:
-        port = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
-    if not 0 <= port <= 65535:
-        raise argparse.ArgumentTypeError(f"{text!r} is not in 0..65535")
-    return port
 
 
 def _check_out(path: str | None, flag: str) -> None:

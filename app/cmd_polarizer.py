@@ -14,29 +14,12 @@ import sys
 import threading
 from typing import Any
 
-from app.common import emit, group, to_json
+from app.common import emit, group, number_arg, to_json
 
 log = logging.getLogger(__name__)
 
-
-def _angle(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of degrees") from None
-    if not 0.0 <= value < 360.0:
-        raise argparse.ArgumentTypeError(f"{text!r} is not in [0, 360)")
-    return value
-
-
-def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
-    if not value > 0:  # also refuses NaN
-        raise argparse.ArgumentTypeError(f"{text!r} is not > 0")
-    return value
+_angle = number_arg(float, lo=0, hi=360, hi_open=True)
+_seconds = number_arg(float, lo=0, lo_open=True)
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:

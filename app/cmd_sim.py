@@ -19,7 +19,7 @@ import sys
 import threading
 from typing import Any
 
-from app.common import emit, group
+from app.common import emit, group, number_arg
 
 log = logging.getLogger(__name__)
 
@@ -35,37 +35,10 @@ def _scene_arg(value: str) -> str:
         f"unknown scene {value!r}; built-ins: {', '.join(SCENE_NAMES)} (or a .json file)")
 
 
-def _positive_float(value: str) -> float:
-    try:
-        v = float(value)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"not a number: {value!r}") from exc
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {value!r}")
-    return v
-
-
 SEED_MAX = 2**32 - 1
-
-
-def _seed(value: str) -> int:
-    try:
-        v = int(value)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"not an integer: {value!r}") from exc
-    if not 0 <= v <= SEED_MAX:
-        raise argparse.ArgumentTypeError(f"must be in 0..{SEED_MAX}, got {value!r}")
-    return v
-
-
-def _positive_int(value: str) -> int:
-    try:
-        v = int(value)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"not an integer: {value!r}") from exc
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value!r}")
-    return v
+_positive_float = number_arg(float, lo=0, lo_open=True)
+_seed = number_arg(int, lo=0, hi=SEED_MAX)
+_positive_int = number_arg(int, lo=1)
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:

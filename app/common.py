@@ -10,6 +10,7 @@ import argparse
 import json
 import math
 import sys
+from collections.abc import Callable
 from typing import Any
 
 EXIT_OK = 0
@@ -79,3 +80,46 @@ def group(
         parser.set_defaults(_verbs=verbs)
         parser.set_defaults(func=lambda args, _p=parser: _p.print_help() or EXIT_USAGE)
     return parser.get_default("_verbs")
+
+
+def number_arg(
+    kind: type[int] | type[float],
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    hi_open: bool = False,
+) -> Callable[[str], Any]:
+    """An argparse ``type``: parse ``kind`` and refuse values outside the bounds (NaN too).
+
+    Bounds are inclusive unless ``lo_open``/``hi_open``; argparse puts the option's name in front
+    of the message, so the user reads e.g. ``argument --seed: must be in 0..4294967295, got '-1'``.
+    """
+    noun = "an integer" if kind is int else "a number"
+    if lo is not None and hi is not None:
+        if kind is int and not (lo_open or hi_open):
+            want = f"in {lo}..{hi}"
+        else:
+            want = f"in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+    elif lo is not None:
+        want = f"{'>' if lo_open else '>='} {lo}"
+    elif hi is not None:
+        want = f"{'<' if hi_open else '<='} {hi}"
+    else:
+        want = ""
+
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not {noun}: {text!r}") from None
+        ok = value == value  # NaN fails every bound
+        if ok and lo is not None:
+            ok = value > lo if lo_open else value >= lo
+        if ok and hi is not None:
+            ok = value < hi if hi_open else value <= hi
+        if not ok:
+            raise argparse.ArgumentTypeError(f"must be {want}, got {text!r}")
+        return value
+
+    return parse
