@@ -114,7 +114,7 @@ def _pattern(text: str) -> tuple[int, int]:
 
 
 def _write_json(path: Path, doc: dict) -> None:
-    from drivers.session import atomic_write
+    from drivers.fileio import atomic_write
 
     body = (to_json(doc) + "\n").encode()
     try:

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers.fileio import shared_data_dir
 from drivers.pcap import PcapWriter
 from drivers.polarizer import Polarizer
 from drivers.polarizer_link import ByteLog
@@ -71,9 +72,7 @@ POLARIZATION_CONVENTION = (
 
 def default_cal_path() -> Path:
     """The ML30S-A1 table in ``../shared/data/ml30s`` beside the repo (``$POLARFUSE_SHARED``)."""
-    root = os.environ.get("POLARFUSE_SHARED")
-    base = Path(root) if root else Path(__file__).resolve().parent.parent.parent / "shared"
-    return base / "data" / "ml30s" / "ML30S_A1_Default.cal"
+    return shared_data_dir() / "ml30s" / "ML30S_A1_Default.cal"
 
 
 @dataclass(frozen=True)

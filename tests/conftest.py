@@ -2,19 +2,15 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
 
+from drivers.fileio import shared_data_dir
+
+__all__ = ["shared_data_dir"]
+
 REPO = Path(__file__).resolve().parent.parent
-
-
-def shared_data_dir() -> Path:
-    """``../shared/data`` beside the repository, or ``$POLARFUSE_SHARED`` (its parent folder)."""
-    root = os.environ.get("POLARFUSE_SHARED")
-    base = Path(root) if root else REPO.parent / "shared"
-    return base / "data"
 
 
 @pytest.fixture(scope="session")

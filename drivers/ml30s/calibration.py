@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.errors import DeviceError, DeviceTimeout, LinkLost
+from drivers.fileio import atomic_write_text
 from drivers.ml30s.packet import Layout, slot_tables
 
 log = logging.getLogger(__name__)
@@ -358,6 +359,4 @@ def save_calibration(cal: Calibration, path: str | os.PathLike[str]) -> None:
     inter[:, 1::2] = cal.elevation_deg
     for i, row in enumerate(inter, 1):
         lines.append(f"{i} " + " ".join(f"{v:.3f}" for v in row))
-    tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text("\n".join(lines) + "\n", encoding="ascii")
-    os.replace(tmp, p)
+    atomic_write_text(p, "\n".join(lines) + "\n", encoding="ascii")

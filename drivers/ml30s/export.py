@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.fileio import atomic_write, atomic_write_bytes
 from drivers.types import LidarFrame
 
 FORMATS = (".npz", ".ply", ".pcd")
@@ -93,17 +94,10 @@ def export_frames(frames: Iterable[LidarFrame], path: str | os.PathLike[str]) ->
     if suffix not in FORMATS:
         raise ValueError(f"{p}: unknown format {suffix!r}; expected one of {', '.join(FORMATS)}")
     arrays = stack_frames(frames)
-    tmp = p.with_name(f".{p.name}.tmp")
     if suffix == ".npz":
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)  # type: ignore[arg-type]  # numpy stubs misread **kwargs
-        n = len(arrays["distance"])
-    else:
-        cloud = _cloud(arrays)
-        header = _ply_header(len(cloud)) if suffix == ".ply" else _pcd_header(len(cloud))
-        with open(tmp, "wb") as f:
-            f.write(header)
-            f.write(cloud.tobytes())
-        n = len(cloud)
-    os.replace(tmp, p)
-    return n
+        atomic_write(p, lambda f: np.savez(f, **arrays))  # type: ignore[arg-type]  # numpy stubs misread **kwargs
+        return len(arrays["distance"])
+    cloud = _cloud(arrays)
+    header = _ply_header(len(cloud)) if suffix == ".ply" else _pcd_header(len(cloud))
+    atomic_write_bytes(p, header + cloud.tobytes())
+    return len(cloud)

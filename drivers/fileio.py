@@ -1,0 +1,108 @@
+"""Files the project writes: one atomic writer, one policy for existing outputs, one locator.
+
+Every output of every command goes through :func:`atomic_write`: the bytes go to a temporary file
+in the destination folder, are flushed to disk, and only then renamed over the final name, so a
+reader (or a crash, a full disk, Ctrl-C) never leaves half a file under that name. On any failure
+the temporary file is removed. The file gets the mode the process umask gives a new file (0666 &
+~umask), like a plain ``open(path, "w")``, not mkstemp's 0600.
+
+Errors a user can mend (the disk is full, the folder is read-only, the output exists) are raised as
+:class:`OutputError`, a ``ValueError`` that names the final path, so the command line reports them
+as bad input (exit 2) in one line.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO
+
+__all__ = ["OutputError", "atomic_write", "atomic_write_bytes", "atomic_write_text",
+           "check_output", "shared_data_dir", "umask_mode"]
+
+_USER_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG,
+                errno.ENOTDIR, errno.EISDIR, errno.ENAMETOOLONG}
+
+
+class OutputError(ValueError):
+    """An output that cannot be written: it exists (and overwriting was not asked for), its folder
+    is not writable, or the disk is full. The message names the final path, never a temporary."""
+
+
+def umask_mode() -> int:
+    """The mode a new regular file gets from the process umask (0o666 & ~umask)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def check_output(path: str | os.PathLike[str], *, overwrite: bool) -> Path:
+    """Refuse ``path`` when it exists and ``overwrite`` is false; return it as a :class:`Path`.
+
+    A folder where a file is wanted is refused whatever ``overwrite`` says.
+    """
+    p = Path(path)
+    if p.is_dir():
+        raise OutputError(f"{p}: is a folder, not a file")
+    if p.exists() and not overwrite:
+        raise OutputError(f"{p}: already exists (pass --overwrite to replace it)")
+    return p
+
+
+def _user_error(path: Path, exc: OSError) -> OutputError | None:
+    if exc.errno in _USER_ERRNOS:
+        return OutputError(f"{path}: cannot write: {os.strerror(exc.errno or 0)}")
+    return None
+
+
+def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], object]) -> None:
+    """Write ``path`` through ``write(file)`` into a temporary file, then rename it into place.
+
+    Raises
+    ------
+    OutputError : the folder cannot be made or written, or the disk filled up; nothing is left
+        behind, and an older file of that name is untouched.
+    """
+    p = Path(path)
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    except OSError as exc:
+        raise (_user_error(p, exc) or exc) from exc
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, umask_mode())
+        os.replace(tmp, p)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        raise (_user_error(p, exc) or exc) from exc
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
+    """:func:`atomic_write` of one bytes object."""
+    atomic_write(path, lambda f: f.write(data))
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str, *, encoding: str = "utf-8") -> None:
+    """:func:`atomic_write` of one string."""
+    atomic_write_bytes(path, text.encode(encoding))
+
+
+def shared_data_dir() -> Path:
+    """``../shared/data`` beside the repository, or ``$POLARFUSE_SHARED/data``.
+
+    The real recordings from outside the project live there (DESIGN.md, "Data from outside the
+    project"); they are never copied into it.
+    """
+    root = os.environ.get("POLARFUSE_SHARED")
+    base = Path(root) if root else Path(__file__).resolve().parent.parent.parent / "shared"
+    return base / "data"
