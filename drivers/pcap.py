@@ -17,7 +17,9 @@ fragments and other ports are skipped.
 
 from __future__ import annotations
 
+import io
 import ipaddress
+import itertools
 import logging
 import os
 import socket
@@ -26,6 +28,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
+
+import numpy as np
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +42,7 @@ MAGIC_US = 0xA1B2C3D4
 MAGIC_NS = 0xA1B23C4D
 PCAPNG_SHB = 0x0A0D0D0A
 SNAPLEN = 262144
+CHUNK_BYTES = 1 << 22  # how much of a capture one batch of records covers
 
 LINKTYPE_NULL = 0
 LINKTYPE_ETHERNET = 1
@@ -228,32 +233,38 @@ def _ip_offset(linktype: int, frame: bytes) -> int | None:
     return None
 
 
-def _udp_from_frame(linktype: int, frame: bytes, t_ns: int, port: int | None) -> UdpDatagram | None:
-    off = _ip_offset(linktype, frame)
-    if off is None or len(frame) < off + _IP_HDR:
-        return None
-    vihl = frame[off]
-    ihl = (vihl & 0x0F) * 4
-    if vihl >> 4 != 4 or ihl < _IP_HDR or frame[off + 9] != IPPROTO_UDP:
-        return None
-    if (frame[off + 6] & 0x3F) or frame[off + 7]:
-        # A fragment (more-fragments set or non-zero offset): ML-30S datagrams are never
-        # fragmented, and reassembly is not worth its weight here.
-        return None
-    u = off + ihl
-    if len(frame) < u + _UDP_HDR:
-        return None
-    sport, dport, ulen = struct.unpack_from("!HHH", frame, u)
-    if port is not None and dport != port:
-        return None
-    end = u + ulen if ulen >= _UDP_HDR else len(frame)
-    src = (socket.inet_ntoa(frame[off + 12 : off + 16]), sport)
-    dst = (socket.inet_ntoa(frame[off + 16 : off + 20]), dport)
-    # Keep only what the capture holds (snaplen may have cut it); Ethernet padding is dropped.
-    return UdpDatagram(t_ns, src, dst, bytes(frame[u + _UDP_HDR : end]))
+# What a reader found torn, so a file read twice (its data port found first, then its frames)
+# warns once: (path, size, mtime) of each file already warned about.
+_TORN_WARNED: set[tuple[str, int, int]] = set()
 
 
-def _read_classic(f: BinaryIO, head: bytes, name: str) -> Iterator[tuple[int, int, bytes]]:
+def _warn_torn(key: tuple[str, int, int], msg: str, *args: object) -> None:
+    if key in _TORN_WARNED:
+        log.debug(msg, *args)
+    else:
+        _TORN_WARNED.add(key)
+        log.warning(msg, *args)
+
+
+@dataclass(frozen=True)
+class _Records:
+    """A run of capture records: their bytes and where each lies (arrays of n records).
+
+    data : the records' link-layer frames, back to back with whatever lies between them.
+    off, incl : int64 offset and captured length of each frame in ``data``.
+    t_ns : int64 capture time; linktype : int64 link type of each record.
+    """
+
+    data: bytes
+    off: np.ndarray
+    incl: np.ndarray
+    t_ns: np.ndarray
+    linktype: np.ndarray
+
+
+def _classic_chunks(
+    f: BinaryIO, head: bytes, name: str, key: tuple[str, int, int], chunk_bytes: int
+) -> Iterator[_Records]:
     magic_le = int.from_bytes(head[:4], "little")
     if magic_le in (MAGIC_US, MAGIC_NS):
         endian = "<"
@@ -268,28 +279,59 @@ def _read_classic(f: BinaryIO, head: bytes, name: str) -> Iterator[tuple[int, in
     _vmaj, _vmin, _zone, _sig, _snap, network = struct.unpack(endian + "HHiIII", rest)
     # The top bits of the link type field carry FCS information (pcap-linktype(7)).
     linktype = network & 0x0FFFFFFF
-    rec = struct.Struct(endian + "IIII")
+    unpack = struct.Struct(endian + "IIII").unpack_from
+    words = np.dtype(endian + "u4")
     n = 0
+    tail = b""
     while True:
-        hdr = f.read(16)
-        if len(hdr) < 16:
-            if hdr:
-                log.warning("%s: torn record header after %d packets; stopping there", name, n)
-            return
-        sec, frac, incl, _orig = rec.unpack(hdr)
-        if incl > SNAPLEN * 4:
-            raise ValueError(f"{name}: record {n} claims {incl} bytes; file is corrupt")
-        data = f.read(incl)
-        if len(data) < incl:
-            log.warning(
-                "%s: torn record %d (%d of %d bytes); stopping there", name, n, len(data), incl
-            )
-            return
-        n += 1
-        yield linktype, sec * 1_000_000_000 + frac * scale, data
+        block = f.read(chunk_bytes)
+        buf = tail + block if tail else block
+        arr = np.frombuffer(buf, dtype=np.uint8)
+        heads: list[np.ndarray] = []  # (k, 4) sec, frac, incl, orig and the record's offset
+        starts: list[np.ndarray] = []
+        pos, end = 0, len(buf)
+        while pos + 16 <= end:
+            incl = unpack(buf, pos)[2]
+            if incl > SNAPLEN * 4:
+                raise ValueError(
+                    f"{name}: record {n + sum(map(len, starts))} claims {incl} bytes; "
+                    "file is corrupt"
+                )
+            if pos + 16 + incl > end:
+                break
+            # A capture is mostly records of one size: take the run of them in one go, read
+            # at a fixed stride, up to the first record of another size.
+            stride = 16 + incl
+            m = (end - pos) // stride
+            hdr = np.lib.stride_tricks.as_strided(arr[pos:], shape=(m, 16), strides=(stride, 1))
+            h = np.ascontiguousarray(hdr).view(words)
+            other = np.flatnonzero(h[:, 2] != incl)
+            k = int(other[0]) if len(other) else m
+            heads.append(h[:k])
+            starts.append(pos + stride * np.arange(k, dtype=np.int64))
+            pos += k * stride
+        if starts:
+            h = np.concatenate(heads).astype(np.int64)
+            off = np.concatenate(starts) + 16
+            yield _Records(
+                buf, off, h[:, 2], h[:, 0] * 1_000_000_000 + h[:, 1] * scale,
+                np.full(len(off), linktype, dtype=np.int64),
+            )  # fmt: skip
+            n += len(off)
+        tail = buf[pos:]
+        if not block:
+            break
+    if len(tail) >= 16:
+        incl = unpack(tail, 0)[2]
+        _warn_torn(key, "%s: torn record %d (%d of %d bytes); stopping there",
+                   name, n, len(tail) - 16, incl)  # fmt: skip
+    elif tail:
+        _warn_torn(key, "%s: torn record header after %d packets; stopping there", name, n)
 
 
-def _read_pcapng(f: BinaryIO, name: str) -> Iterator[tuple[int, int, bytes]]:
+def _read_pcapng(
+    f: BinaryIO, name: str, key: tuple[str, int, int]
+) -> Iterator[tuple[int, int, bytes]]:
     import dpkt.pcapng as ng
 
     # Interfaces are numbered per section; each has its own link type and tick length.
@@ -312,7 +354,7 @@ def _read_pcapng(f: BinaryIO, name: str) -> Iterator[tuple[int, int, bytes]]:
             raise ValueError(f"{name}: pcapng block of length {blen} is corrupt")
         body = f.read(blen - 8)
         if len(body) < blen - 8:
-            log.warning("%s: torn pcapng block; stopping there", name)
+            _warn_torn(key, "%s: torn pcapng block; stopping there", name)
             return
         buf = head + body
         if btype == ng.PCAPNG_BT_IDB:
@@ -339,6 +381,41 @@ def _read_pcapng(f: BinaryIO, name: str) -> Iterator[tuple[int, int, bytes]]:
             yield ifaces[0][0], 0, bytes(body[4 : 4 + plen])
 
 
+def _pcapng_chunks(
+    f: BinaryIO, name: str, key: tuple[str, int, int], per_chunk: int = 2048
+) -> Iterator[_Records]:
+    records = _read_pcapng(f, name, key)
+    while True:
+        got = list(itertools.islice(records, per_chunk))
+        if not got:
+            return
+        incl = np.array([len(r[2]) for r in got], dtype=np.int64)
+        off = np.concatenate([[0], np.cumsum(incl)[:-1]]).astype(np.int64)
+        yield _Records(
+            b"".join(r[2] for r in got), off, incl,
+            np.array([r[1] for r in got], dtype=np.int64),
+            np.array([r[0] for r in got], dtype=np.int64),
+        )  # fmt: skip
+
+
+def _record_chunks(path: str | os.PathLike[str], *, chunk_bytes: int) -> Iterator[_Records]:
+    name = str(path)
+    with open(path, "rb", buffering=0) as f:
+        st = os.fstat(f.fileno())
+        key = (os.path.realpath(name), st.st_size, st.st_mtime_ns)
+        head = f.read(4)
+        if len(head) < 4:
+            raise ValueError(f"{name}: empty or truncated capture file")
+        magic = int.from_bytes(head, "little")
+        if magic in (MAGIC_US, MAGIC_NS) or int.from_bytes(head, "big") in (MAGIC_US, MAGIC_NS):
+            yield from _classic_chunks(f, head, name, key, chunk_bytes)
+        elif magic == PCAPNG_SHB:
+            f.seek(0)
+            yield from _pcapng_chunks(io.BufferedReader(f, 1 << 20), name, key)
+        else:
+            raise ValueError(f"{name}: not a pcap or pcapng file (magic 0x{magic:08x})")
+
+
 def read_frames(path: str | os.PathLike[str]) -> Iterator[tuple[int, int, bytes]]:
     """Every link-layer record of a pcap or pcapng file.
 
@@ -351,19 +428,132 @@ def read_frames(path: str | os.PathLike[str]) -> Iterator[tuple[int, int, bytes]
     ValueError : the file is neither pcap nor pcapng (the message names it).
     FileNotFoundError : no such file.
     """
-    name = str(path)
-    with open(path, "rb", buffering=1 << 20) as f:
-        head = f.read(4)
-        if len(head) < 4:
-            raise ValueError(f"{name}: empty or truncated capture file")
-        magic = int.from_bytes(head, "little")
-        if magic in (MAGIC_US, MAGIC_NS) or int.from_bytes(head, "big") in (MAGIC_US, MAGIC_NS):
-            yield from _read_classic(f, head, name)
-        elif magic == PCAPNG_SHB:
-            f.seek(0)
-            yield from _read_pcapng(f, name)
-        else:
-            raise ValueError(f"{name}: not a pcap or pcapng file (magic 0x{magic:08x})")
+    for rec in _record_chunks(path, chunk_bytes=CHUNK_BYTES):
+        view = memoryview(rec.data)
+        for lt, t, o, n in zip(rec.linktype.tolist(), rec.t_ns.tolist(), rec.off.tolist(),
+                               rec.incl.tolist(), strict=True):  # fmt: skip
+            yield lt, t, bytes(view[o : o + n])
+
+
+@dataclass(frozen=True)
+class UdpBatch:
+    """The IPv4 UDP datagrams of a run of capture records, as arrays (n datagrams, file order).
+
+    t_ns : int64 capture time, ns; src_ip, dst_ip : uint32 addresses (``int(IPv4Address)``);
+    src_port, dst_port : int64; start, length : int64 where each payload lies in ``data``
+    (as many bytes as the capture holds).
+    """
+
+    t_ns: np.ndarray
+    src_ip: np.ndarray
+    src_port: np.ndarray
+    dst_ip: np.ndarray
+    dst_port: np.ndarray
+    start: np.ndarray
+    length: np.ndarray
+    data: bytes
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    def payload(self, i: int) -> bytes:
+        s = int(self.start[i])
+        return self.data[s : s + int(self.length[i])]
+
+    def datagram(self, i: int) -> UdpDatagram:
+        """Datagram ``i`` as a :class:`UdpDatagram`."""
+        return UdpDatagram(
+            int(self.t_ns[i]),
+            (socket.inet_ntoa(int(self.src_ip[i]).to_bytes(4, "big")), int(self.src_port[i])),
+            (socket.inet_ntoa(int(self.dst_ip[i]).to_bytes(4, "big")), int(self.dst_port[i])),
+            self.payload(i),
+        )
+
+    def stack(self, rows: np.ndarray, length: int) -> np.ndarray:
+        """The payloads of ``rows`` (each ``length`` bytes long) as one (len(rows), length)
+        uint8 array: a read-only view of ``data`` where they lie evenly spaced, else a copy."""
+        starts = self.start[rows]
+        if len(starts) > 1:
+            stride = int(starts[1] - starts[0])
+            if stride >= length and (np.diff(starts) == stride).all():
+                arr = np.frombuffer(self.data, dtype=np.uint8)[int(starts[0]) :]
+                return np.lib.stride_tricks.as_strided(
+                    arr, shape=(len(starts), length), strides=(stride, 1), writeable=False
+                )
+        view = memoryview(self.data)
+        parts = [view[s : s + length] for s in starts.tolist()]
+        return np.frombuffer(b"".join(parts), dtype=np.uint8).reshape(len(parts), length)
+
+
+def _udp_batch(rec: _Records) -> UdpBatch:
+    """The IPv4 UDP datagrams among ``rec``, parsed for all records at once.
+
+    Frames that are not IPv4/UDP and later fragments are dropped (ML-30S datagrams are never
+    fragmented, and reassembly is not worth its weight here).
+    """
+    arr = np.frombuffer(rec.data, dtype=np.uint8)
+    last = len(arr) - 1
+    off, incl = rec.off, rec.incl
+
+    def byte(rel: np.ndarray) -> np.ndarray:
+        return arr[np.minimum(off + rel, last)].astype(np.int64)
+
+    def be16(rel: np.ndarray) -> np.ndarray:
+        return (byte(rel) << 8) | byte(rel + 1)
+
+    zero = np.zeros(len(off), dtype=np.int64)
+    # The common case, untagged IPv4 on Ethernet, in bulk; any other link layer one by one.
+    ip = np.where(
+        (rec.linktype == LINKTYPE_ETHERNET) & (incl >= _ETH_HDR) & (be16(zero + 12) == 0x0800),
+        _ETH_HDR, -1,
+    )  # fmt: skip
+    for i in np.flatnonzero(ip < 0).tolist():
+        o, n = int(off[i]), int(incl[i])
+        got = _ip_offset(int(rec.linktype[i]), rec.data[o : o + n])
+        ip[i] = -1 if got is None else got
+    ok = (ip >= 0) & (incl >= ip + _IP_HDR)
+    ip = np.where(ok, ip, 0)
+    vihl = byte(ip)
+    ihl = (vihl & 0x0F) * 4
+    ok &= (vihl >> 4 == 4) & (ihl >= _IP_HDR) & (byte(ip + 9) == IPPROTO_UDP)
+    ok &= ((byte(ip + 6) & 0x3F) == 0) & (byte(ip + 7) == 0)  # not a fragment
+    u = ip + ihl
+    ok &= incl >= u + _UDP_HDR
+    keep = np.flatnonzero(ok)
+    off, incl, ip, u = off[keep], incl[keep], ip[keep], u[keep]
+
+    def be32(rel: np.ndarray) -> np.ndarray:
+        return (be16(rel) << 16) | be16(rel + 2)
+
+    ulen = be16(u + 4)
+    # Keep only what the capture holds (snaplen may have cut it); Ethernet padding is dropped.
+    end = np.where(ulen >= _UDP_HDR, np.minimum(u + ulen, incl), incl)
+    return UdpBatch(
+        t_ns=rec.t_ns[keep], src_ip=be32(ip + 12).astype(np.uint32), src_port=be16(u),
+        dst_ip=be32(ip + 16).astype(np.uint32), dst_port=be16(u + 2),
+        start=off + u + _UDP_HDR, length=end - u - _UDP_HDR, data=rec.data,
+    )  # fmt: skip
+
+
+def read_udp_batches(
+    path: str | os.PathLike[str], *, chunk_bytes: int | None = None
+) -> Iterator[UdpBatch]:
+    """The IPv4 UDP datagrams of a pcap (µs or ns) or pcapng file, a chunk of the file at a time.
+
+    Parameters
+    ----------
+    path : the capture file.
+    chunk_bytes : how much of the file one batch covers (default :data:`CHUNK_BYTES`).
+
+    Raises
+    ------
+    ValueError : the file is neither pcap nor pcapng, or corrupt (the message names it).
+    FileNotFoundError : no such file.
+    """
+    for rec in _record_chunks(path, chunk_bytes=chunk_bytes or CHUNK_BYTES):
+        batch = _udp_batch(rec)
+        if len(batch):
+            yield batch
 
 
 def read_udp(path: str | os.PathLike[str], *, port: int | None = None) -> Iterator[UdpDatagram]:
@@ -376,11 +566,7 @@ def read_udp(path: str | os.PathLike[str], *, port: int | None = None) -> Iterat
 
     Frames that are not IPv4 UDP (ARP, IGMP, gPTP, IPv6, later fragments) are skipped.
     """
-    skipped = 0
-    for linktype, t_ns, frame in read_frames(path):
-        dgram = _udp_from_frame(linktype, frame, t_ns, port)
-        if dgram is None:
-            skipped += 1
-            continue
-        yield dgram
-    log.debug("%s: %d records skipped (not UDP%s)", path, skipped, f" to {port}" if port else "")
+    for batch in read_udp_batches(path):
+        rows = np.arange(len(batch)) if port is None else np.flatnonzero(batch.dst_port == port)
+        for i in rows.tolist():
+            yield batch.datagram(i)

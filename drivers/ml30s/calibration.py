@@ -121,6 +121,17 @@ class Calibration:
         return dirs
 
 
+    def directions_by_axis(self, layout: Layout, *, exact_pi: bool = False) -> np.ndarray:
+        """:meth:`directions` as (3, N) float64, one contiguous row per axis x, y, z."""
+        key = ("axes", layout, exact_pi)
+        axes = self._cache.get(key)
+        if axes is None:
+            axes = np.ascontiguousarray(self.directions(layout, exact_pi=exact_pi).T)
+            axes.setflags(write=False)
+            self._cache[key] = axes
+        return axes
+
+
 def unit_vectors_rad(azimuth_rad: np.ndarray, elevation_rad: np.ndarray) -> np.ndarray:
     """(N, 3) float64 unit vectors of azimuth/elevation pairs in radians (module docstring axes)."""
     ce = np.cos(elevation_rad)

@@ -40,6 +40,9 @@ import numpy as np
 from drivers.ml30s.calibration import CalCollector, Calibration
 from drivers.ml30s.correction import plus_far_correction
 from drivers.ml30s.packet import (
+    FLAG_ALT,
+    FLAG_OTHER,
+    FLAG_START,
     FRAME_PERIOD_NS,
     MODEL_ML30S_PLUS,
     MODEL_ML30S_PLUS_EP1,
@@ -49,6 +52,7 @@ from drivers.ml30s.packet import (
     Layout,
     SlotTables,
     check_packet,
+    layout_of,
     packet_time_ns,
     point_words,
     slot_tables,
@@ -201,6 +205,88 @@ class FrameAssembler:
         self._place(self._cur, seq, t, payload, t_host_ns)
         return self._deliver_held(out)
 
+    def push_batch(self, packets: np.ndarray, t_host_ns: np.ndarray) -> list[LidarFrame]:
+        """Take many 1304-byte datagrams at once; the same frames and counts as ``push`` each.
+
+        Parameters
+        ----------
+        packets : (n, 1304) uint8, the datagrams in arrival order.
+        t_host_ns : (n,) int64, host time each arrived, ns.
+
+        The usual packet — the next of the open frame, in order — is placed in bulk; any other
+        (a frame's first packet, a late, repeated or malformed one, a frame still held open
+        before it) goes through :meth:`push`, so the accounting is that of :meth:`push` exactly.
+        """
+        pk = np.asarray(packets, dtype=np.uint8)
+        if pk.ndim != 2 or pk.shape[1] != PACKET_LEN:
+            raise ValueError(f"packets of shape {pk.shape}: expected (n, {PACKET_LEN})")
+        th = np.asarray(t_host_ns, dtype=np.int64)
+        if th.shape != (len(pk),):
+            raise ValueError(f"t_host_ns of shape {th.shape}: expected ({len(pk)},)")
+        h = _BatchHeaders.of(pk, self)
+        out: list[LidarFrame] = []
+        i, n = 0, len(pk)
+        while i < n:
+            k = self._in_order_run(pk, h, i)
+            if k == 0:
+                out += self.push(pk[i].tobytes(), int(th[i]))
+                i += 1
+                continue
+            cur = self._cur
+            assert cur is not None  # a run needs an open frame
+            rows = slice(i, i + k)
+            s, t = h.seq[rows], h.t_ns[rows]
+            # Seqs rise within a run; without a gap they are one slice of the frame.
+            at = slice(int(s[0]), int(s[-1]) + 1) if s[-1] - s[0] == k - 1 else s
+            cur.buf[at] = pk[rows]
+            cur.filled[at] = True
+            cur.t_dev[at] = t
+            cur.t_host[at] = th[rows]
+            cur.t_min = min(cur.t_min, int(t.min()))
+            cur.t_max = max(cur.t_max, int(t.max()))
+            cur.last_seq = int(s[-1])
+            cur.stats.received += k
+            self.totals.received += k
+            # In order within the newest frame: never before a packet already placed.
+            self._max_key = (cur.number, cur.last_seq)
+            out = self._deliver_held(out)
+            i += k
+        return out
+
+    def _in_order_run(self, pk: np.ndarray, h: _BatchHeaders, i: int) -> int:
+        """How many datagrams from ``i`` on :meth:`push` would place, in order, in the open frame.
+
+        Each must be valid, of the open frame's layout, with a higher seq and no earlier device
+        time than the packet before it, keep the frame under a frame period, and be neither a
+        repeat of nor a fit for the frame held before it. With that frame held, the run ends at
+        the packet whose placement delivers it.
+        """
+        cur, prev = self._cur, self._prev
+        if cur is None or not h.fast[i] or h.layout[h.kind[i]] != cur.layout:
+            return 0
+        w = min(len(pk) - i, cur.layout.packets - 1 - cur.last_seq)
+        if prev is not None:
+            w = min(w, self.hold_packets - cur.stats.received)
+        t = h.t_ns[i : i + w]
+        if w <= 0 or h.seq[i] <= cur.last_seq or t[0] < cur.t_dev[cur.last_seq]:
+            return 0
+        step = h.steps(cur.layout)[i : i + w - 1]
+        k = w if step.all() else int(step.argmin()) + 1
+        # Times do not fall within the run, and the frame spans less than a period so far:
+        # the run ends where it would reach a period past the frame's first packet.
+        k = min(k, int(np.searchsorted(t[:k], cur.t_min + FRAME_PERIOD_NS)))
+        if prev is not None and prev.layout == cur.layout and k > 0:
+            s, t = h.seq[i : i + k], t[:k]
+            held = prev.filled[s]
+            # A slot prev holds: a repeat if the bytes match (checked where they might).
+            same = np.zeros(k, dtype=bool)
+            if held.any():
+                same[held] = (prev.buf[s[held]] == pk[i : i + k][held]).all(axis=1)
+            span = np.maximum(t, prev.t_max) - np.minimum(t, prev.t_min)
+            ok = ~same & (held | (span >= FRAME_PERIOD_NS))
+            k = k if ok.all() else int(ok.argmin())
+        return k
+
     def finish(self) -> list[LidarFrame]:
         """End of stream: deliver what is open (the last frame may be partial)."""
         out = []
@@ -343,6 +429,68 @@ class FrameAssembler:
         return lf
 
 
+@dataclass(frozen=True)
+class _BatchHeaders:
+    """What :meth:`FrameAssembler.push_batch` reads from each packet's header, in bulk.
+
+    fast : bool, a valid point packet with PTP time that fits int64 ns (others go by ``push``).
+    seq : int64; t_ns : int64 device time (valid where ``fast``); kind : int64 index into
+    ``layout`` (the packet's layout, None for an unknown one).
+    """
+
+    fast: np.ndarray
+    seq: np.ndarray
+    t_ns: np.ndarray
+    kind: np.ndarray
+    layout: list[Layout | None]
+
+    _steps: dict[Layout, np.ndarray] = field(default_factory=dict)
+
+    def steps(self, layout: Layout) -> np.ndarray:
+        """(n-1,) bool: packet j+1 is a valid one of ``layout`` that may follow packet j in a
+        frame (higher seq, no earlier device time)."""
+        got = self._steps.get(layout)
+        if got is None:
+            same = np.array([lay == layout for lay in self.layout], dtype=bool)[self.kind]
+            seq, t = self.seq, self.t_ns
+            got = (self.fast & same)[1:] & (seq[1:] > seq[:-1]) & (t[1:] >= t[:-1])
+            self._steps[layout] = got
+        return got
+
+    @classmethod
+    def of(cls, pk: np.ndarray, asm: FrameAssembler) -> _BatchHeaders:
+        b2 = pk[:, 2].astype(np.int64)
+        flag = (pk[:, 0].astype(np.int64) << 8) | pk[:, 1]
+        seq = ((b2 & 0x0F) << 8) | pk[:, 3]
+        fast = (flag == FLAG_START) & (seq == 0) | (flag == FLAG_OTHER) & (seq != 0)
+        fast |= flag == FLAG_ALT
+        keys = (pk[:, 1303].astype(np.int64) << 16) | (pk[:, 1302].astype(np.int64) << 8) | (
+            b2 >> 6
+        )  # fmt: skip
+        uniq, kind = np.unique(keys, return_inverse=True)
+        layouts: list[Layout | None] = []
+        for key in uniq.tolist():
+            tkey = (key >> 16, (key >> 8) & 0xFF, key & 0xFF)
+            lay = asm._layouts.get(tkey)
+            if lay is None:
+                try:
+                    lay = layout_of(*tkey, ep1=asm.ep1)
+                except ValueError:
+                    lay = None
+            layouts.append(lay)
+        packets = np.array([lay.packets if lay else 0 for lay in layouts], dtype=np.int64)
+        fast &= seq < packets[kind]
+        # PTP time: 48-bit seconds, ms, µs (packet_time_ns). Calendar (GPS) time, and seconds
+        # too large for int64 ns, are left to the scalar path.
+        t = pk[:, 1284:1294].astype(np.int64)
+        sec = (t[:, 0] << 40) | (t[:, 1] << 32) | (t[:, 2] << 24) | (t[:, 3] << 16)
+        sec |= (t[:, 4] << 8) | t[:, 5]
+        ms, us = (t[:, 6] << 8) | t[:, 7], (t[:, 8] << 8) | t[:, 9]
+        fast &= ((b2 & 0x20) != 0) & (sec < 1 << 33)
+        t_ns = np.where(fast, sec, 0) * 1_000_000_000 + (ms * 1000 + us) * 1000
+        return cls(fast=fast, seq=seq, t_ns=t_ns, kind=kind.reshape(-1), layout=layouts)
+
+
 def decode_frame(
     packets: np.ndarray,
     filled: np.ndarray,
@@ -372,7 +520,8 @@ def decode_frame(
     raw = words >> 13
     flags = (words & 0x1FFF).astype(np.uint16)
     dist64 = raw * RANGE_UNIT_M
-    missing = np.repeat(~filled, POINTS_PER_PACKET)
+    # Per packet to per slot by broadcasting: np.repeat copies element by element.
+    missing = np.broadcast_to(~filled[:, None], (len(filled), POINTS_PER_PACKET)).reshape(-1)
     if cal is not None:
         plus = layout.model in (MODEL_ML30S_PLUS, MODEL_ML30S_PLUS_EP1)
         if plus_correction and plus and layout.echo == 1:
@@ -381,20 +530,27 @@ def decode_frame(
                 np.float32
             )
         else:
-            # One multiply per frame, in float64 so float32 rounding is the only error.
-            xyz = (dist64[:, None] * cal.directions(layout, exact_pi=exact_pi)).astype(np.float32)
+            # One multiply per frame, in float64 so float32 rounding is the only error; by
+            # axis, as a (3, N) multiply runs in long loops where an (N, 1) × (N, 3) one
+            # runs three elements at a time.
+            xyz = np.empty((layout.n_slots, 3), dtype=np.float32)
+            scratch = np.empty_like(dist64)
+            for axis, unit in enumerate(cal.directions_by_axis(layout, exact_pi=exact_pi)):
+                xyz[:, axis] = np.multiply(unit, dist64, out=scratch)
     else:
         xyz = np.full((layout.n_slots, 3), np.nan, dtype=np.float32)
-    t_ns = np.repeat(t_dev_ns, POINTS_PER_PACKET) + st.time_offset_ns
-    t_ns[missing] = 0
+    t_ns = (t_dev_ns[:, None] + st.time_offset_ns.reshape(-1, POINTS_PER_PACKET)).reshape(-1)
+    complete = bool(filled.all())
+    if not complete:
+        t_ns[missing] = 0
     return LidarFrame(
         xyz=xyz,
         distance=dist64.astype(np.float32),
-        reflectivity=(flags & 0xFF).astype(np.uint8),
+        reflectivity=flags.astype(np.uint8),  # the low byte
         flags=flags,
         point_index=point_index,
         missing=missing,
-        valid=(raw > 0) & ~missing,
+        valid=(raw > 0) if complete else (raw > 0) & ~missing,
         t_ns=t_ns,
         frame_id=frame_id,
         meta={"device": layout.model, "layout": layout, "t_dev_ns": int(t_dev_ns[filled].min())},

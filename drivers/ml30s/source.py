@@ -19,6 +19,7 @@ from drivers.ml30s.frames import FrameAssembler
 from drivers.ml30s.heartbeat import HEARTBEAT_PORT, Heartbeat, parse_heartbeat
 from drivers.ml30s.live import DATA_PORT, UdpSource
 from drivers.ml30s.packet import PACKET_LEN
+from drivers.ml30s.recording import recording_frames
 from drivers.pcap import read_udp
 from drivers.types import LidarFrame
 
@@ -90,6 +91,14 @@ class PcapSource:
         self._closed = False
 
     def __iter__(self) -> Iterator[LidarFrame]:
+        if not self.realtime:  # as fast as possible: in bulk (drivers.ml30s.recording)
+            yield from recording_frames(
+                self.path, self.assembler, port=self.port, device_ip=self.device_ip,
+                heartbeats=self.heartbeats, stop=lambda: self._closed,
+            )  # fmt: skip
+            if not self._closed:
+                yield from self.assembler.finish()
+            return
         t0_file: int | None = None
         t0_mono = 0
         for d in read_udp(self.path):

@@ -58,6 +58,25 @@ def _assemble_case() -> Measurement:
 
     _, _, _, cal, _ = _frame_inputs()
     pcap, _ = _a1()
+    payloads = [d.payload for d in read_udp(pcap, port=2368)]
+    packets = np.frombuffer(b"".join(payloads), dtype=np.uint8).reshape(-1, 1304)
+    t_host = np.arange(len(packets), dtype=np.int64)
+
+    def run() -> None:
+        asm = FrameAssembler(cal)
+        asm.push_batch(packets, t_host)
+        asm.finish()
+
+    median = time_ms(run, repeat=10, warmup=1) / 10
+    return Measurement(median, "ms", f"per frame: 160 packets in bulk + decode, {ON_ONE_CORE}")
+
+
+def _push_case() -> Measurement:
+    from drivers.ml30s import FrameAssembler
+    from drivers.pcap import read_udp
+
+    _, _, _, cal, _ = _frame_inputs()
+    pcap, _ = _a1()
     all_payloads = [d.payload for d in read_udp(pcap, port=2368)]
 
     def run() -> None:
@@ -67,7 +86,68 @@ def _assemble_case() -> Measurement:
         asm.finish()
 
     median = time_ms(run, repeat=10, warmup=1) / 10
-    return Measurement(median, "ms", f"per frame: 160 packets placed + decode, {ON_ONE_CORE}")
+    return Measurement(
+        median, "ms", f"per frame: 160 packets one by one (live path) + decode, {ON_ONE_CORE}"
+    )
+
+
+_LONG: dict[str, Path] = {}
+LONG_REPEATS = 30  # the A1 capture's 10 frames 30 times over: a 30 s recording
+
+
+def _long_recording() -> Path:
+    """ML30S_A1_Default.pcap repeated, device and host time running on: 300 frames, 30 s."""
+    if "path" not in _LONG:
+        import tempfile
+
+        from drivers.pcap import PcapWriter, read_udp
+
+        pcap, _ = _a1()
+        data = list(read_udp(pcap, port=2368))
+        out = Path(tempfile.mkdtemp(prefix="bench-lidar-")) / "long.pcap"
+        with PcapWriter(out) as w:
+            for r in range(LONG_REPEATS):
+                for d in data:
+                    b = bytearray(d.payload)
+                    sec = int.from_bytes(b[1284:1290], "big") + r  # 10 frames = 1 s
+                    b[1284:1290] = sec.to_bytes(6, "big")
+                    w.write_udp(bytes(b), d.t_ns + r * 1_000_000_000, src=d.src, dst=d.dst)
+        _LONG["path"] = out
+    return _LONG["path"]
+
+
+def _replay_wall_s() -> tuple[float, int]:
+    from drivers.ml30s import PcapSource
+
+    _, cal_path = _a1()
+    from drivers.ml30s import load_calibration
+
+    cal = load_calibration(cal_path)
+    path = _long_recording()
+    frames = 0
+
+    def run() -> None:
+        nonlocal frames
+        with PcapSource(path, cal=cal, port=2368) as src:
+            frames = sum(1 for _ in src)
+
+    return time_ms(run, repeat=5, warmup=1) / 1000, frames
+
+
+def _replay_frame_case() -> Measurement:
+    wall_s, frames = _replay_wall_s()
+    return Measurement(
+        1000 * wall_s / frames, "ms",
+        f"per frame: pcap read + assemble + XYZ, {frames}-frame recording, {ON_ONE_CORE}",
+    )  # fmt: skip
+
+
+def _replay_speed_case() -> Measurement:
+    wall_s, frames = _replay_wall_s()
+    return Measurement(
+        frames / 10 / wall_s, "x real time",
+        f"replay of a {frames / 10:.0f} s recording to XYZ frames (10 frames/s), {ON_ONE_CORE}",
+    )  # fmt: skip
 
 
 def _pcap_read_case() -> Measurement:
@@ -117,6 +197,9 @@ def cases() -> list[Case]:
     return [
         Case("lidar decode, full frame", _decode_case),
         Case("lidar assemble + decode, per frame", _assemble_case),
+        Case("lidar assemble + decode, one push a packet", _push_case),
+        Case("lidar pcap -> XYZ, per frame", _replay_frame_case),
+        Case("lidar replay speed", _replay_speed_case),
         Case("lidar pcap read rate", _pcap_read_case),
         Case("lidar receiver CPU at line rate", _receiver_cpu_case),
     ]

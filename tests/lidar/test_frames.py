@@ -11,12 +11,36 @@ from drivers.types import LidarFrame
 from .conftest import Capture
 
 
-def _run(cal, arrivals: list[tuple[int, bytes]], **kw) -> tuple[list[LidarFrame], FrameAssembler]:
+def _run(
+    cal, arrivals: list[tuple[int, bytes]], *, batch: int = 0, **kw
+) -> tuple[list[LidarFrame], FrameAssembler]:
+    """Frames of ``arrivals``, one ``push`` each, or with ``batch`` runs of up to that many
+    point-packet-sized datagrams through ``push_batch`` (the rest by ``push``, as a replay does)."""
     asm = FrameAssembler(cal, **kw)
     out: list[LidarFrame] = []
-    for t, payload in arrivals:
-        out += asm.push(payload, t)
+    i = 0
+    while i < len(arrivals):
+        j = i
+        while batch and j < len(arrivals) and j - i < batch and len(arrivals[j][1]) == 1304:
+            j += 1
+        if j > i:
+            pk = np.frombuffer(b"".join(p for _, p in arrivals[i:j]), np.uint8).reshape(-1, 1304)
+            out += asm.push_batch(pk, np.array([t for t, _ in arrivals[i:j]], dtype=np.int64))
+            i = j
+        else:
+            out += asm.push(arrivals[i][1], arrivals[i][0])
+            i += 1
     return out + asm.finish(), asm
+
+
+def _assert_same_frames(got: list[LidarFrame], ref: list[LidarFrame]) -> None:
+    assert len(got) == len(ref)
+    for g, r in zip(got, ref, strict=True):
+        assert g.frame_id == r.frame_id and g.stats == r.stats
+        assert {k: v for k, v in g.meta.items()} == r.meta
+        for name in ("xyz", "distance", "flags", "reflectivity", "point_index", "t_ns", "valid",
+                     "missing"):  # fmt: skip
+            np.testing.assert_array_equal(getattr(g, name), getattr(r, name), name)
 
 
 def _frame_of(payloads: list[tuple[int, bytes]]) -> tuple[np.ndarray, np.ndarray]:
@@ -26,14 +50,12 @@ def _frame_of(payloads: list[tuple[int, bytes]]) -> tuple[np.ndarray, np.ndarray
     return frame, seq
 
 
-def test_faults_are_counted_exactly_and_good_points_unchanged(capture: Capture, rng) -> None:
-    cal = load_calibration(capture.cal)
-    clean = capture.payloads()
-    ref, ref_asm = _run(cal, clean)
-    frame_no, seq = _frame_of(clean)
-    n = len(clean)
-    ppf = capture.slots // 320
+def _faulty(clean: list[tuple[int, bytes]], rng) -> tuple[list, set, set, dict, list]:
+    """``clean`` with 5 % dropped, 1 % repeated, 1 % moved 1–5 places later and 2 % garbage.
 
+    Returns (arrivals, drops, dups, moved, garbage).
+    """
+    n = len(clean)
     # Choose disjoint sets, keeping the first and last packet (so every drop is interior) and
     # spacing the moved packets so that no two reorder windows overlap.
     candidates = rng.permutation(np.arange(1, n - 8))
@@ -78,11 +100,26 @@ def test_faults_are_counted_exactly_and_good_points_unchanged(capture: Capture, 
     for g in garbage:
         arrivals.insert(int(rng.integers(0, len(arrivals) + 1)), (0, g))
 
+    return arrivals, drops, dups, moved, garbage
+
+
+@pytest.mark.parametrize("batch", [0, 1000], ids=["push", "push_batch"])
+def test_faults_are_counted_exactly_and_good_points_unchanged(
+    capture: Capture, rng, batch: int
+) -> None:
+    cal = load_calibration(capture.cal)
+    clean = capture.payloads()
+    ref, ref_asm = _run(cal, clean)
+    frame_no, seq = _frame_of(clean)
+    n = len(clean)
+    ppf = capture.slots // 320
+
+    arrivals, drops, dups, moved, garbage = _faulty(clean, rng)
     # The expected out-of-order count: a moved packet is late only if something it jumped over
     # was actually delivered.
     late = sum(any(j not in drops for j in range(i + 1, i + k + 1)) for i, k in moved.items())
 
-    got, asm = _run(cal, arrivals)
+    got, asm = _run(cal, arrivals, batch=batch)
     assert len(got) == len(ref) == capture.frames
     dropped_in = np.bincount(frame_no[sorted(drops)], minlength=len(ref))
     assert asm.totals.as_dict() == {
@@ -104,6 +141,22 @@ def test_faults_are_counted_exactly_and_good_points_unchanged(capture: Capture, 
             np.testing.assert_array_equal(getattr(g, name)[keep], getattr(r, name)[keep], name)
         assert not g.valid[g.missing].any() and (g.distance[g.missing] == 0).all()
     assert ref_asm.totals.missing == 0
+
+
+@pytest.mark.parametrize("hold", [1, 32])
+def test_batches_give_the_frames_and_counts_of_single_pushes(capture: Capture, rng, hold) -> None:
+    clean = capture.payloads()
+    arrivals = _faulty(clean, rng)[0]
+    # Also a reordering across the boundary of frames 0 and 1, and repeats of a delivered frame.
+    arrivals[150:170] = arrivals[160:170] + arrivals[150:160]
+    arrivals[400:400] = arrivals[100:110]
+    ref, ref_asm = _run(None, arrivals, hold_packets=hold)
+    for batch in (1, 7, 100_000):
+        got, asm = _run(None, arrivals, batch=batch, hold_packets=hold)
+        _assert_same_frames(got, ref)
+        assert asm.totals == ref_asm.totals and asm.frames_lost == ref_asm.frames_lost
+        assert asm.complete_frames == ref_asm.complete_frames
+    assert ref_asm.totals.duplicated >= 5 and ref_asm.totals.out_of_order >= 5  # exercised
 
 
 def test_duplicate_packet_counted_once(a1: Capture) -> None:

@@ -198,3 +198,64 @@ def test_not_a_capture_names_the_file(tmp_path: Path) -> None:
 def test_writer_rejects_bad_endpoint(tmp_path: Path) -> None:
     with PcapWriter(tmp_path / "x.pcap") as w, pytest.raises(ValueError, match="dst"):
         w.write_udp(b"", 0, dst=("256.1.1.1", 2368))
+
+
+def test_chunked_reading_gives_every_record_across_chunk_edges(shared_data: Path) -> None:
+    from drivers.pcap import read_udp_batches
+
+    src = shared_data / "ml30s" / "ML30SPlus_Default.pcap"  # point packets, a heartbeat, gPTP
+    whole = [b.datagram(i) for b in read_udp_batches(src) for i in range(len(b))]
+    # Chunks smaller than a record and not a multiple of any record size.
+    for chunk in (1000, 70001):
+        got = [
+            b.datagram(i) for b in read_udp_batches(src, chunk_bytes=chunk) for i in range(len(b))
+        ]
+        assert got == whole
+    assert len(whole) == 1529 + 1  # every point packet and the heartbeat (spec §5)
+
+
+def test_replay_in_bulk_equals_one_push_per_datagram(a1, tmp_path: Path, rng) -> None:
+    """A recording with another device, heartbeats, a CAL packet, a marker and garbage on the
+    data port, and a packet of another port: ``PcapSource`` gives the frames, counts and
+    heartbeats that one ``push`` per datagram of the device does."""
+    from drivers.ml30s import FrameAssembler, PcapSource, load_calibration
+    from drivers.ml30s.frames import MARK_TAG
+    from drivers.ml30s.heartbeat import parse_heartbeat
+
+    from .test_frames import _assert_same_frames, _faulty
+
+    beat_src = Path(a1.pcap).parent / "ML30S_A1_downsample_1_4.pcap"
+    beat = next(d for d in read_udp(beat_src) if d.dst[1] == 55000)
+    arrivals = _faulty(a1.payloads(), rng)[0]
+    dev, other = ("192.168.1.200", 2368), ("192.168.1.201", 2368)
+    dst = ("255.255.255.255", 2368)
+    path = tmp_path / "mixed.pcap"
+    expected_beats = 0
+    with PcapWriter(path) as w:
+        for k, (t, p) in enumerate(arrivals):
+            w.write_udp(p, t, src=dev, dst=dst)
+            if k % 400 == 7:
+                w.write_udp(beat.payload, t, src=dev, dst=("192.168.1.255", 55000))
+                expected_beats += 1
+            if k % 300 == 11:
+                w.write_udp(arrivals[k - 5][1], t, src=other, dst=dst)  # another device
+                w.write_udp(p, t, src=dev, dst=(dst[0], 2369))  # another port
+            if k == 500:
+                w.write_udp(MARK_TAG + b"x" * 50, t, src=dev, dst=dst)
+                w.write_udp(b"CAL30S_A1" + bytes(1031), t, src=dev, dst=dst)
+    cal = load_calibration(a1.cal)
+    ref = FrameAssembler(cal)
+    want: list = []
+    for d in read_udp(path):
+        if d.dst == dst and d.src == dev:
+            want += ref.push(d.payload, d.t_ns)
+    want += ref.finish()
+    with PcapSource(path, cal=cal, port=2368, device_ip=dev[0]) as src:
+        got = list(src)
+        asm = src.assembler
+        beats = src.heartbeats
+    _assert_same_frames(got, want)
+    assert asm.totals == ref.totals and asm.markers == ref.markers == 1
+    assert asm.totals.malformed >= 1 and asm.totals.duplicated >= 1
+    assert len(beats) == expected_beats
+    assert beats[0] == parse_heartbeat(beat.payload, source=dev, t_ns=beats[0].t_ns)
