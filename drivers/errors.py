@@ -23,3 +23,9 @@ class DeviceError(DriverError):
         self.text = text
         prefix = f"{where}: " if where else ""
         super().__init__(f"{prefix}error {code}: {text}")
+
+
+class EndOfStream(LinkLost):
+    """Raised by a source's ``read`` when nothing more will come: a recording has ended, or the
+    source was closed. Iterating a source ends quietly on it; every other error propagates. It is
+    a ``LinkLost`` so a caller that waits on a live device handles both alike."""

@@ -1,16 +1,55 @@
-"""Records that cross rooms (DESIGN.md, "Data that crosses rooms").
+"""Records that cross rooms (DESIGN.md, "Data that crosses rooms"), and the one source interface.
 
-Timestamps are host wall-clock nanoseconds (``time.time_ns()``) unless a name says otherwise; a
-device's own clock is kept beside the host time, never in its place.
+Timestamps are host wall-clock nanoseconds, read from the source's :class:`~drivers.clock.Clock`
+(``time.time_ns()`` for the system clock), unless a name says otherwise; a device's own clock is
+kept beside the host time, never in its place.
+
+Sources
+-------
+Every camera and LiDAR source — live device, recording, replay, simulation — satisfies
+:class:`Source` (``FrameSource`` for cameras, ``LidarSource`` for LiDARs):
+
+``read(timeout_s=None) -> item``
+    The next item. ``timeout_s`` None waits as long as the source's own default (a live source:
+    until the item comes; a recording: never waits). Raises ``DeviceTimeout`` when none came in
+    time, ``EndOfStream`` when nothing more will come (recording ended, source closed),
+    ``LinkLost`` when the device or socket went away, ``ValueError`` for data that cannot be
+    decoded (the message names the source).
+``for item in source``
+    ``read()`` until ``EndOfStream``; any other error propagates.
+``is_live``
+    True for a device on a wire (items come at the device's pace, can be lost), False for a file.
+``url``
+    What the source reads, for messages (``udp://0.0.0.0:2368``, ``tcp://…``, a path).
+``clock``
+    The :class:`~drivers.clock.Clock` the source stamps and waits on (``SYSTEM_CLOCK`` unless
+    given ``clock=`` at construction).
+``counters() -> dict``
+    Running accounting, JSON-safe: at least ``items`` (delivered so far) and ``dropped`` (items
+    the bounded queue threw away because the consumer lagged); each source adds its own.
+``close()``, context manager
+    Stop any reader thread and release the device; idempotent.
+
+Solver internals (the LiDAR's frame assembler) are not part of the interface; a source may
+expose them as attributes, but callers that hold "a source" use ``counters()``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
+
+from drivers.errors import EndOfStream
+
+if TYPE_CHECKING:
+    from typing import Self
+
+    from drivers.clock import Clock
+
+T_co = TypeVar("T_co", covariant=True)
 
 
 @dataclass(frozen=True)
@@ -30,18 +69,53 @@ class Frame:
 
 
 @runtime_checkable
-class FrameSource(Protocol):
-    """What the V4L2 camera, the sim camera and a replayed session all satisfy."""
+class Source(Protocol[T_co]):
+    """A stream of items (camera frames, LiDAR frames): see "Sources" in the module docstring."""
 
+    url: str
     is_live: bool
+    clock: Clock
 
-    def __iter__(self) -> Iterator[Frame]: ...
+    def read(self, timeout_s: float | None = None) -> T_co: ...
 
-    def __enter__(self) -> FrameSource: ...
+    def __iter__(self) -> Iterator[T_co]: ...
+
+    def counters(self) -> dict[str, Any]: ...
+
+    def close(self) -> None: ...
+
+    def __enter__(self) -> Any: ...
 
     def __exit__(self, *exc: object) -> None: ...
 
-    def close(self) -> None: ...
+
+class SourceBase:
+    """Iteration and the context manager for a class that defines ``read`` and ``close``."""
+
+    def read(self, timeout_s: float | None = None) -> Any:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def close(self) -> None:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def __iter__(self) -> Iterator[Any]:
+        while True:
+            try:
+                item = self.read()
+            except EndOfStream:
+                return
+            yield item
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@runtime_checkable
+class FrameSource(Source[Frame], Protocol):
+    """A camera: the V4L2 card, the sim's frame stream, a replayed session."""
 
 
 @dataclass(frozen=True)
@@ -129,3 +203,8 @@ class LidarFrame:
     def complete(self) -> bool:
         """True when no packet of the frame is missing."""
         return not bool(self.missing.any())
+
+
+@runtime_checkable
+class LidarSource(Source[LidarFrame], Protocol):
+    """A LiDAR: the live UDP port, a pcap recording, a replay."""

@@ -9,27 +9,33 @@ packets, so the receiver asks for 8 MiB and reads back what the kernel granted; 
 Kernel receive timestamps (``SO_TIMESTAMPNS``) give each datagram's host time, the clock pcap
 uses; ``IP_PKTINFO`` gives its destination address (broadcast, multicast or unicast) for the
 recording. The thread also decodes: a full frame costs about a millisecond every 100 ms.
+
+The thread and its bounded frame queue are :class:`drivers.reader.BoundedReader`; which datagrams
+are the device's and how they become frames is :mod:`drivers.ml30s.datagrams`, shared with the
+pcap source.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
 import logging
 import os
-import queue
 import socket
 import struct
 import sys
 import threading
-import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
-from drivers.errors import DeviceTimeout, LinkLost
+from drivers.clock import SYSTEM_CLOCK, Clock
+from drivers.errors import LinkLost
 from drivers.ml30s.calibration import Calibration
+from drivers.ml30s.datagrams import PacketFilter, frames_from, lidar_counters
 from drivers.ml30s.frames import FrameAssembler
-from drivers.pcap import PcapWriter
-from drivers.types import LidarFrame
+from drivers.pcap import PcapWriter, UdpDatagram
+from drivers.reader import BoundedReader
+from drivers.types import LidarFrame, SourceBase
 
 log = logging.getLogger(__name__)
 
@@ -119,8 +125,8 @@ def _ancillary(anc: list[tuple[int, int, bytes]]) -> tuple[int | None, str | Non
     return t_ns, dst
 
 
-class UdpSource:
-    """Live frames from an ML-30S: iterate, or :meth:`read` one; a context manager.
+class UdpSource(SourceBase):
+    """Live frames from an ML-30S (a :class:`~drivers.types.LidarSource`).
 
     Parameters
     ----------
@@ -132,7 +138,12 @@ class UdpSource:
     record : also write every datagram received on the port to this pcap file.
     max_frames : frames the queue holds; when the consumer lags the oldest is dropped (counted).
     rcvbuf_bytes : receive buffer to ask for.
-    assembler : extra options for :class:`~drivers.ml30s.frames.FrameAssembler`.
+    hold_packets, ep1, plus_correction : the frame assembly's options
+        (:class:`~drivers.ml30s.frames.FrameAssembler`).
+    clock : stamps a datagram the kernel did not stamp, and measures waits.
+
+    ``assembler`` is the frame assembler at work (its running ``totals``); callers that hold
+    "a LiDAR source" read ``counters()`` instead.
     """
 
     is_live = True
@@ -149,158 +160,116 @@ class UdpSource:
         record: str | os.PathLike[str] | None = None,
         max_frames: int = 16,
         rcvbuf_bytes: int = RCVBUF_BYTES,
-        **assembler: Any,
+        hold_packets: int = 32,
+        ep1: bool = False,
+        plus_correction: bool = False,
+        clock: Clock = SYSTEM_CLOCK,
     ) -> None:
         if max_frames < 1:
             raise ValueError(f"max_frames={max_frames}: must be >= 1")
         self.device_ip = device_ip
-        self.assembler = FrameAssembler(cal, **assembler)
+        self.clock = clock
+        self.assembler = FrameAssembler(
+            cal, hold_packets=hold_packets, ep1=ep1, plus_correction=plus_correction
+        )
+        self._keep = PacketFilter(device_ip=device_ip)
         self.datagrams = 0
         self.bytes = 0
-        self.foreign = 0
-        self.frames_dropped = 0
-        self._q: queue.Queue[LidarFrame] = queue.Queue(maxsize=max_frames)
         self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._done = threading.Event()
-        self._error: Exception | None = None
         self._sock = open_udp_socket(
             port, host=host, group=group, iface=iface, rcvbuf_bytes=rcvbuf_bytes
         )
         self.port: int = self._sock.getsockname()[1]
         self.url = f"udp://{host or '0.0.0.0'}:{self.port}"
         self.rcvbuf_bytes = granted_rcvbuf_bytes(self._sock)
-        self._writer = PcapWriter(record) if record is not None else None
-        self._thread = threading.Thread(target=self._run, name=f"ml30s {self.url}", daemon=True)
-        self._thread.start()
+        try:
+            self._writer = PcapWriter(record) if record is not None else None
+        except BaseException:
+            self._sock.close()
+            raise
+        self._reader: BoundedReader[LidarFrame] = BoundedReader(
+            self._produce, url=self.url, max_items=max_frames, clock=clock,
+            timeout_message=lambda s: f"no frame within {s} s",
+        )  # fmt: skip
+        self._reader.start()
+
+    @property
+    def foreign(self) -> int:
+        """Datagrams on the port from another sender than ``device_ip``."""
+        return self._keep.foreign
+
+    @property
+    def frames_dropped(self) -> int:
+        return self._reader.dropped
 
     # ------------------------------------------------------------------ thread
+    def _produce(self, put: Callable[[LidarFrame], None], stopping: Callable[[], bool]) -> None:
+        try:
+            for frame in frames_from(self._datagrams(stopping), self._keep, self.assembler):
+                put(frame)
+        except BaseException:
+            # The open frames go out before the error: they were received whole. If they fail
+            # as the last one did (a bad table), the first error is the one that stands.
+            with contextlib.suppress(Exception):
+                for frame in self.assembler.finish():
+                    put(frame)
+            raise
 
-    def _run(self) -> None:
+    def _datagrams(self, stopping: Callable[[], bool]) -> Iterator[UdpDatagram | None]:
+        """The port's datagrams as they come (recorded first); None after a silence."""
         buf = bytearray(65536)
         view = memoryview(buf)
-        last_rx = time.monotonic()
-        try:
-            while not self._stop.is_set():
-                try:
-                    n, anc, _flags, addr = self._sock.recvmsg_into([view], _ANC_SIZE)
-                except TimeoutError:
-                    if time.monotonic() - last_rx > _IDLE_S:
-                        self._deliver(self.assembler.finish())
-                    continue
-                last_rx = time.monotonic()
-                t_ns, dst = _ancillary(anc)
-                if t_ns is None:
-                    t_ns = time.time_ns()
-                payload = bytes(view[:n])
-                with self._lock:
-                    self.datagrams += 1
-                    self.bytes += n
-                if self._writer is not None:
-                    self._writer.write_udp(
-                        payload, t_ns, src=addr, dst=(dst or "255.255.255.255", self.port)
-                    )
-                if self.device_ip is not None and addr[0] != self.device_ip:
-                    self.foreign += 1
-                    continue
-                self._deliver(self.assembler.push(payload, t_ns))
-        except OSError as exc:
-            if not self._stop.is_set():
-                self._error = LinkLost(f"{self.url}: {exc.strerror or exc}")
-                log.error("%s", self._error)
-        except ValueError as exc:  # an angle table that does not fit the packets: bad input
-            log.error("%s: receiver stopped: %s", self.url, exc)
-            self._error = exc
-        except Exception as exc:  # a receiver must not die silently: the reader hears of it
-            log.exception("%s: receiver stopped", self.url)
-            self._error = LinkLost(f"{self.url}: receiver stopped: {exc}")
-        finally:
+        clock = self.clock
+        last_rx = clock.monotonic_ns()
+        while not stopping():
             try:
-                self._deliver(self.assembler.finish())
-            except Exception as exc:
-                # The open frames fail as the last one did (a bad table): the error already
-                # stands; what must not fail is telling the reader the stream has ended.
-                log.debug("%s: open frames not delivered: %s", self.url, exc)
-                if self._error is None:
-                    self._error = LinkLost(f"{self.url}: receiver stopped: {exc}")
-            finally:
-                self._done.set()
-
-    def _deliver(self, frames: list[LidarFrame]) -> None:
-        for frame in frames:
-            while True:
-                try:
-                    self._q.put_nowait(frame)
-                    break
-                except queue.Full:
-                    # The consumer lags: the oldest frame goes, so what it gets next is fresh.
-                    try:
-                        self._q.get_nowait()
-                    except queue.Empty:
-                        continue
-                    with self._lock:
-                        self.frames_dropped += 1
+                n, anc, _flags, addr = self._sock.recvmsg_into([view], _ANC_SIZE)
+            except TimeoutError:
+                if clock.monotonic_ns() - last_rx > _IDLE_S * 1e9:
+                    yield None
+                continue
+            last_rx = clock.monotonic_ns()
+            t_ns, dst = _ancillary(anc)
+            if t_ns is None:
+                t_ns = clock.time_ns()
+            d = UdpDatagram(
+                t_ns, (addr[0], addr[1]), (dst or "255.255.255.255", self.port), bytes(view[:n])
+            )
+            with self._lock:
+                self.datagrams += 1
+                self.bytes += n
+            if self._writer is not None:
+                self._writer.write_udp(d.payload, t_ns, src=d.src, dst=d.dst)
+            yield d
 
     # ------------------------------------------------------------------ consumer
-
     def read(self, timeout_s: float | None = None) -> LidarFrame:
         """The next frame.
 
         Raises
         ------
         DeviceTimeout : none within ``timeout_s``.
-        LinkLost : the source was closed or the socket failed.
+        EndOfStream : the source was closed (a ``LinkLost``).
+        LinkLost : the socket failed.
         ValueError : the angle table does not fit the packets (the message names its file);
             the receiver stopped at the first frame it could not decode.
         """
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        while True:
-            wait = _POLL_S if deadline is None else min(_POLL_S, deadline - time.monotonic())
-            try:
-                return self._q.get(timeout=max(wait, 0.0))
-            except queue.Empty:
-                if self._done.is_set() and self._q.empty():
-                    raise self._error or LinkLost(f"{self.url}: source closed") from None
-                if deadline is not None and time.monotonic() >= deadline:
-                    raise DeviceTimeout(f"{self.url}: no frame within {timeout_s} s") from None
-
-    def __iter__(self) -> Iterator[LidarFrame]:
-        while True:
-            try:
-                yield self.read()
-            except LinkLost:
-                if self._error is not None:
-                    raise
-                return
+        return self._reader.get(timeout_s)
 
     def counters(self) -> dict[str, Any]:
         """Live counters: datagrams and bytes received, packet accounting, frames."""
         with self._lock:
-            out: dict[str, Any] = {
-                "datagrams": self.datagrams,
-                "bytes": self.bytes,
-                "foreign": self.foreign,
-                "frames_dropped": self.frames_dropped,
-            }
-        a = self.assembler
-        out.update(
-            frames=a.frames_delivered, complete_frames=a.complete_frames, frames_lost=a.frames_lost
-        )
-        out["packets"] = a.totals.as_dict()
-        out["rcvbuf_bytes"] = self.rcvbuf_bytes
+            out: dict[str, Any] = {"datagrams": self.datagrams, "bytes": self.bytes}
+        queued = self._reader.counters()
+        out.update(lidar_counters(self.assembler, self._keep))
+        out.update(frames_dropped=queued["dropped"], rcvbuf_bytes=self.rcvbuf_bytes,
+                   items=queued["items"], dropped=queued["dropped"])  # fmt: skip
         return out
 
     def close(self) -> None:
         """Stop the thread, deliver what is open, close the socket and any recording."""
-        self._stop.set()
-        if self._thread.is_alive() and threading.current_thread() is not self._thread:
-            self._thread.join(timeout=5 * _POLL_S + 1)
+        self._reader.stop()
         self._sock.close()
         if self._writer is not None:
             self._writer.close()
-
-    def __enter__(self) -> UdpSource:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+            self._writer = None

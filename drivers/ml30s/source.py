@@ -1,48 +1,37 @@
 """One way in: ``open_source(pcap_path_or_udp_port, cal=…)`` gives frames from a file or the wire.
 
-A source iterates :class:`~drivers.types.LidarFrame`, is a context manager, has ``close()`` and
-``is_live``, and keeps the running packet accounting in ``assembler.totals`` — the same for a
-recording and a live socket, so callers never ask which one they hold.
+Both readers satisfy :class:`~drivers.types.LidarSource` (``read(timeout_s)``, iteration,
+``is_live``, ``counters()``, ``close()``, a context manager), so callers never ask which one they
+hold. Both sit on the same packet layer (:mod:`drivers.ml30s.datagrams`): their datagrams pass one
+``PacketFilter`` (data port, sender, heartbeats) and one batcher into frames.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
+from drivers.clock import SYSTEM_CLOCK, Clock
+from drivers.errors import EndOfStream
 from drivers.ml30s.calibration import CalCollector, Calibration, load_calibration
+from drivers.ml30s.datagrams import PacketFilter, frames_from, lidar_counters
 from drivers.ml30s.frames import FrameAssembler
-from drivers.ml30s.heartbeat import HEARTBEAT_PORT, Heartbeat, parse_heartbeat
+from drivers.ml30s.heartbeat import HEARTBEAT_PORT
 from drivers.ml30s.live import DATA_PORT, UdpSource
 from drivers.ml30s.packet import PACKET_LEN
-from drivers.pcap import read_udp
-from drivers.types import LidarFrame
+from drivers.pcap import UdpDatagram, read_udp
+from drivers.types import LidarFrame, LidarSource, SourceBase
+
+__all__ = ["LidarSource", "PcapSource", "UdpSource", "open_source"]
 
 log = logging.getLogger(__name__)
 
 
-@runtime_checkable
-class LidarSource(Protocol):
-    """What a pcap replay and a live socket both are."""
-
-    is_live: bool
-    assembler: FrameAssembler
-
-    def __iter__(self) -> Iterator[LidarFrame]: ...
-
-    def __enter__(self) -> LidarSource: ...
-
-    def __exit__(self, *exc: object) -> None: ...
-
-    def close(self) -> None: ...
-
-
-class PcapSource:
-    """Frames from a pcap or pcapng recording.
+class PcapSource(SourceBase):
+    """Frames from a pcap or pcapng recording (a :class:`~drivers.types.LidarSource`).
 
     Parameters
     ----------
@@ -55,9 +44,12 @@ class PcapSource:
     device_ip : keep packets from this address only (a recording of several devices).
     table_from_file : with no ``cal``, look for the device's own table in the file first (CAL
         packets on any port, as the vendor SDK does, spec §4.2).
-    assembler : extra options for :class:`~drivers.ml30s.frames.FrameAssembler`.
+    hold_packets, ep1, plus_correction : the frame assembly's options
+        (:class:`~drivers.ml30s.frames.FrameAssembler`).
+    clock : with ``realtime``, the clock the pacing waits on.
 
-    Heartbeats in the file (UDP 55000) are collected in ``heartbeats`` as they pass.
+    Heartbeats in the file (UDP 55000) are collected in ``heartbeats`` as they pass. ``read``
+    never waits on a recording: ``timeout_s`` is accepted and ignored.
     """
 
     is_live = False
@@ -72,55 +64,64 @@ class PcapSource:
         port: int | None = DATA_PORT,
         device_ip: str | None = None,
         table_from_file: bool = True,
-        **assembler: Any,
+        hold_packets: int = 32,
+        ep1: bool = False,
+        plus_correction: bool = False,
+        clock: Clock = SYSTEM_CLOCK,
     ) -> None:
         if not speed > 0:
             raise ValueError(f"speed={speed!r}: must be > 0")
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(f"{self.path}: no such capture file")
+        self.url = str(self.path)
+        self.clock = clock
         self.realtime = realtime
         self.speed = speed
         self.port = data_port_in_file(self.path) if port is None else port
         self.device_ip = device_ip
         if cal is None and table_from_file:
             cal = table_in_file(self.path)
-        self.assembler = FrameAssembler(cal, **assembler)
-        self.heartbeats: list[Heartbeat] = []
+        self.assembler = FrameAssembler(
+            cal, hold_packets=hold_packets, ep1=ep1, plus_correction=plus_correction
+        )
+        self._keep = PacketFilter(port=self.port, device_ip=device_ip)
+        self.heartbeats = self._keep.heartbeats
+        self._frames = frames_from(self._datagrams(), self._keep, self.assembler)
+        self._items = 0
         self._closed = False
 
-    def __iter__(self) -> Iterator[LidarFrame]:
+    def _datagrams(self) -> Iterator[UdpDatagram]:
+        """The file's datagrams, paced by their host timestamps when ``realtime``."""
         t0_file: int | None = None
         t0_mono = 0
         for d in read_udp(self.path):
             if self._closed:
                 return
-            if d.dst[1] == HEARTBEAT_PORT:
-                hb = parse_heartbeat(d.payload, source=d.src, t_ns=d.t_ns)
-                if hb is not None:
-                    self.heartbeats.append(hb)
-                continue
-            if d.dst[1] != self.port or (self.device_ip and d.src[0] != self.device_ip):
-                continue
-            if self.realtime:
+            if self.realtime and d.dst[1] == self.port:
                 if t0_file is None:
-                    t0_file, t0_mono = d.t_ns, time.monotonic_ns()
+                    t0_file, t0_mono = d.t_ns, self.clock.monotonic_ns()
                 due = t0_mono + (d.t_ns - t0_file) / self.speed
-                wait_s = (due - time.monotonic_ns()) / 1e9
-                if wait_s > 0:
-                    time.sleep(wait_s)
-            yield from self.assembler.push(d.payload, d.t_ns)
+                self.clock.sleep((due - self.clock.monotonic_ns()) / 1e9)
+            yield d
+
+    def read(self, timeout_s: float | None = None) -> LidarFrame:
+        """The next frame; ``EndOfStream`` at the end of the recording or after ``close``."""
         if not self._closed:
-            yield from self.assembler.finish()
+            frame = next(self._frames, None)
+            if frame is not None and not self._closed:
+                self._items += 1
+                return frame
+        raise EndOfStream(f"{self.url}: end of recording")
+
+    def counters(self) -> dict[str, Any]:
+        """Packet accounting and frames so far (``items``; a file drops none)."""
+        out = lidar_counters(self.assembler, self._keep)
+        out.update(items=self._items, dropped=0)
+        return out
 
     def close(self) -> None:
         self._closed = True
-
-    def __enter__(self) -> PcapSource:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def data_port_in_file(path: str | os.PathLike[str], *, scan: int = 4000) -> int:
@@ -166,7 +167,16 @@ def open_source(
     *,
     cal: str | os.PathLike[str] | Calibration | None = None,
     realtime: bool = False,
-    **options: Any,
+    speed: float = 1.0,
+    port: int | None = DATA_PORT,
+    host: str = "",
+    group: str | None = None,
+    record: str | os.PathLike[str] | None = None,
+    device_ip: str | None = None,
+    hold_packets: int = 32,
+    ep1: bool = False,
+    plus_correction: bool = False,
+    clock: Clock = SYSTEM_CLOCK,
 ) -> PcapSource | UdpSource:
     """Frames from a recording or a live port, behind one interface.
 
@@ -175,25 +185,41 @@ def open_source(
     pcap_path_or_udp_port : a ``.pcap``/``.pcapng`` path, or a UDP port (an int, a string of
         digits, or ``udp://[host]:port``) to listen on.
     cal : a ``.cal`` path or a loaded :class:`Calibration` (None: xyz is NaN).
-    realtime : recordings only: replay at the recorded pace.
-    options : passed on (``port``, ``speed`` for files; ``host``, ``group``, ``record`` for
-        live; ``device_ip``, ``ep1``, ``plus_correction``, ``hold_packets`` for both).
+    realtime, speed, port : recordings only (:class:`PcapSource`).
+    host, group, record : live ports only (:class:`UdpSource`).
+    device_ip, hold_packets, ep1, plus_correction, clock : both.
 
     Raises
     ------
-    FileNotFoundError, ValueError : no such file, or a bad table or option (names which).
+    FileNotFoundError, ValueError : no such file, a bad table, or an option that does not apply
+        to the source (names which).
     drivers.errors.LinkLost : the port cannot be bound.
     """
     table = _resolve_cal(cal)
     target = pcap_path_or_udp_port
+    both: dict[str, Any] = dict(cal=table, device_ip=device_ip, hold_packets=hold_packets,
+                                ep1=ep1, plus_correction=plus_correction, clock=clock)  # fmt: skip
+    live_port: int | None = None
     if isinstance(target, str) and target.startswith("udp://"):
-        host, _, port = target[len("udp://") :].rpartition(":")
-        if not port.isdigit():
+        where, _, digits = target[len("udp://") :].rpartition(":")
+        if not digits.isdigit():
             raise ValueError(f"{target!r}: expected udp://[host]:port")
-        return UdpSource(int(port), cal=table, host=host, **options)
-    if isinstance(target, int) or (isinstance(target, str) and target.isdigit()):
-        port_no = int(target)
-        if not 0 <= port_no < 65536:
-            raise ValueError(f"port {port_no}: must be 0..65535 (0 picks a free one)")
-        return UdpSource(port_no, cal=table, **options)
-    return PcapSource(target, cal=table, realtime=realtime, **options)
+        live_port, host = int(digits), where or host
+    elif isinstance(target, int) or (isinstance(target, str) and target.isdigit()):
+        live_port = int(target)
+    if live_port is not None:
+        if not 0 <= live_port < 65536:
+            raise ValueError(f"port {live_port}: must be 0..65535 (0 picks a free one)")
+        for name, value, default in (("realtime", realtime, False), ("speed", speed, 1.0),
+                                     ("port", port, DATA_PORT)):  # fmt: skip
+            if value != default:
+                raise ValueError(f"{name}={value!r}: applies to a recording, not a live port")
+        return UdpSource(live_port, host=host, group=group, record=record, **both)
+    live_only: tuple[tuple[str, object], ...] = (
+        ("host", host or None), ("group", group), ("record", record)
+    )
+    for name, given in live_only:
+        if given is not None:
+            raise ValueError(f"{name}={given!r}: applies to a live port, not a recording")
+    assert not isinstance(target, int)
+    return PcapSource(target, realtime=realtime, speed=speed, port=port, **both)
