@@ -1,16 +1,18 @@
 """The polarizer controller driver: connect, identify, home, move, stream, calibrate, reconnect.
 
 The device keeps all state (position, target, homed, faults); this driver asks for it and never
-trusts its own memory of it across a reconnect. Every command carries a request tag, so replies
-are matched to requests and a late reply from before a retry or reconnect is dropped; a command
-whose reply does not come is sent again with the same tag, which is safe because every command of
-protocol 1 is absolute and idempotent (``firmware/PROTOCOL.md`` §4: a repeated ``MOVE`` to the
-running target is accepted with ``dup=1`` and changes nothing).
+trusts its own memory of it across a reconnect. This module holds the device verbs and what the
+device's pushed lines mean (status frames, events, banners); tags, retries, the reader thread and
+link loss are the engine's (``drivers.polarizer_engine.RequestEngine``), which every verb sends
+through. A command whose reply is lost is sent again with the same tag, which is safe because
+every command of protocol 1 is absolute and idempotent (``firmware/PROTOCOL.md`` §4: a repeated
+``MOVE`` to the running target is accepted with ``dup=1`` and changes nothing).
 
 Over a real port (``SerialLink``) a reader thread takes the device's lines as they come, so the
 angle stream and move callbacks run without the caller waiting. Over a link in virtual time
 (``sim.controller.VirtualLink``) there is no thread: whoever waits pumps the link, which advances
-the bench clock, and ``poll()`` lets bench time pass for streams and callbacks.
+the bench clock, and ``poll()`` lets bench time pass for streams and callbacks. Angle reports are
+stamped on the link's clock (``drivers.polarizer_link.link_clock``).
 
 Example
 -------
@@ -24,13 +26,13 @@ from __future__ import annotations
 import collections
 import itertools
 import logging
-import threading
-import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+from drivers.clock import SYSTEM_CLOCK, Clock
 from drivers.errors import DeviceError, DeviceTimeout, DriverError, LinkLost
+from drivers.polarizer_engine import RequestEngine
 from drivers.polarizer_link import ByteLog, PolarizerLink, SerialLink, find_ports
 from drivers.polarizer_protocol import (
     ERRORS_CSV,
@@ -40,22 +42,17 @@ from drivers.polarizer_protocol import (
     USB_VID,
     USTEPS_PER_REV,
     Banner,
-    ErrorCode,
     Event,
-    LineSplitter,
-    Reply,
+    Message,
     StatusFrame,
     format_angle,
-    format_command,
     load_errors,
     move_duration_s,
-    parse_line,
 )
 from drivers.types import AngleReport
 
 log = logging.getLogger(__name__)
 
-_PUMP_S = 0.05  # longest single read while waiting, so link loss and deadlines are seen promptly
 _MOVE_MARGIN_S = 1.0  # allowed beyond the planned duration of a move before it is a timeout
 
 
@@ -143,7 +140,7 @@ class MoveHandle:
         self.started_s = 0.0
         self.result: MoveResult | None = None
         self.error: DriverError | None = None
-        self._waiter: Callable[[Callable[[], bool], float, str], None] | None = None
+        self._waiter: Callable[[MoveHandle, float], None] | None = None
 
     @property
     def done(self) -> bool:
@@ -155,7 +152,7 @@ class MoveHandle:
             raise RuntimeError("move was never started")
         if timeout_s is None:
             timeout_s = self.planned_us * 1e-6 + _MOVE_MARGIN_S
-        self._waiter(lambda: self.done, timeout_s, f"move to {self.target_text}")
+        self._waiter(self, timeout_s)
         if self.error is not None:
             raise self.error
         assert self.result is not None
@@ -191,23 +188,15 @@ class Polarizer:
         retries: int = 2,
         errors_csv: str | Path = ERRORS_CSV,
     ) -> None:
-        if not timeout_s > 0:
-            raise ValueError(f"timeout_s: {timeout_s!r} must be > 0")
-        if retries < 0:
-            raise ValueError(f"retries: {retries!r} must be >= 0")
-        self.link = link
-        self.byte_log = byte_log
-        self.timeout_s = timeout_s
-        self.retries = retries
+        self._engine = RequestEngine(
+            link, on_message=self._on_message, on_lost=self._on_lost,
+            errors=load_errors(errors_csv), byte_log=byte_log, timeout_s=timeout_s,
+            retries=retries,
+        )  # fmt: skip
+        self._cv = self._engine.cv
         self._reopen = reopen
-        self._errors: dict[int, ErrorCode] = load_errors(errors_csv)
-        self._cv = threading.Condition(threading.RLock())
-        self._splitter = LineSplitter()
-        self._tags = itertools.count(1)
-        self._replies: dict[int, Reply | None] = {}
         self._move: MoveHandle | None = None
         self._homing: list[Event | DriverError] | None = None
-        self._lost: LinkLost | None = None
         self._banners: list[Banner] = []
         self.identity: Identity | None = None
         self.last_status: Status | None = None
@@ -215,10 +204,30 @@ class Polarizer:
         self.reset_seen = False
         self._reports: collections.deque[AngleReport] = collections.deque(maxlen=1024)
         self._angle_callbacks: list[Callable[[AngleReport], None]] = []
-        self._thread: threading.Thread | None = None
-        self._closing = False
         self._connecting = False
         self._stream_hz = 0
+
+    @property
+    def link(self) -> PolarizerLink:
+        """The transport (it can be swapped between sessions, e.g. by ``reconnect``)."""
+        return self._engine.link
+
+    @link.setter
+    def link(self, link: PolarizerLink) -> None:
+        self._engine.link = link
+
+    @property
+    def clock(self) -> Clock:
+        """The link's clock: what reports are stamped on and waits measured on."""
+        return self._engine.clock
+
+    @property
+    def byte_log(self) -> ByteLog | None:
+        return self._engine.byte_log
+
+    @property
+    def _tags(self) -> itertools.count[int]:
+        return self._engine.tags
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -237,23 +246,26 @@ class Polarizer:
         log_path: str | Path | None = None,
         timeout_s: float = 0.5,
         retries: int = 2,
+        clock: Clock = SYSTEM_CLOCK,
     ) -> Polarizer:
         """Open the controller at ``port``, or find it by USB VID:PID (and serial number).
+
+        ``clock`` is the link's (and the byte log's) clock.
 
         Raises ``DriverError`` naming the USB ids when no port is given and none is found, and
         ``LinkLost``/``DeviceTimeout`` naming the port when it does not open or answer.
         """
         path = port or discover(serial_number=serial_number)
-        byte_log = ByteLog(log_path) if log_path is not None else None
+        byte_log = ByteLog(log_path, clock=clock) if log_path is not None else None
 
         def reopen() -> PolarizerLink:
             # A given path is stable (a /dev/serial/by-id name, the sim's --link); a
             # discovered one can come back under another name, so look it up again.
             again = port or discover(serial_number=serial_number or _serial_of(pol))
-            return SerialLink(again)
+            return SerialLink(again, clock=clock)
 
-        pol = cls(SerialLink(path), byte_log=byte_log, reopen=reopen, timeout_s=timeout_s,
-                  retries=retries)
+        pol = cls(SerialLink(path, clock=clock), byte_log=byte_log, reopen=reopen,
+                  timeout_s=timeout_s, retries=retries)
         try:
             pol.connect()
         except DriverError:
@@ -274,18 +286,12 @@ class Polarizer:
         """
         previous = self.identity
         with self._cv:
-            self._lost = None
-            self._splitter.reset()
             self._banners.clear()
-        if not self.link.virtual_time and self._thread is None:
-            self._thread = threading.Thread(
-                target=self._reader, name=f"polarizer {self.port}", daemon=True
-            )
-            self._thread.start()
+        self._engine.begin()
         self._connecting = True
         try:
-            self._send_raw(b"\n")
-            self._command("HELLO")
+            self._engine.send_raw(b"\n")
+            self._engine.command("HELLO")
         finally:
             self._connecting = False
         with self._cv:
@@ -315,7 +321,7 @@ class Polarizer:
         asked for before is asked for again.
         """
         old = self.link
-        self._stop_reader()
+        self._engine.stop_reader()
         old.close()
         if link is None:
             if self._reopen is None:
@@ -329,22 +335,22 @@ class Polarizer:
 
     def _open_again(self, timeout_s: float) -> PolarizerLink:
         assert self._reopen is not None
-        clock = self.link
-        deadline = clock.monotonic_s() + timeout_s
+        clock = self.clock
+        deadline = clock.monotonic_ns() * 1e-9 + timeout_s
         delay_s = 0.05
         while True:
             try:
                 return self._reopen()
             except DriverError:
-                if clock.monotonic_s() + delay_s > deadline:
+                if clock.monotonic_ns() * 1e-9 + delay_s > deadline:
                     raise
                 clock.sleep(delay_s)
                 delay_s = min(2 * delay_s, 0.5)
 
     def close(self) -> None:
         """Close the link and the byte log. The device keeps running whatever it was doing."""
-        self._closing = True
-        self._stop_reader()
+        self._engine.closing = True
+        self._engine.stop_reader()
         self.link.close()
         if self.byte_log is not None:
             self.byte_log.close()
@@ -358,7 +364,7 @@ class Polarizer:
     # ------------------------------------------------------------------ commands
     def identify(self) -> Identity:
         """``VERSION``: the firmware, protocol, USB serial and boot count."""
-        reply = self._command("VERSION")
+        reply = self._engine.command("VERSION")
         f = reply.fields
         up = self.identity.up_ms if self.identity else 0
         self.identity = Identity(f["fw"], int(f["proto"]), f["serial"], int(f["boot"]), up)
@@ -366,7 +372,7 @@ class Polarizer:
 
     def status(self) -> Status:
         """``STATUS``: the device's state now (also kept as ``last_status``)."""
-        reply = self._command("STATUS")
+        reply = self._engine.command("STATUS")
         if reply.frame is None:
             raise DriverError(f"{self.port}: STATUS reply without a status frame")
         with self._cv:
@@ -381,9 +387,9 @@ class Polarizer:
         with self._cv:
             self._homing = []
         try:
-            self._command("HOME")
+            self._engine.command("HOME")
             homing = self._homing
-            self._wait(lambda: bool(homing), timeout_s, "homing")
+            self._engine.wait(lambda: bool(homing), timeout_s, "homing")
             outcome = homing[0]
         finally:
             with self._cv:
@@ -401,13 +407,13 @@ class Polarizer:
         """
         text = format_angle(deg, name="deg")
         handle = MoveHandle(float(text), text, on_done=on_done)
-        handle._waiter = self._wait
+        handle._waiter = self._wait_move
         with self._cv:
             previous = self._move
             self._move = handle
-        handle.started_s = self.link.monotonic_s()
+        handle.started_s = self._engine.monotonic_s()
         try:
-            reply = self._command(f"MOVE {text}")
+            reply = self._engine.command(f"MOVE {text}")
         except DriverError:
             with self._cv:
                 self._move = previous if previous is not None and not previous.done else None
@@ -436,13 +442,13 @@ class Polarizer:
 
     def stop(self) -> None:
         """``STOP``: decelerate now; a running move ends with ``MoveStopped``."""
-        self._command("STOP")
+        self._engine.command("STOP")
 
     def stream(self, hz: int) -> int:
         """``STREAM hz`` (0–50, 0 = off): status frames become ``AngleReport``s; returns N."""
         if not isinstance(hz, int) or not 0 <= hz <= 50:
             raise ValueError(f"hz: {hz!r} is not an integer in 0..50")
-        self._stream_hz = int(self._command(f"STREAM {hz}").fields["hz"])
+        self._stream_hz = int(self._engine.command(f"STREAM {hz}").fields["hz"])
         return self._stream_hz
 
     def on_angle(self, callback: Callable[[AngleReport], None]) -> None:
@@ -460,30 +466,24 @@ class Polarizer:
 
     def poll(self, duration_s: float) -> None:
         """Let ``duration_s`` pass on the link's clock while taking the device's lines."""
-        deadline = self.link.monotonic_s() + duration_s
-        while (remaining := deadline - self.link.monotonic_s()) > 0:
-            if self._reads_here():
-                self._pump(min(remaining, _PUMP_S))
-            else:
-                self.link.sleep(min(remaining, _PUMP_S))
-            self._raise_if_lost()
+        self._engine.poll(duration_s)
 
     def settings(self) -> dict[str, float]:
         """``GET``: vmax (µsteps/s), amax (µsteps/s²), vhome (µsteps/s), zero (deg), ncal."""
-        return {k: float(v) for k, v in self._command("GET").fields.items()}
+        return {k: float(v) for k, v in self._engine.command("GET").fields.items()}
 
     def set_setting(self, key: str, value: float) -> float:
         """``SET key value``: returns the value now in force."""
         if key not in ("vmax", "amax", "vhome", "zero"):
             raise ValueError(f"key: {key!r} is not one of vmax, amax, vhome, zero")
         text = f"{value:.3f}" if key == "zero" else str(int(value))
-        now = float(self._command(f"SET {key} {text}").fields[key])
+        now = float(self._engine.command(f"SET {key} {text}").fields[key])
         self.last_settings[key] = now
         return now
 
     def calibration(self) -> dict[float, float]:
         """``GET CAL``: the correction table, target degrees → correction degrees."""
-        reply = self._command("GET CAL")
+        reply = self._engine.command("GET CAL")
         table = {}
         for word in reply.words:
             if ":" in word:
@@ -505,151 +505,38 @@ class Polarizer:
         for _, corr in entries:
             if not -5.0 <= corr <= 5.0:
                 raise ValueError(f"correction: {corr!r} is not in -5..5 degrees")
-        self._command("CLEAR CAL")
+        self._engine.command("CLEAR CAL")
         for target, corr in entries:
-            self._command(f"SET CAL {target} {corr:.3f}")
+            self._engine.command(f"SET CAL {target} {corr:.3f}")
         if save:
             self.save()
 
     def save(self) -> None:
         """``SAVE``: settings and the correction table into flash."""
-        self._command("SAVE", timeout_s=2.0)
+        self._engine.command("SAVE", timeout_s=2.0)
 
     def clear_error(self) -> None:
-        self._command("CLEAR ERR")
+        self._engine.command("CLEAR ERR")
 
-    # ------------------------------------------------------------------ the wire
-    def _send_raw(self, data: bytes) -> None:
-        self._raise_if_lost()
-        if self.byte_log is not None:
-            self.byte_log.record("tx", data)
-        try:
-            self.link.write(data)
-        except LinkLost as exc:
-            self._set_lost(exc)
-            raise
+    # ------------------------------------------------------------------ what the device says
+    def _wait_move(self, move: MoveHandle, timeout_s: float) -> None:
+        self._engine.wait(lambda: move.done, timeout_s, f"move to {move.target_text}")
 
-    def _command(self, command: str, *, timeout_s: float | None = None) -> Reply:
-        """Send one tagged line and wait for its reply, resending it (same tag) on silence."""
-        tag = next(self._tags) % 1_000_000_000
-        line = format_command(command, tag=tag)
-        wait_s = timeout_s or self.timeout_s
-        with self._cv:
-            self._replies[tag] = None
-        try:
-            for attempt in range(self.retries + 1):
-                if attempt:
-                    log.info("%s: no reply to %r, sending it again", self.port, command)
-                self._send_raw(line)
-                try:
-                    self._wait(lambda: self._replies.get(tag) is not None, wait_s, command)
-                    break
-                except DeviceTimeout as exc:
-                    if attempt == self.retries:
-                        raise DeviceTimeout(
-                            f"{self.port}: no answer to {command} "
-                            f"(sent {attempt + 1} times, {wait_s:g} s each)"
-                        ) from exc
-            with self._cv:
-                reply = self._replies[tag]
-        finally:
-            with self._cv:
-                self._replies.pop(tag, None)
-        assert reply is not None
-        if not reply.ok:
-            raise DeviceError(reply.code, self._error_text(reply.code, reply.text),
-                              where=f"{self.port}: {command}")
-        return reply
-
-    def _error_text(self, code: int, fallback: str = "") -> str:
-        entry = self._errors.get(code)
-        return entry.text if entry else (fallback or "unknown error")
-
-    def _wait(self, done: Callable[[], bool], timeout_s: float, what: str) -> None:
-        deadline = self.link.monotonic_s() + timeout_s
-        with self._cv:
-            while not done():
-                self._raise_if_lost()
-                remaining = deadline - self.link.monotonic_s()
-                if remaining <= 0:
-                    raise DeviceTimeout(f"{self.port}: no answer to {what} in {timeout_s:g} s")
-                if self._reads_here():
-                    self._pump(min(remaining, _PUMP_S))
-                else:
-                    self._cv.wait(min(remaining, _PUMP_S))
-
-    def _reads_here(self) -> bool:
-        """Whether the calling thread must read the link itself: there is no reader thread, or
-        it is the reader thread (a callback sending a command), which waiting would deadlock."""
-        return self._thread is None or self._thread is threading.current_thread()
-
-    def _pump(self, timeout_s: float) -> None:
-        try:
-            data = self.link.read(timeout_s)
-        except LinkLost as exc:
-            self._set_lost(exc)
-            raise
-        self._take(data)
-
-    def _reader(self) -> None:
-        link = self.link
-        while self._thread is threading.current_thread():
-            try:
-                data = link.read(_PUMP_S)
-            except LinkLost as exc:
-                if self._thread is threading.current_thread() and not self._closing:
-                    self._set_lost(exc)
-                return
-            self._take(data)
-
-    def _stop_reader(self) -> None:
-        thread, self._thread = self._thread, None
-        if thread is not None and thread is not threading.current_thread():
-            thread.join(timeout=2 * _PUMP_S + 1.0)
-
-    def _take(self, data: bytes) -> None:
-        if not data:
-            return
-        if self.byte_log is not None:
-            self.byte_log.record("rx", data)
-        callbacks: list[Callable[[], None]] = []
-        with self._cv:
-            for line in self._splitter.feed(data):
-                try:
-                    msg = parse_line(line)
-                except ValueError:
-                    log.warning("%s: ignoring device line %r", self.port, line)
-                    continue
-                callbacks.extend(self._dispatch(msg))
-            self._cv.notify_all()
-        for cb in callbacks:  # outside the lock: a callback may call back into the driver
-            try:
-                cb()
-            except Exception:
-                # A caller's callback that raises must not take the reader thread with it: every
-                # later reply would go unread and each command time out, the cause unseen.
-                log.exception("%s: an angle or move callback raised; ignored", self.port)
-
-    def _dispatch(self, msg: Reply | StatusFrame | Event | Banner) -> list[Callable[[], None]]:
-        if isinstance(msg, Reply):
-            if msg.tag is not None and msg.tag in self._replies:
-                if self._replies[msg.tag] is None:  # a second reply to a resent line is dropped
-                    self._replies[msg.tag] = msg
-            else:
-                log.debug("%s: dropping reply to no pending request: %r", self.port, msg)
-            return []
+    def _on_message(self, msg: Message) -> list[Callable[[], None]]:
         if isinstance(msg, StatusFrame):
             return self._on_frame(msg)
         if isinstance(msg, Event):
             return self._on_event(msg)
-        return self._on_banner(msg)
+        if isinstance(msg, Banner):
+            return self._on_banner(msg)
+        return []
 
     def _on_frame(self, frame: StatusFrame) -> list[Callable[[], None]]:
         self.last_status = self._status_from(frame)
         report = AngleReport(
             deg=float("nan") if frame.deg is None else frame.deg,
             moving=frame.moving,
-            t_ns=time.time_ns(),
+            t_ns=self.clock.time_ns(),
             device_ms=frame.device_ms,
         )
         self._reports.append(report)
@@ -669,7 +556,7 @@ class Polarizer:
                 target_deg=move.target_deg,
                 reached_deg=float("nan") if reached is None else reached,
                 device_us=int(ev.fields.get("us", "0")),
-                elapsed_s=self.link.monotonic_s() - move.started_s,
+                elapsed_s=self._engine.monotonic_s() - move.started_s,
                 distance_usteps=move.distance_usteps,
             )
         elif ev.kind in ("STOPPED", "FAULT"):
@@ -682,7 +569,7 @@ class Polarizer:
     def _event_error(self, ev: Event, what: str) -> DriverError:
         if ev.kind == "FAULT":
             code = int(ev.fields.get("code", "0"))
-            return DeviceError(code, self._error_text(code), where=f"{self.port}: {what}")
+            return DeviceError(code, self._engine.error_text(code), where=f"{self.port}: {what}")
         return MoveStopped(f"{self.port}: {what} stopped at {ev.fields.get('deg', '?')} deg")
 
     def _on_banner(self, banner: Banner) -> list[Callable[[], None]]:
@@ -695,10 +582,8 @@ class Polarizer:
                 f"{self.port}: device reset (boot {known.boot_count} -> {banner.boot_count}); "
                 "position lost, HOME again"
             )
-            self._fail_move(exc)
-            if self._homing is not None:
-                self._homing.append(exc)
-            self._lost = exc
+            self._on_lost(exc)
+            self._engine.fail(exc)
         return []
 
     def _fail_move(self, exc: DriverError) -> None:
@@ -707,22 +592,14 @@ class Polarizer:
             move.error = exc
 
     def _status_from(self, frame: StatusFrame) -> Status:
-        text = self._error_text(frame.error_code) if frame.error_code else ""
+        text = self._engine.error_text(frame.error_code) if frame.error_code else ""
         return Status(**vars(frame), error_text=text)
 
-    def _set_lost(self, exc: LinkLost) -> None:
-        with self._cv:
-            if self._lost is None:
-                self._lost = exc
-            self._fail_move(exc)
-            if self._homing is not None:
-                self._homing.append(exc)
-            self._cv.notify_all()
-
-    def _raise_if_lost(self) -> None:
-        lost = self._lost
-        if lost is not None:
-            raise lost
+    def _on_lost(self, exc: LinkLost) -> None:
+        """The link is gone (or the device reset): what waits on the device fails with ``exc``."""
+        self._fail_move(exc)
+        if self._homing is not None:
+            self._homing.append(exc)
 
 
 def _was_reset(known: Identity, banner: Banner) -> bool:

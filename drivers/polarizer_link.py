@@ -1,9 +1,15 @@
 """Transports for the polarizer controller: the USB-CDC serial port, discovery, and the byte log.
 
 A transport (``PolarizerLink``) moves bytes and nothing else; the line protocol is in
-``drivers.polarizer_protocol`` and the state machine in ``drivers.polarizer``. The real port
-(``SerialLink``) and the simulated bench's ``sim.controller.VirtualLink`` both satisfy it, so the
-same driver runs on hardware and, in virtual time, on the bench.
+``drivers.polarizer_protocol``, the request/reply engine in ``drivers.polarizer_engine`` and the
+device verbs in ``drivers.polarizer``. The real port (``SerialLink``) and the simulated bench's
+``sim.controller.VirtualLink`` both satisfy it, so the same driver runs on hardware and, in
+virtual time, on the bench.
+
+Time: a link carries the :class:`~drivers.clock.Clock` it runs on as ``link.clock``
+(``SerialLink(port, clock=…)``, ``SYSTEM_CLOCK`` by default). :func:`link_clock` gives the clock
+of any link; for a link that has no ``clock`` attribute it builds one from the link's
+``monotonic_s()`` and ``sleep()`` (the form links had before), with the host's wall clock.
 """
 
 from __future__ import annotations
@@ -11,11 +17,11 @@ from __future__ import annotations
 import json
 import logging
 import threading
-import time
 from collections.abc import Iterable
 from pathlib import Path
 from typing import IO, Any, Protocol, runtime_checkable
 
+from drivers.clock import SYSTEM_CLOCK, Clock
 from drivers.errors import LinkLost
 
 log = logging.getLogger(__name__)
@@ -26,8 +32,10 @@ class PolarizerLink(Protocol):
     """A byte pipe to the controller.
 
     port : what it is connected to (a tty path, a URL), for messages.
-    virtual_time : True when ``read``'s timeout and ``sleep`` are bench time, not wall time; the
-        driver then waits by reading instead of on a reader thread.
+    virtual_time : True when ``read``'s timeout is bench time, not wall time; the driver then
+        waits by reading instead of on a reader thread.
+
+    Its clock is found by :func:`link_clock` (module docstring).
     """
 
     port: str
@@ -41,13 +49,36 @@ class PolarizerLink(Protocol):
         """Bytes that arrived within ``timeout_s`` (b"" if none); raises ``LinkLost``."""
         ...
 
-    def sleep(self, dt_s: float) -> None: ...
-
-    def monotonic_s(self) -> float:
-        """The link's monotonic clock, seconds (wall time for hardware, bench time in the sim)."""
-        ...
-
     def close(self) -> None: ...
+
+
+class _LinkTime:
+    """The clock of a link without a ``clock``: its ``monotonic_s``/``sleep``, the host's wall."""
+
+    def __init__(self, link: Any) -> None:
+        self._link = link
+
+    def time_ns(self) -> int:
+        return SYSTEM_CLOCK.time_ns()
+
+    def monotonic_ns(self) -> int:
+        return round(float(self._link.monotonic_s()) * 1e9)
+
+    def sleep(self, seconds: float) -> None:
+        self._link.sleep(seconds)
+
+
+def link_clock(link: PolarizerLink) -> Clock:
+    """The clock ``link`` runs on: ``link.clock``, else one made from its ``monotonic_s``/``sleep``.
+
+    Raises ``TypeError`` for a link that has neither (the message names its port).
+    """
+    clock = getattr(link, "clock", None)
+    if clock is not None:
+        return clock
+    if callable(getattr(link, "monotonic_s", None)) and callable(getattr(link, "sleep", None)):
+        return _LinkTime(link)
+    raise TypeError(f"{link.port}: a link needs a clock (or monotonic_s and sleep)")
 
 
 class SerialLink:
@@ -59,10 +90,11 @@ class SerialLink:
 
     virtual_time = False
 
-    def __init__(self, port: str, *, baudrate: int = 115200) -> None:
+    def __init__(self, port: str, *, baudrate: int = 115200, clock: Clock = SYSTEM_CLOCK) -> None:
         import serial  # pyserial
 
         self.port = port
+        self.clock = clock
         self._serial_error: tuple[type[BaseException], ...] = (serial.SerialException, OSError)
         try:
             # The baud rate means nothing to USB-CDC or a pty; pyserial needs one.
@@ -90,12 +122,6 @@ class SerialLink:
         except (TypeError, AttributeError) as exc:
             # pyserial's read on a port closed by another thread dereferences a None fd.
             raise LinkLost(f"{self.port}: link closed") from exc
-
-    def sleep(self, dt_s: float) -> None:
-        time.sleep(max(0.0, dt_s))
-
-    def monotonic_s(self) -> float:
-        return time.monotonic()
 
     def close(self) -> None:
         try:
@@ -137,16 +163,18 @@ def find_ports(
 class ByteLog:
     """Every byte to and from the controller, as JSON lines ``{t_ns, dir, data}``.
 
-    ``t_ns`` is host wall-clock nanoseconds (``time.time_ns()``) when the bytes were handed to or
-    taken from the transport; ``dir`` is ``"tx"`` (host → device) or ``"rx"``; ``data`` is the bytes
-    as a string, one character per byte (Latin-1), so any byte survives JSON and
+    ``t_ns`` is host wall-clock nanoseconds (the ``t_ns`` given to :meth:`record`, else the log's
+    ``clock``) when the bytes were handed to or taken from the transport; ``dir`` is ``"tx"``
+    (host → device) or ``"rx"``; ``data`` is the bytes as a string, one character per byte
+    (Latin-1), so any byte survives JSON and
     ``data.encode("latin-1")`` gives the bytes back. Each record is flushed at once, so an unplug
     or a crash leaves everything already exchanged on disk (the session's
     ``streams/polarizer.jsonl``).
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, *, clock: Clock = SYSTEM_CLOCK) -> None:
         self.path = Path(path)
+        self.clock = clock
         self._fh: IO[str] = open(self.path, "a", encoding="ascii")  # noqa: SIM115 - kept open
         self._lock = threading.Lock()
 
@@ -156,7 +184,7 @@ class ByteLog:
         if not data:
             return
         line = json.dumps(
-            {"t_ns": time.time_ns() if t_ns is None else t_ns, "dir": direction,
+            {"t_ns": self.clock.time_ns() if t_ns is None else t_ns, "dir": direction,
              "data": data.decode("latin-1")},
             ensure_ascii=True,
         )
