@@ -96,7 +96,8 @@ def _free_udp_port() -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from sim.bench import Bench, Devices
+    from sim.bench import Devices
+    from sim.serve import Bench
 
     if not 0 <= args.lidar_port <= 65535:
         raise ValueError(f"--lidar-port: {args.lidar_port} is not a port number")

@@ -17,7 +17,8 @@ import pytest
 
 from app.cli import main
 from drivers.session import open_session, verify
-from sim.bench import Bench, Devices, render_session
+from sim.bench import Devices, render_session
+from sim.serve import Bench
 
 REPO = Path(__file__).resolve().parents[2]
 
