@@ -207,6 +207,80 @@ def internal_tau(t_slab: np.ndarray, n: float) -> np.ndarray:
     return (-(T**2) + np.sqrt(T**4 + 4 * t**2 * R**2)) / (2 * t * R**2)
 
 
+_POISSON_DIRECT_MAX = 24.0  # larger means go to numpy's sampler (PTRS); see poisson_f32
+_POISSON_DENSE_UNTIL = 64  # the CDF is summed over all samples until 1/64 are left
+
+
+def poisson_f32(lam: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Poisson draws of mean ``lam`` (any shape, ≥ 0) as float32, about twice numpy's speed at
+    the few-electron means of a night frame.
+
+    numpy draws each small-mean variate by a scalar loop (~50 ns each); here one uniform per
+    sample is inverted through the Poisson CDF, built up term by term over the whole array at
+    once, then over the few samples still short of their uniform. Means above
+    ``_POISSON_DIRECT_MAX`` (hot pixels, bright scenes) are drawn by numpy. The CDF is summed in
+    float32: its rounding (≤ 1e-6) moves the distribution by less than that, and a sample whose
+    uniform lies above what float32 can sum to stops where the remaining mass is < 1e-9.
+    """
+    flat = np.asarray(lam, np.float32).ravel()
+    n = flat.size
+    big = flat > _POISSON_DIRECT_MAX
+    small = np.where(big, np.float32(0.0), flat)
+    u = rng.random(n, dtype=np.float32)
+    term = np.exp(-small)  # P(k = i), from i = 0
+    cdf = term.copy()
+    k = np.zeros(n, np.int16)  # counts ≤ a few × _POISSON_DIRECT_MAX; adds a bool fast
+    short = np.empty(n, bool)
+    i = 0
+    # Dense over all samples while many are still short of their uniform (≈10 terms at night).
+    while True:
+        np.greater(u, cdf, out=short)
+        if np.count_nonzero(short) <= n // _POISSON_DENSE_UNTIL:
+            break
+        k += short
+        i += 1
+        term *= small
+        term *= np.float32(1.0 / i)
+        cdf += term
+    idx = np.flatnonzero(short)
+    lam_s, u_s, term_s, cdf_s = small[idx], u[idx], term[idx], cdf[idx]
+    while idx.size:
+        i += 1
+        term_s = term_s * lam_s / np.float32(i)
+        cdf_s = cdf_s + term_s
+        done = (u_s <= cdf_s) | ((term_s < 1e-9) & (i > lam_s))
+        k[idx[done]] = i
+        keep = ~done
+        idx, lam_s, u_s = idx[keep], lam_s[keep], u_s[keep]
+        term_s, cdf_s = term_s[keep], cdf_s[keep]
+    out = k.astype(np.float32)
+    hot = np.flatnonzero(big)
+    if hot.size:
+        out[hot] = rng.poisson(flat[hot].astype(np.float64))
+    return out.reshape(np.shape(lam))
+
+
+def normal_f32(shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
+    """Standard normal draws as float32, by Box–Muller on float32 uniforms: 1.4× the speed of
+    ``rng.standard_normal(dtype=float32)`` here. The 24-bit uniforms cut the tails at 5.8 σ
+    (a share of 8e-9 of the samples), far beyond anything a frame's statistics can see."""
+    n = math.prod(shape)
+    h = (n + 1) // 2
+    out = np.empty(2 * h, np.float32)
+    r = rng.random(h, dtype=np.float32)
+    np.subtract(np.float32(1.0), r, out=r)  # (0, 1]: log is finite
+    np.log(r, out=r)
+    r *= np.float32(-2.0)
+    np.sqrt(r, out=r)
+    phase = rng.random(h, dtype=np.float32)
+    phase *= np.float32(2 * math.pi)
+    np.cos(phase, out=out[:h])
+    np.sin(phase, out=out[h:])
+    out[:h] *= r
+    out[h:] *= r
+    return out[:n].reshape(shape)
+
+
 @dataclass
 class FieldAngles:
     """The polarizer's TRUE axis angle during one field: the average of cos2θ and sin2θ, and the
@@ -261,6 +335,7 @@ class CameraSim:
 
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng([self.seed, 25])
+        self._noisy: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._render()
         # The settled AGC: the frame's mean signal (analyzer at 0°) brought to the target.
         p = self.params
@@ -388,23 +463,42 @@ class CameraSim:
         expected value of V (DN above black, before rounding and clipping)."""
         p, rng = self.params, self._rng
         g = self.gain_dn_per_e
-        lam = self.expected_electrons(fields)
         luma = self._luma
         if not noise:
-            return luma(g * lam)
-        sig = lam * self.prnu_map
-        e = rng.poisson(np.maximum(sig + self.dark_map_e, 0.0)).astype(np.float32)
+            return luma(g * self.expected_electrons(fields))
+        # Expected photo- and dark electrons with the PRNU applied, float32 (the noise dwarfs
+        # its rounding); the constant parts were folded together once in _noisy_terms.
+        B0, B1, B2 = self._noisy_terms()
+        lam = np.empty(B0.shape, np.float32)
+        for parity, f in enumerate(fields):
+            rows = slice(parity, None, 2)
+            np.multiply(B1[rows], np.float32(f.mean_cos2), out=lam[rows])
+            lam[rows] += B0[rows]
+            lam[rows] += B2[rows] * np.float32(f.mean_sin2)
+        np.maximum(lam, 0.0, out=lam)
+        e = poisson_f32(lam, rng)
         # The optical-black clamp removes the mean dark level; its shot noise and DSNU remain.
         e -= np.float32(p.dark_e)
-        e += rng.standard_normal(e.shape, dtype=np.float32) * np.float32(p.read_e)
-        e += self.column_e.astype(np.float32)[None, :]
-        v = np.minimum(e * np.float32(g), np.float32(219.0 * p.white_clip))
+        e += normal_f32(e.shape, rng) * np.float32(p.read_e)
+        e += self._column_f32
+        e *= np.float32(g)
+        v = np.minimum(e, np.float32(219.0 * p.white_clip), out=e)
         if p.gamma != 1.0:
             v = 219.0 * np.sign(v) * (np.abs(v) / 219.0) ** p.gamma
         v = luma(v)
         y = v + np.float32(p.black_dn)
-        y += rng.standard_normal(y.shape, dtype=np.float32) * np.float32(p.adc_sigma_dn)
-        return np.clip(np.rint(y), 1, 254).astype(np.uint8)
+        y += normal_f32(y.shape, rng) * np.float32(p.adc_sigma_dn)
+        return np.clip(np.rint(y, out=y), 1, 254, out=y).astype(np.uint8)
+
+    def _noisy_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A0·PRNU + dark, A1·PRNU, A2·PRNU) as float32 (H, W), made on first use."""
+        if self._noisy is None:
+            pr = self.prnu_map
+            self._noisy = ((self.A[0] * pr + self.dark_map_e).astype(np.float32),
+                           (self.A[1] * pr).astype(np.float32),
+                           (self.A[2] * pr).astype(np.float32))
+            self._column_f32 = self.column_e.astype(np.float32)[None, :]
+        return self._noisy
 
     def truth_arrays(self) -> dict[str, np.ndarray]:
         """Noise-free Stokes in DN (3, H, W) float32 [S0, S1, S2], DoP, AoP (degrees, camera

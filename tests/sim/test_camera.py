@@ -273,3 +273,49 @@ def test_agc_rails_at_night_and_holds_the_level_in_bright_light(glass_cart):
     assert bright.gain_dn_per_e < night.gain_dn_per_e / 10
     level = bright.frame_dn(_static(0.0), noise=False).mean()
     assert level == pytest.approx(bright.params.agc_target_dn, rel=1e-6)
+
+
+def test_fast_poisson_draws_follow_the_poisson_law():
+    # The frame's shot noise comes from poisson_f32 (CDF inversion over the array; numpy for
+    # means above 24). Each mean's histogram must match the exact pmf within 5 binomial σ per
+    # count, on means that exercise every path: the dense sum, the tail over few samples, the
+    # boundary and numpy's sampler; and no draw beyond the pmf's 1e-9 tail (a float32 CDF that
+    # never reaches its uniform once ran such a sample up to the iteration cap).
+    from scipy.stats import poisson
+
+    from sim.camera import poisson_f32
+
+    rng = np.random.default_rng(0)
+    means = np.array([0.0, 0.05, 0.7, 2.5, 4.0, 9.0, 23.9, 24.5, 180.0])
+    n = 100_000
+    lam = np.repeat(means, n).reshape(len(means), n).T.copy()  # interleaved, as in a frame
+    k = poisson_f32(lam, rng)
+    assert k.dtype == np.float32 and k.shape == lam.shape
+    for j, m in enumerate(means):
+        draws = k[:, j].astype(np.int64)
+        assert np.all(draws == k[:, j])
+        assert draws.max() <= poisson.ppf(1 - 1e-9, m)
+        top = int(poisson.ppf(1 - 1e-6, m)) + 1
+        counts = np.bincount(draws, minlength=top + 1)
+        p = poisson.pmf(np.arange(counts.size), m)
+        tol = 5 * np.sqrt(p * (1 - p) / n) + 2 / n
+        assert np.all(np.abs(counts / n - p) <= tol), f"mean {m}"
+        assert draws.mean() == pytest.approx(m, abs=5 * math.sqrt(max(m, 1e-3) / n) + 1e-9)
+
+
+def test_fast_normal_draws_are_standard_normal():
+    # The read and ADC noise come from normal_f32 (Box–Muller on float32 uniforms). Moments and
+    # the CDF at nine points against the standard normal, within 5 σ of their sampling noise.
+    from sim.camera import normal_f32
+
+    rng = np.random.default_rng(1)
+    z = normal_f32((1001, 1001), rng).astype(np.float64).ravel()  # odd: the halves are trimmed
+    n = z.size
+    assert z.mean() == pytest.approx(0.0, abs=5 / math.sqrt(n))
+    assert z.var() == pytest.approx(1.0, abs=5 * math.sqrt(2 / n))
+    assert np.mean(z**4) == pytest.approx(3.0, abs=5 * math.sqrt(96 / n))
+    for x in (-3.0, -2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0, 3.0):
+        p = norm.cdf(x)
+        assert np.mean(z <= x) == pytest.approx(p, abs=5 * math.sqrt(p * (1 - p) / n))
+    # Neighbours (the two halves of one Box–Muller pair sit n/2 apart) are uncorrelated.
+    assert abs(np.corrcoef(z[: n // 2], z[n // 2 : 2 * (n // 2)])[0, 1]) < 5 / math.sqrt(n / 2)
