@@ -65,9 +65,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 
 def run(args: argparse.Namespace) -> int:
+    from app.io_calib import read_camera_json, read_pairs_csv
     from fusion import calibration
-    from fusion.camera import read_camera_json
-    from fusion.pairs import read_pairs_csv
 
     if not args.tau_px > 0:
         raise UsageError(f"--tau-px must be > 0, got {args.tau_px}")
@@ -126,8 +125,8 @@ def _write_json(path: Path, doc: dict) -> None:
 def run_intrinsics(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from app.io_images import read_gray
     from fusion.camera import calibrate_chessboard
-    from fusion.imageio import read_gray
 
     pattern = _pattern(args.pattern)
     if not args.square_m > 0:

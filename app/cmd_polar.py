@@ -51,7 +51,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from fusion import imageio, polarization
+    from app import io_images as imageio
+    from fusion import polarization
 
     angles = list(args.angles) if args.angles else None
     if angles is None:
@@ -119,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         out.mkdir(parents=True, exist_ok=True)
         for name, arr in arrays.items():
-            np.save(out / f"{name}.npy", np.ascontiguousarray(arr, dtype=np.float32))
+            imageio.write_npy(out / f"{name}.npy", np.ascontiguousarray(arr, dtype=np.float32))
         imageio.write_scalar_png(out / "S0.png", s[0], colormap="gray")
         imageio.write_scalar_png(out / "dop.png", dop, lo=0.0, hi=1.0, colormap="viridis")
         imageio.write_scalar_png(out / "aop.png", aop, lo=0.0, hi=180.0, colormap="twilight")

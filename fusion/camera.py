@@ -13,11 +13,9 @@ the centre of the top-left pixel. The distortion vector is (k1, k2, p1, p2, k3).
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -71,22 +69,15 @@ class Camera:
         return out
 
 
-def read_camera_json(path: str | Path) -> Camera:
-    """A :class:`Camera` from a K.json file; ``ValueError`` naming the file and key when bad."""
-    p = Path(path)
-    try:
-        doc = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{p}: no such file") from None
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{p}: line {exc.lineno}: not JSON ({exc.msg})") from None
+def camera_from_dict(doc: Any) -> Camera:
+    """A :class:`Camera` from the K.json document; ``ValueError`` naming the key when bad."""
     if not isinstance(doc, dict) or "K" not in doc:
-        raise ValueError(f"{p}: expected an object with key 'K' (and 'dist', 'size')")
+        raise ValueError("expected an object with key 'K' (and 'dist', 'size')")
     size = doc.get("size")
     if size is not None:
         if not (isinstance(size, list) and len(size) == 2
                 and all(isinstance(x, int) for x in size)):
-            raise ValueError(f"{p}: 'size' must be [width, height] in pixels, got {size!r}")
+            raise ValueError(f"'size' must be [width, height] in pixels, got {size!r}")
         size = (int(size[0]), int(size[1]))
     try:
         return Camera(
@@ -94,8 +85,8 @@ def read_camera_json(path: str | Path) -> Camera:
             dist=np.asarray(doc.get("dist", [0, 0, 0, 0, 0]), dtype=np.float64),
             size=size,
         )
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{p}: {exc}") from None
+    except TypeError as exc:
+        raise ValueError(str(exc)) from None
 
 
 def project(xyz_cam_m: np.ndarray, camera: Camera) -> np.ndarray:

@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from app.io_calib import read_camera_json
 from fusion.camera import (
     Camera,
     backproject,
     calibrate_chessboard,
     project,
-    read_camera_json,
     undistort_points,
 )
 from fusion.metrics import errors_mm, match_metrics, reprojection_errors
@@ -79,7 +79,7 @@ def test_camera_json_round_trip_and_errors(tmp_path: Path):
 
 
 def test_chessboard_intrinsics_match_opencvs_reference(shared_data: Path):
-    from fusion.imageio import read_gray
+    from app.io_images import read_gray
 
     folder = shared_data / "opencv-calib-left14"
     images = [read_gray(p) for p in sorted(folder.glob("left*.jpg"))]

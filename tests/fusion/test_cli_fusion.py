@@ -10,8 +10,8 @@ import pytest
 
 from app.cli import main
 from app.demo import make_scene
+from app.io_calib import write_pairs_csv
 from fusion.calibration import rotation_angle_deg
-from fusion.pairs import write_pairs_csv
 from fusion.polarization import dop_aop, stokes
 
 
@@ -276,7 +276,7 @@ def test_demo_truth_row_scores_the_generating_pose(rng):
 
 def test_camera_intrinsics_writes_the_k_json_calibrate_reads(shared_data: Path, tmp_path: Path,
                                                              capsys):
-    from fusion.camera import read_camera_json
+    from app.io_calib import read_camera_json
 
     views = sorted((shared_data / "opencv-calib-left14").glob("left*.jpg"))
     out = tmp_path / "K.json"

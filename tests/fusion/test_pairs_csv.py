@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from app.demo import make_scene
-from fusion.pairs import Pairs, read_pairs_csv, write_pairs_csv
+from app.io_calib import read_pairs_csv, write_pairs_csv
+from fusion.pairs import Pairs
 
 HEADER = "u,v,x,y,z,sigma_px,dop,aop,intensity"
 

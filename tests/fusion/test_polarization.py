@@ -260,7 +260,7 @@ POLA_DISCS = [
 
 
 def test_angle_convention_on_the_real_imx250mzr_polarizer_image(shared_data: Path):
-    from fusion.imageio import read_gray
+    from app.io_images import read_gray
 
     raw = read_gray(shared_data / "pola-imx250mzr" / "polarizer_IMX250MZR.png")
     # Sub-lattices of the 2×2 cell, no interpolation: (0,0)=90°, (0,1)=45°, (1,0)=135°, (1,1)=0°.
@@ -305,7 +305,7 @@ def test_debias_with_noise_estimated_from_repeated_frames(rng):
 )
 def test_dolp_statistics_of_real_scenes(shared_data: Path, name, median_ref, p90_ref):
     """physics.md §6.2: diffuse fruits stay ≲ 0.1; the water reflection of the carps is strong."""
-    from fusion.imageio import read_gray
+    from app.io_images import read_gray
 
     raw = read_gray(shared_data / "pola-imx250mzr" / f"{name}_IMX250MZR.png")
     i90, i45, i135, i0 = raw[0::2, 0::2], raw[0::2, 1::2], raw[1::2, 0::2], raw[1::2, 1::2]

@@ -1,4 +1,6 @@
-"""Reading single-channel images and writing arrays as pseudo-colour PNGs.
+"""The image files of the command line: single-channel images read, arrays written as ``.npy``
+and as pseudo-colour PNGs, every output through the atomic writer (a full disk leaves nothing
+half-written under the final name).
 
 OpenCV does the decoding: 8- and 16-bit PNG, TIFF (including 32-bit float), JPEG, BMP.
 """
@@ -9,6 +11,8 @@ import logging
 from pathlib import Path
 
 import numpy as np
+
+from drivers.fileio import atomic_write, atomic_write_bytes
 
 log = logging.getLogger(__name__)
 
@@ -45,8 +49,15 @@ def read_gray(path: str | Path) -> np.ndarray:
 def _write_png(path: Path, bgr: np.ndarray) -> None:
     import cv2
 
-    if not cv2.imwrite(str(path), bgr):
-        raise ValueError(f"{path}: could not write PNG")
+    ok, data = cv2.imencode(".png", bgr)
+    if not ok:
+        raise ValueError(f"{path}: could not encode PNG")
+    atomic_write_bytes(path, data.tobytes())
+
+
+def write_npy(path: str | Path, array: np.ndarray) -> None:
+    """Write ``array`` as a ``.npy`` file through the atomic writer."""
+    atomic_write(path, lambda f: np.save(f, array))
 
 
 def write_scalar_png(
