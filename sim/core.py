@@ -2,19 +2,28 @@
 
 The core keeps its state in C globals, so one loaded library is one MCU. Each ``FirmwareCore``
 loads its own private copy of ``libpolarcore.so``: two simulated controllers in one process (a
-test's, a bench's) never share a motion planner. The library is built on demand with
-``make -C firmware host`` when it is missing or older than any firmware source.
+test's, a bench's) never share a motion planner.
+
+The library is built on first use with the firmware's own Makefile (``make -C firmware host``,
+its build folder pointed into the user's cache) and kept in ``$XDG_CACHE_HOME/polarfuse/`` under a
+hash of the sources it is built from. So a plain (non-editable) install, whose firmware folder in
+site-packages may be read-only, builds it once; a source edit gets a new library; and nothing is
+left in ``/tmp`` by a kill or a traceback: the private copies are unlinked as soon as loaded.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import fcntl
+import hashlib
 import logging
 import os
 import shutil
 import subprocess
 import tempfile
+import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -22,45 +31,103 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 FIRMWARE_DIR = Path(__file__).resolve().parent.parent / "firmware"
-LIBRARY = FIRMWARE_DIR / "build" / "host" / "libpolarcore.so"
-_SOURCE_SUFFIXES = {".c", ".h", ".S", ".ld", ".mk", ".csv"}
+# What the host build reads (firmware/Makefile's ``host`` target): its hash names the library.
+_HOST_SOURCES = ("Makefile", "core/*.c", "core/*.h", "host/*.c", "host/*.h")
+_LEFTOVER_AGE_S = 600.0  # a build or private copy this old was left by a killed process
 _DRAIN_CAP = 4096
 
 
-def _newest_source_mtime(root: Path) -> float:
-    newest = 0.0
-    for path in root.rglob("*"):
-        if "build" in path.relative_to(root).parts:
-            continue
-        if path.suffix in _SOURCE_SUFFIXES or path.name == "Makefile":
-            newest = max(newest, path.stat().st_mtime)
-    return newest
+def cache_dir() -> Path:
+    """The folder the core is built into: ``$XDG_CACHE_HOME/polarfuse`` (``~/.cache/polarfuse``)."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "polarfuse"
 
 
-def build_core(*, firmware_dir: Path = FIRMWARE_DIR) -> Path:
-    """Path to an up-to-date host build of the core, running ``make -C firmware host`` if needed.
+def source_digest(firmware_dir: Path = FIRMWARE_DIR) -> str:
+    """A hash of every file the host build reads (names and contents), 16 hex digits."""
+    h = hashlib.sha256()
+    files = sorted({f for pattern in _HOST_SOURCES for f in firmware_dir.glob(pattern)})
+    for f in files:
+        h.update(f.relative_to(firmware_dir).as_posix().encode() + b"\0")
+        h.update(f.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
+@contextlib.contextmanager
+def _locked(folder: Path) -> Iterator[None]:
+    # Parallel test processes, or a bench and a test, may both find the library missing.
+    with open(folder / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield
+
+
+def _sweep_leftovers(folder: Path) -> None:
+    """Remove build folders and private copies that a killed process left behind."""
+    now = time.time()
+    for path in [*folder.glob(".build-*"), *folder.glob(".run-*")]:
+        with contextlib.suppress(OSError):
+            if now - path.lstat().st_mtime > _LEFTOVER_AGE_S:
+                shutil.rmtree(path) if path.is_dir() else path.unlink()
+
+
+def build_core(*, firmware_dir: Path = FIRMWARE_DIR, cache: Path | None = None) -> Path:
+    """Path to the host build of the core for these sources, building it on first use.
+
+    The build runs in a fresh folder inside ``cache`` and its library is renamed into place, so a
+    concurrent or interrupted build never leaves a partial library under the final name.
+
+    Parameters
+    ----------
+    firmware_dir : the firmware's sources (the installed copy by default).
+    cache : where libraries are kept; default :func:`cache_dir`.
 
     Raises
     ------
     FileNotFoundError : the firmware folder is missing.
-    RuntimeError : the build failed (its output is in the message).
+    RuntimeError : the build failed, or make is missing (its output is in the message).
     """
     if not (firmware_dir / "Makefile").is_file():
         raise FileNotFoundError(f"{firmware_dir / 'Makefile'}: no firmware to build the core from")
-    lib = firmware_dir / "build" / "host" / "libpolarcore.so"
-    lock_path = Path(tempfile.gettempdir()) / f"polarcore-{os.getuid()}.lock"
-    # Parallel test processes or a bench and a test may both find the library stale.
-    with open(lock_path, "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if lib.is_file() and lib.stat().st_mtime >= _newest_source_mtime(firmware_dir):
+    folder = cache or cache_dir()
+    lib = folder / f"libpolarcore-{source_digest(firmware_dir)}.so"
+    if lib.is_file():
+        return lib
+    folder.mkdir(parents=True, exist_ok=True)
+    with _locked(folder):
+        _sweep_leftovers(folder)
+        if lib.is_file():
             return lib
-        log.info("building %s", lib)
-        out = subprocess.run(
-            ["make", "-s", "-C", str(firmware_dir), "host"], capture_output=True, text=True
-        )
-        if out.returncode != 0 or not lib.is_file():
-            raise RuntimeError(f"make -C {firmware_dir} host failed:\n{out.stdout}{out.stderr}")
+        log.info("building %s from %s", lib, firmware_dir)
+        with tempfile.TemporaryDirectory(prefix=".build-", dir=folder) as tmp:
+            cmd = ["make", "-s", "-C", str(firmware_dir), f"B={tmp}", "host"]
+            try:
+                out = subprocess.run(cmd, capture_output=True, text=True)
+            except FileNotFoundError as exc:
+                raise RuntimeError(
+                    "make not found: the simulated controller builds the firmware core with make "
+                    "and a C compiler (apt-get install make gcc)") from exc
+            built = Path(tmp) / "host" / "libpolarcore.so"
+            if out.returncode != 0 or not built.is_file():
+                raise RuntimeError(f"{' '.join(cmd)} failed:\n{out.stdout}{out.stderr}")
+            os.replace(built, lib)
     return lib
+
+
+def _load_private(src: Path) -> ctypes.CDLL:
+    """Load a copy of ``src`` of its own (own globals: one MCU), unlinked once it is mapped.
+
+    The copy's random name keeps the dynamic loader from handing back an earlier copy, and the
+    mapping keeps its inode alive, so no later file can be taken for it.
+    """
+    folder = cache_dir()
+    folder.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(prefix=".run-", suffix=".so", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f, open(src, "rb") as s:
+            shutil.copyfileobj(s, f)
+        return ctypes.CDLL(name, mode=os.RTLD_LOCAL)
+    finally:
+        os.unlink(name)
 
 
 class FirmwareCore:
@@ -71,11 +138,7 @@ class FirmwareCore:
     """
 
     def __init__(self, library: Path | None = None) -> None:
-        src = library or build_core()
-        self._dir = tempfile.TemporaryDirectory(prefix="polarcore-")
-        private = Path(self._dir.name) / "libpolarcore.so"
-        shutil.copyfile(src, private)
-        lib = ctypes.CDLL(str(private), mode=os.RTLD_LOCAL)
+        lib = _load_private(library or build_core())
         u8p = ctypes.POINTER(ctypes.c_uint8)
         lib.pf_host_init.argtypes = [ctypes.c_uint32, ctypes.c_uint32]
         lib.pf_host_init.restype = None
@@ -152,4 +215,5 @@ class FirmwareCore:
         self._lib.pf_host_set_home_sensor_usteps(int(pos))
 
     def close(self) -> None:
-        self._dir.cleanup()
+        """Nothing on disk to remove (the private copy was unlinked when loaded); kept so owners
+        can close a core like any other resource."""
