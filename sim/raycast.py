@@ -129,6 +129,24 @@ class Tracer:
         out.point[idx], out.cos_inc[idx] = nxt.point, nxt.cos_inc
         return out
 
+    def visible_from(self, origin: np.ndarray, points: np.ndarray, *, through_panes: bool = True,
+                     tol_m: float = 0.01) -> np.ndarray:
+        """Which of ``points`` (N, 3) an eye at ``origin`` (3,) sees: nothing nearer on the line.
+
+        With ``through_panes`` the panes are looked through (the camera sees behind glass).
+        A point counts as seen when the first surface on its line of sight lies no nearer than
+        ``tol_m`` in front of it. Returns (N,) bool.
+        """
+        pts = np.asarray(points, float).reshape(-1, 3)
+        org = np.asarray(origin, float)
+        vec = pts - org
+        dist = np.linalg.norm(vec, axis=1)
+        dirs = vec / np.maximum(dist, 1e-12)[:, None]
+        hits = self.cast(org, dirs)
+        if through_panes:
+            hits = self.behind(dirs, hits)
+        return np.isfinite(dist) & (hits.t_m >= dist - tol_m)
+
     # -- materials ----------------------------------------------------------------------------
     def albedo(self, hits: Hits) -> np.ndarray:
         """(N, 3) diffuse albedo per camera band (VIS, NIR1, NIR2); 0 where nothing was hit."""

@@ -349,10 +349,12 @@ def load_scene(path: str | os.PathLike[str]) -> Scene:
 _ROOM_X, _ROOM_Y0, _ROOM_Y1, _FLOOR_Z, _CEIL_Z = 3.0, -1.0, 8.0, -1.2, 1.6
 _WALL_Y = 3.5  # sensor-side face of the wall holding the pane
 _WIN = (-0.6, 0.6, -0.7, 0.3)  # window opening x0, x1, z0, z1 (1.2 m × 1.0 m)
+_DOOR = (-0.6, 0.6, _FLOOR_Z, 0.8)  # a glass door: 1.2 m × 2.0 m, from the floor
 
 
-def _room(*, window: bool) -> list[dict[str, Any]]:
-    """Floor, ceiling, walls; the front wall at 3.5 m with a 1.2 × 1.0 m opening."""
+def _room(*, window: bool, opening: tuple[float, float, float, float] = _WIN
+          ) -> list[dict[str, Any]]:
+    """Floor, ceiling, walls; the front wall at 3.5 m with an opening (x0, x1, z0, z1), metres."""
     cy, ly = (_ROOM_Y0 + _ROOM_Y1) / 2, _ROOM_Y1 - _ROOM_Y0
     h, cz = _CEIL_Z - _FLOOR_Z, (_CEIL_Z + _FLOOR_Z) / 2
     t = 0.1
@@ -370,7 +372,7 @@ def _room(*, window: bool) -> list[dict[str, Any]]:
         {"name": "wall_far", "center_m": [0, _ROOM_Y1 + t / 2, cz], "size_m": [2 * _ROOM_X, t, h],
          "material": "white_paint"},
     ]
-    x0, x1, z0, z1 = _WIN
+    x0, x1, z0, z1 = opening
     wy = _WALL_Y + t / 2
     if not window:
         return [*boxes, {"name": "wall_front", "center_m": [0, wy, cz],
@@ -382,6 +384,8 @@ def _room(*, window: bool) -> list[dict[str, Any]]:
         "wall_front_above": ((x0 + x1) / 2, x0, x1, (z1 + _CEIL_Z) / 2, _CEIL_Z - z1),
     }
     for name, (cx, xa, xb, pz, ph) in pieces.items():
+        if ph <= 0:  # an opening down to the floor (a door) has no wall below it
+            continue
         boxes.append({"name": name, "center_m": [cx, wy, pz], "size_m": [xb - xa, t, ph],
                       "material": "white_paint"})
     return boxes
@@ -393,13 +397,16 @@ def _camera(rng: np.random.Generator) -> dict[str, Any]:
             "rotation_deg": [float(v) for v in rng.normal(0.0, 0.8, 3)]}
 
 
-def _room_scene(name: str, *, seed: int, glass: bool, yaw_deg: float = 0.0) -> dict[str, Any]:
+def _room_scene(name: str, *, seed: int, glass: bool, yaw_deg: float = 0.0,
+                door: bool = False) -> dict[str, Any]:
     rng = np.random.default_rng(seed)
     cart_x = float(rng.uniform(-0.1, 0.1))
     cart_y = float(rng.uniform(4.9, 5.2))  # 1.4–1.7 m behind the pane
-    boxes = _room(window=True)
+    opening = _DOOR if door else _WIN
+    boxes = _room(window=True, opening=opening)
     boxes += [
-        # The cart behind the window: its lower half hides behind the wall below the opening.
+        # The cart behind the window: its lower half hides behind the wall below the opening
+        # (behind a door, its floor contact is in the camera's view).
         {"name": "cart", "center_m": [cart_x, cart_y, -0.7], "size_m": [0.7, 0.5, 1.0],
          "material": "cart_paint", "target": True},
         # Things in front of the glass.
@@ -415,15 +422,22 @@ def _room_scene(name: str, *, seed: int, glass: bool, yaw_deg: float = 0.0) -> d
     ]
     panes = []
     if glass:
-        x0, x1, z0, z1 = _WIN
-        # A yawed pane is made wider so that it still fills the opening as seen from the
-        # sensors (its ends reach into the room and behind the wall).
-        overlap = 0.5 if yaw_deg else 0.0  # its ends tucked into the wall on both sides
-        width = (x1 - x0 + overlap) / math.cos(math.radians(yaw_deg))
-        height = z1 - z0 + (0.2 if yaw_deg else 0.0)
-        panes.append({"name": "pane", "center_m": [(x0 + x1) / 2, _WALL_Y + 0.05, (z0 + z1) / 2],
-                      "width_m": width, "height_m": height, "yaw_deg": yaw_deg})
-    return {"name": name, "lux": 1e-3, "boxes": boxes, "panes": panes, "camera": _camera(rng),
+        x0, x1, z0, z1 = opening
+        if yaw_deg:
+            # A yawed pane cannot sit inside a 10 cm wall: it stands behind the wall, wider
+            # and taller than the opening, its near end reaching into the wall, so the sensors
+            # see it only through the opening (its visible part is the opening's outline).
+            panes.append({"name": "pane", "center_m": [(x0 + x1) / 2, 4.12, -0.275],
+                          "width_m": 2.1, "height_m": 1.45, "yaw_deg": yaw_deg})
+        else:
+            panes.append({"name": "pane",
+                          "center_m": [(x0 + x1) / 2, _WALL_Y + 0.05, (z0 + z1) / 2],
+                          "width_m": x1 - x0, "height_m": z1 - z0})
+    camera = _camera(rng)
+    if door:
+        # Aimed 6° down, so the floor behind the door (the cart's contact) is in view.
+        camera["rotation_deg"][0] += 6.0
+    return {"name": name, "lux": 1e-3, "boxes": boxes, "panes": panes, "camera": camera,
             "seed": seed}
 
 
@@ -449,7 +463,7 @@ def _calib_scene(*, seed: int) -> dict[str, Any]:
     return d
 
 
-SCENE_NAMES = ("glass-cart", "glass-cart-oblique", "open-room", "calib-board")
+SCENE_NAMES = ("glass-cart", "glass-cart-oblique", "glass-door", "open-room", "calib-board")
 
 
 def scene_dict(name: str, *, seed: int = 0) -> dict[str, Any]:
@@ -458,6 +472,8 @@ def scene_dict(name: str, *, seed: int = 0) -> dict[str, Any]:
         return _room_scene(name, seed=seed, glass=True)
     if name == "glass-cart-oblique":  # physics.md §2.4: the pane yawed 35°, polarizing
         return _room_scene(name, seed=seed, glass=True, yaw_deg=35.0)
+    if name == "glass-door":  # the pane reaches the floor: the cart's contact is in view
+        return _room_scene(name, seed=seed, glass=True, door=True)
     if name == "open-room":
         return _room_scene(name, seed=seed, glass=False)
     if name == "calib-board":
@@ -483,12 +499,16 @@ def make_scene(name: str, *, seed: int = 0) -> tuple[Scene, dict[str, Any]]:
 
 def scene_truth(scene: Scene) -> dict[str, Any]:
     """Ground-truth scalars of a scene (see :func:`make_scene`)."""
+    from sim.raycast import Tracer  # raycast builds on this module's types
+
+    tracer = Tracer(scene)
     glass = None
     if scene.panes:
         p = scene.panes[0]
         glass = {"name": p.name, "corners_lidar": p.corners.tolist(),
                  "normal_lidar": p.normal.tolist(), "type": "lidar_opaque",
-                 "thickness_mm": p.thickness_mm, "t_905": p.t_905, "t_cam": list(p.t_cam)}
+                 "thickness_mm": p.thickness_mm, "t_905": p.t_905, "t_cam": list(p.t_cam),
+                 "visible_corners_lidar": visible_corners(tracer, p).tolist()}
     targets = []
     for b in scene.boxes:
         if not b.target:
@@ -498,7 +518,9 @@ def scene_truth(scene: Scene) -> dict[str, Any]:
         dx, dy, dz = np.abs(b.R_lidar_from_box) @ np.asarray(b.size_m)
         targets.append({"name": b.name, "center_lidar": np.asarray(b.center_m).tolist(),
                         "size_m": [float(dx), float(dz), float(dy)],
-                        "range_m": float(np.linalg.norm(b.center_m))})
+                        "range_m": float(np.linalg.norm(b.center_m)),
+                        "footprint_range_m": footprint_range_m(b),
+                        **_sight_interval(scene, tracer, b)})
     truth: dict[str, Any] = {
         "scene": scene.name, "lux": scene.lux, "glass": glass, "targets": targets,
         "extrinsics": {"R": scene.R_cam_from_lidar.tolist(),
@@ -515,3 +537,122 @@ def scene_truth(scene: Scene) -> dict[str, Any]:
                       for R, c in scene.board_poses],
         }
     return truth
+
+
+def visible_corners(tracer: Any, pane: Pane, *, step_m: float = 0.003) -> np.ndarray:
+    """The 4 corners of the part of ``pane`` the LiDAR (at the origin) sees, (4, 3) metres.
+
+    The pane is sampled on a ``step_m`` grid in its own coordinates (s along its width, z up),
+    every sample cast from the origin; the seen samples' extremes along the four diagonals
+    are the corners (bottom-left, bottom-right, top-right, top-left as seen from the sensors,
+    like :attr:`Pane.corners`). Exact to the grid for a pane seen through a rectangular opening
+    (a quadrilateral whose edges slope less than 45° in pane coordinates).
+    """
+    a = math.radians(pane.yaw_deg)
+    right = np.array([math.cos(a), math.sin(a), 0.0])
+    up = np.array([0.0, 0.0, 1.0])
+    s = np.arange(-pane.width_m / 2, pane.width_m / 2 + step_m / 2, step_m)
+    z = np.arange(-pane.height_m / 2, pane.height_m / 2 + step_m / 2, step_m)
+    S, Z = (g.ravel() for g in np.meshgrid(s, z))
+    pts = np.asarray(pane.center_m, float) + S[:, None] * right + Z[:, None] * up
+    dist = np.linalg.norm(pts, axis=1)
+    hits = tracer.cast(np.zeros(3), pts / dist[:, None])
+    idx = tracer.names.index(pane.name)
+    seen = (hits.obj == idx) & (np.abs(hits.t_m - dist) < 2 * step_m)
+    if not seen.any():
+        return np.full((4, 3), np.nan)
+    S, Z, pts = S[seen], Z[seen], pts[seen]
+    picks = [np.argmin(S + Z), np.argmax(S - Z), np.argmax(S + Z), np.argmin(S - Z)]
+    return pts[picks]
+
+
+def footprint_range_m(box: Box) -> float:
+    """Horizontal (X–Y) distance from the LiDAR origin to the nearest point of the box's ground
+    footprint (its outline projected on the floor), metres; 0 if the origin is above it."""
+    half = np.asarray(box.size_m, float) / 2
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half
+    xy = (corners @ box.R_lidar_from_box.T + box.center_m)[:, :2]
+    from scipy.spatial import ConvexHull
+
+    hull = xy[ConvexHull(xy).vertices]
+    edges = np.roll(hull, -1, axis=0) - hull
+    # Inside test: the origin on the same side of every edge (hull is counter-clockwise).
+    cross = edges[:, 0] * (0 - hull[:, 1]) - edges[:, 1] * (0 - hull[:, 0])
+    if np.all(cross >= 0):
+        return 0.0
+    t = np.clip(np.einsum("ij,ij->i", -hull, edges) / np.einsum("ij,ij->i", edges, edges), 0, 1)
+    return float(np.min(np.linalg.norm(hull + t[:, None] * edges, axis=1)))
+
+
+def _sight_interval(scene: Scene, tracer: Any, box: Box) -> dict[str, Any]:
+    """Where the camera's lowest line of sight to the target leaves it on the floor.
+
+    The camera ray through the lowest point of the target it sees (through glass) crosses the
+    pane, then meets the floor: the target's footprint lies between the two. Returns
+    ``lowest_visible_lidar`` (the point, m), ``range_interval_geometric_m`` [near, far]
+    (horizontal distances from the LiDAR origin of the pane crossing — the camera's own
+    position when no pane is on the ray — and of the floor point, m) and ``contact_visible``
+    (the camera sees the target down to its floor contact, within 2 cm).
+    """
+    half = np.asarray(box.size_m, float) / 2
+    g = np.linspace(-1, 1, 41)
+    faces = []
+    for ax in range(3):
+        o1, o2 = [k for k in range(3) if k != ax]
+        A, B = np.meshgrid(g, g)
+        for sign in (-1, 1):
+            f = np.zeros((A.size, 3))
+            f[:, ax], f[:, o1], f[:, o2] = sign, A.ravel(), B.ravel()
+            faces.append(f)
+    local = np.concatenate(faces) * half * 0.999
+    pts = local @ box.R_lidar_from_box.T + box.center_m
+    origin = -scene.R_cam_from_lidar.T @ scene.t_cam_from_lidar_m
+    seen = tracer.visible_from(origin, pts, tol_m=0.005) & _in_image(scene, pts)
+    floor_z = _floor_z(scene)
+    out: dict[str, Any] = {"lowest_visible_lidar": None, "range_interval_geometric_m": None,
+                           "contact_visible": False}
+    if not seen.any() or floor_z is None:
+        return out
+    cam = (pts[seen] - origin) @ scene.R_cam_from_lidar.T
+    k = int(np.argmax(cam[:, 1] / cam[:, 2]))  # the lowest in the image: largest y/z
+    low = pts[seen][k]
+    d = (low - origin) / np.linalg.norm(low - origin)
+    if d[2] >= 0:
+        return out
+    far = origin + d * (floor_z - origin[2]) / d[2]
+    near = origin
+    if scene.panes:
+        p = scene.panes[0]
+        denom = d @ p.normal
+        if abs(denom) > 1e-9:
+            tp = ((np.asarray(p.center_m) - origin) @ p.normal) / denom
+            if 0 < tp < np.linalg.norm(low - origin):
+                near = origin + d * tp
+    out["lowest_visible_lidar"] = low.tolist()
+    out["range_interval_geometric_m"] = [float(np.hypot(*near[:2])), float(np.hypot(*far[:2]))]
+    out["contact_visible"] = bool(low[2] - floor_z < 0.02)
+    return out
+
+
+def _in_image(scene: Scene, pts: np.ndarray, *, margin_px: float = 2.0) -> np.ndarray:
+    """Which of ``pts`` (N, 3, LiDAR frame) fall inside the default camera's image."""
+    import cv2
+
+    from sim.camera import CameraParams  # the camera model builds on this module
+
+    cp = CameraParams()
+    cam = pts @ scene.R_cam_from_lidar.T + scene.t_cam_from_lidar_m
+    front = cam[:, 2] > 0.05
+    uv, _ = cv2.projectPoints(np.where(front[:, None], cam, 1.0), np.zeros(3), np.zeros(3),
+                              cp.camera_matrix, np.asarray(cp.dist))
+    uv = uv.reshape(-1, 2)
+    return (front & (uv[:, 0] >= margin_px) & (uv[:, 0] < cp.width - margin_px)
+            & (uv[:, 1] >= margin_px) & (uv[:, 1] < cp.height - margin_px))
+
+
+def _floor_z(scene: Scene) -> float | None:
+    """Height of the floor's top face (the box named ``floor``), metres; None without one."""
+    for b in scene.boxes:
+        if b.name == "floor":
+            return float(b.center_m[2] + b.size_m[2] / 2)
+    return None
