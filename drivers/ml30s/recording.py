@@ -2,10 +2,10 @@
 
 Replaying a capture through :meth:`FrameAssembler.push` one datagram at a time costs ~20 µs a
 packet in Python (3 ms a frame); here a chunk's records are parsed as arrays
-(:func:`drivers.pcap.read_udp_batches`) and each run of point packets goes to
-:meth:`FrameAssembler.push_batch`, which gives the same frames and counts. Heartbeats are parsed
-as they pass; any other datagram on the data port (a CAL packet, a marker, garbage) goes by
-``push`` in its place in the stream.
+(:func:`drivers.pcap.read_udp_batches`), the :class:`~drivers.ml30s.datagrams.PacketFilter`'s
+rules are applied to all of them at once, and each run of point packets goes to
+:meth:`FrameAssembler.push_batch`, which gives the same frames and counts. Any other datagram
+the filter keeps (a CAL packet, a marker, garbage) goes by ``push`` in its place in the stream.
 """
 
 from __future__ import annotations
@@ -16,8 +16,9 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 
+from drivers.ml30s.datagrams import PacketFilter
 from drivers.ml30s.frames import FrameAssembler
-from drivers.ml30s.heartbeat import HEARTBEAT_PORT, Heartbeat, parse_heartbeat
+from drivers.ml30s.heartbeat import HEARTBEAT_PORT, parse_heartbeat
 from drivers.ml30s.packet import PACKET_LEN
 from drivers.pcap import UdpBatch, read_udp_batches
 from drivers.types import LidarFrame
@@ -26,8 +27,8 @@ _HEARTBEAT, _POINTS, _OTHER = 0, 1, 2
 
 
 def _address(device_ip: str | None) -> int | None:
-    """The address to keep as an int; -1 (matches nothing) for text no datagram can carry."""
-    if device_ip is None or device_ip == "":
+    """The sender to keep as an int; -1 (matches no sender) for text no datagram can carry."""
+    if device_ip is None:
         return None
     try:
         return int(ipaddress.IPv4Address(device_ip))
@@ -37,42 +38,44 @@ def _address(device_ip: str | None) -> int | None:
 
 def recording_frames(
     path: str | os.PathLike[str],
+    keep: PacketFilter,
     assembler: FrameAssembler,
     *,
-    port: int,
-    device_ip: str | None = None,
-    heartbeats: list[Heartbeat] | None = None,
     stop: Callable[[], bool] = lambda: False,
 ) -> Iterator[LidarFrame]:
-    """Frames of a recording's data port, through ``assembler`` (not finished at the end).
+    """Frames of a recording: what ``frames_from(read_udp(path), keep, assembler)`` gives.
 
     Parameters
     ----------
     path : a pcap or pcapng file.
-    assembler : receives every datagram to ``port`` (from ``device_ip`` only, when given).
-    heartbeats : where heartbeats (UDP 55000) are appended as they pass.
-    stop : checked between runs of datagrams; True ends the replay.
+    keep : which datagrams are the device's; its heartbeats and ``foreign`` count grow as
+        the file is read.
+    stop : checked between runs of datagrams; True ends the replay (without the open frames).
     """
-    src = _address(device_ip)
+    sender = _address(keep.device_ip)
     for batch in read_udp_batches(path):
         if stop():
             return
-        hb = batch.dst_port == HEARTBEAT_PORT
-        data = ~hb & (batch.dst_port == port)
-        if src is not None:
-            data &= batch.src_ip.astype(np.int64) == src
-        rows = np.flatnonzero(hb | data)
-        kind = np.where(hb[rows], _HEARTBEAT, np.where(batch.length[rows] == PACKET_LEN,
-                                                       _POINTS, _OTHER))  # fmt: skip
-        yield from _runs(batch, rows, kind, assembler, heartbeats, stop)
+        beat = (batch.dst_port == HEARTBEAT_PORT) & (keep.port != HEARTBEAT_PORT)
+        data = ~beat if keep.port is None else ~beat & (batch.dst_port == keep.port)
+        if sender is not None:
+            foreign = data & (batch.src_ip.astype(np.int64) != sender)
+            keep.foreign += int(foreign.sum())
+            data &= ~foreign
+        rows = np.flatnonzero(beat | data)
+        is_points = batch.length[rows] == PACKET_LEN
+        kind = np.where(beat[rows], _HEARTBEAT, np.where(is_points, _POINTS, _OTHER))
+        yield from _runs(batch, rows, kind, keep, assembler, stop)
+    if not stop():
+        yield from assembler.finish()
 
 
 def _runs(
     batch: UdpBatch,
     rows: np.ndarray,
     kind: np.ndarray,
+    keep: PacketFilter,
     assembler: FrameAssembler,
-    heartbeats: list[Heartbeat] | None,
     stop: Callable[[], bool],
 ) -> Iterator[LidarFrame]:
     # Runs of point packets end where anything else lies between them in the file.
@@ -88,8 +91,8 @@ def _runs(
         i = int(rows[seg[0]])
         if k == _HEARTBEAT:
             d = batch.datagram(i)
-            beat = parse_heartbeat(d.payload, source=d.src, t_ns=d.t_ns)
-            if beat is not None and heartbeats is not None:
-                heartbeats.append(beat)
+            hb = parse_heartbeat(d.payload, source=d.src, t_ns=d.t_ns)
+            if hb is not None:
+                keep.heartbeats.append(hb)
         else:
             yield from assembler.push(batch.payload(i), int(batch.t_ns[i]))

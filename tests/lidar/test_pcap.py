@@ -217,8 +217,9 @@ def test_chunked_reading_gives_every_record_across_chunk_edges(shared_data: Path
 def test_replay_in_bulk_equals_one_push_per_datagram(a1, tmp_path: Path, rng) -> None:
     """A recording with another device, heartbeats, a CAL packet, a marker and garbage on the
     data port, and a packet of another port: ``PcapSource`` gives the frames, counts and
-    heartbeats that one ``push`` per datagram of the device does."""
+    heartbeats that the one-datagram-at-a-time batcher (``frames_from``) does."""
     from drivers.ml30s import FrameAssembler, PcapSource, load_calibration
+    from drivers.ml30s.datagrams import PacketFilter, frames_from
     from drivers.ml30s.frames import MARK_TAG
     from drivers.ml30s.heartbeat import parse_heartbeat
 
@@ -244,18 +245,16 @@ def test_replay_in_bulk_equals_one_push_per_datagram(a1, tmp_path: Path, rng) ->
                 w.write_udp(MARK_TAG + b"x" * 50, t, src=dev, dst=dst)
                 w.write_udp(b"CAL30S_A1" + bytes(1031), t, src=dev, dst=dst)
     cal = load_calibration(a1.cal)
-    ref = FrameAssembler(cal)
-    want: list = []
-    for d in read_udp(path):
-        if d.dst == dst and d.src == dev:
-            want += ref.push(d.payload, d.t_ns)
-    want += ref.finish()
+    ref, ref_keep = FrameAssembler(cal), PacketFilter(port=2368, device_ip=dev[0])
+    want = list(frames_from(read_udp(path), ref_keep, ref))
     with PcapSource(path, cal=cal, port=2368, device_ip=dev[0]) as src:
         got = list(src)
         asm = src.assembler
         beats = src.heartbeats
+        counters = src.counters()
     _assert_same_frames(got, want)
     assert asm.totals == ref.totals and asm.markers == ref.markers == 1
+    assert counters["foreign"] == ref_keep.foreign > 0 and beats == ref_keep.heartbeats
     assert asm.totals.malformed >= 1 and asm.totals.duplicated >= 1
     assert len(beats) == expected_beats
     assert beats[0] == parse_heartbeat(beat.payload, source=dev, t_ns=beats[0].t_ns)
