@@ -14,7 +14,7 @@ Layers, each usable alone: ``packet`` (pure decoding of one or many 1304-byte pa
 """
 
 from drivers.ml30s.calibration import (
-    Calibration,
+    AngleTable,
     load_calibration,
     parse_cal_packets,
     read_calibration_tcp,
@@ -37,7 +37,7 @@ from drivers.ml30s.source import LidarSource, PcapSource, open_source
 
 __all__ = [
     "PACKET_LEN",
-    "Calibration",
+    "AngleTable",
     "FrameAssembler",
     "Heartbeat",
     "Layout",

@@ -50,7 +50,7 @@ _ROWS_FOR_MODE = {"": 6400, "1_2": 3200, "1_4": 1600}
 
 
 @dataclass(frozen=True)
-class Calibration:
+class AngleTable:
     """An ML-30S angle table.
 
     azimuth_deg, elevation_deg : (rows, 8) float64, degrees, indexed [row, FOV].
@@ -132,6 +132,11 @@ class Calibration:
         return axes
 
 
+# The name this class had before it was named for what it is; kept one release for callers not
+# yet renamed (not to be used in new code).
+Calibration = AngleTable
+
+
 def unit_vectors_rad(azimuth_rad: np.ndarray, elevation_rad: np.ndarray) -> np.ndarray:
     """(N, 3) float64 unit vectors of azimuth/elevation pairs in radians (module docstring axes)."""
     ce = np.cos(elevation_rad)
@@ -142,7 +147,7 @@ def unit_vectors_rad(azimuth_rad: np.ndarray, elevation_rad: np.ndarray) -> np.n
 # ---------------------------------------------------------------------------------- .cal files
 
 
-def load_calibration(path: str | os.PathLike[str]) -> Calibration:
+def load_calibration(path: str | os.PathLike[str]) -> AngleTable:
     """Read a ``.cal`` text table (headerless or with ``#``/``VERSION``/``Mode`` header lines).
 
     Each data line is ``index a0 e0 a1 e1 … a7 e7`` (1-based index, degrees). The row count must
@@ -184,18 +189,18 @@ def load_calibration(path: str | os.PathLike[str]) -> Calibration:
         if want is not None and want != len(rows):
             raise ValueError(f"{p}: {len(rows)} rows but its Mode {mode} needs {want}")
     a = np.asarray(rows, dtype=np.float64)
-    return Calibration(a[:, 1::2].copy(), a[:, 2::2].copy(), mode=mode, source=str(p))
+    return AngleTable(a[:, 1::2].copy(), a[:, 2::2].copy(), mode=mode, source=str(p))
 
 
 def table_from_pairs(
     pairs: np.ndarray, *, mode: str | None = None, source: str = "<table>"
-) -> Calibration:
+) -> AngleTable:
     """A table from (azimuth, elevation) pairs in file order (row-major: row, FOV 0…7)."""
     pairs = np.asarray(pairs, dtype=np.float64).reshape(-1, N_FOV, 2)
-    return Calibration(pairs[..., 0].copy(), pairs[..., 1].copy(), mode=mode, source=source)
+    return AngleTable(pairs[..., 0].copy(), pairs[..., 1].copy(), mode=mode, source=source)
 
 
-def parse_cal_packets(data: bytes, *, source: str = "<cal packets>") -> Calibration:
+def parse_cal_packets(data: bytes, *, source: str = "<cal packets>") -> AngleTable:
     """A table from back-to-back 1040-byte ``CAL`` packets (spec §4.2).
 
     Packet s holds pairs 128·s … 128·s + 127 as big-endian float32 at bytes 16–1039; packets
@@ -236,7 +241,7 @@ class CalCollector:
     def is_cal_packet(buf: bytes) -> bool:
         return len(buf) == CAL_PACKET_LEN and buf[:3] == b"CAL"
 
-    def add(self, buf: bytes) -> Calibration | None:
+    def add(self, buf: bytes) -> AngleTable | None:
         if not self.is_cal_packet(buf):
             return None
         if self._expected is None:
@@ -284,7 +289,7 @@ def sum16(data: bytes) -> int:
     return sum(data) & 0xFFFF
 
 
-def _read_cal_packets(sock: socket.socket, model: str, where: str) -> Calibration:
+def _read_cal_packets(sock: socket.socket, model: str, where: str) -> AngleTable:
     sock.sendall(CAL_COMMANDS[model])
     _check_ack(_recv_exact(sock, 4, where), where)
     first = _recv_exact(sock, CAL_PACKET_LEN, where)
@@ -300,7 +305,7 @@ def _read_cal_packets(sock: socket.socket, model: str, where: str) -> Calibratio
     return parse_cal_packets(first + rest, source=where)
 
 
-def _read_plus_b1(sock: socket.socket, where: str) -> Calibration:
+def _read_plus_b1(sock: socket.socket, where: str) -> AngleTable:
     sock.sendall(B1_COMMAND_BODY + sum16(B1_COMMAND_BODY).to_bytes(2, "big"))
     head = _recv_exact(sock, 5, where)
     body = _recv_exact(sock, int.from_bytes(head[2:4], "big"), where)
@@ -330,7 +335,7 @@ def _read_plus_b1(sock: socket.socket, where: str) -> Calibration:
 
 def read_calibration_tcp(
     host: str, *, port: int = TCP_PORT, model: str = "ML30S", timeout_s: float = 5.0
-) -> Calibration:
+) -> AngleTable:
     """Read the angle table from a device over TCP (spec §4.2).
 
     ``"ML30S"`` (A1/B1) and ``"ML30S+"`` (A1): the model's 4-byte read command, a 4-byte
@@ -359,7 +364,7 @@ def read_calibration_tcp(
         return _read_cal_packets(sock, model, where)
 
 
-def save_calibration(cal: Calibration, path: str | os.PathLike[str]) -> None:
+def save_calibration(cal: AngleTable, path: str | os.PathLike[str]) -> None:
     """Write ``cal`` as a ``.cal`` text file (3 decimals, the vendor's format), atomically."""
     p = Path(path)
     lines: list[str] = []

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.ml30s.calibration import CalCollector, Calibration
+from drivers.ml30s.calibration import AngleTable, CalCollector
 from drivers.ml30s.correction import plus_far_correction
 from drivers.ml30s.packet import (
     FLAG_ALT,
@@ -103,7 +103,7 @@ class FrameAssembler:
 
     def __init__(
         self,
-        cal: Calibration | None = None,
+        cal: AngleTable | None = None,
         *,
         hold_packets: int = 32,
         ep1: bool = False,
@@ -496,7 +496,7 @@ def decode_frame(
     filled: np.ndarray,
     t_dev_ns: np.ndarray,
     layout: Layout,
-    cal: Calibration | None,
+    cal: AngleTable | None,
     *,
     tables: tuple[SlotTables, np.ndarray] | None = None,
     frame_id: int = 0,

@@ -30,7 +30,7 @@ from typing import Any
 
 from drivers.clock import SYSTEM_CLOCK, Clock
 from drivers.errors import LinkLost
-from drivers.ml30s.calibration import Calibration
+from drivers.ml30s.calibration import AngleTable
 from drivers.ml30s.datagrams import PacketFilter, frames_from, lidar_counters
 from drivers.ml30s.frames import FrameAssembler
 from drivers.pcap import PcapWriter, UdpDatagram
@@ -152,7 +152,7 @@ class UdpSource(SourceBase):
         self,
         port: int = DATA_PORT,
         *,
-        cal: Calibration | None = None,
+        cal: AngleTable | None = None,
         host: str = "",
         group: str | None = None,
         iface: str = "0.0.0.0",

@@ -16,7 +16,7 @@ from typing import Any
 
 from drivers.clock import SYSTEM_CLOCK, Clock
 from drivers.errors import EndOfStream
-from drivers.ml30s.calibration import CalCollector, Calibration, load_calibration
+from drivers.ml30s.calibration import AngleTable, CalCollector, load_calibration
 from drivers.ml30s.datagrams import PacketFilter, frames_from, lidar_counters
 from drivers.ml30s.frames import FrameAssembler
 from drivers.ml30s.heartbeat import HEARTBEAT_PORT
@@ -59,7 +59,7 @@ class PcapSource(SourceBase):
         self,
         path: str | os.PathLike[str],
         *,
-        cal: Calibration | None = None,
+        cal: AngleTable | None = None,
         realtime: bool = False,
         speed: float = 1.0,
         port: int | None = DATA_PORT,
@@ -153,7 +153,7 @@ def data_port_in_file(path: str | os.PathLike[str], *, scan: int = 4000) -> int:
     return port
 
 
-def table_in_file(path: str | os.PathLike[str]) -> Calibration | None:
+def table_in_file(path: str | os.PathLike[str]) -> AngleTable | None:
     """The first complete set of CAL packets in a recording, as a table (None if there is none)."""
     collector = CalCollector(source=f"{path} (CAL packets)")
     for d in read_udp(path):
@@ -164,8 +164,8 @@ def table_in_file(path: str | os.PathLike[str]) -> Calibration | None:
     return None
 
 
-def _resolve_cal(cal: str | os.PathLike[str] | Calibration | None) -> Calibration | None:
-    if cal is None or isinstance(cal, Calibration):
+def _resolve_cal(cal: str | os.PathLike[str] | AngleTable | None) -> AngleTable | None:
+    if cal is None or isinstance(cal, AngleTable):
         return cal
     return load_calibration(cal)
 
@@ -173,7 +173,7 @@ def _resolve_cal(cal: str | os.PathLike[str] | Calibration | None) -> Calibratio
 def open_source(
     pcap_path_or_udp_port: str | os.PathLike[str] | int,
     *,
-    cal: str | os.PathLike[str] | Calibration | None = None,
+    cal: str | os.PathLike[str] | AngleTable | None = None,
     realtime: bool = False,
     speed: float = 1.0,
     port: int | None = DATA_PORT,
@@ -192,7 +192,7 @@ def open_source(
     ----------
     pcap_path_or_udp_port : a ``.pcap``/``.pcapng`` path, or a UDP port (an int, a string of
         digits, or ``udp://[host]:port``) to listen on.
-    cal : a ``.cal`` path or a loaded :class:`Calibration` (None: xyz is NaN).
+    cal : a ``.cal`` path or a loaded :class:`AngleTable` (None: xyz is NaN).
     realtime, speed, port : recordings only (:class:`PcapSource`).
     host, group, record : live ports only (:class:`UdpSource`).
     device_ip, hold_packets, ep1, plus_correction, clock : both.

@@ -165,3 +165,20 @@ def test_stray_cal_packet_beyond_the_set_does_not_block_the_table(a1: Capture) -
     got = [collector.add(p) for p in packets[1:]]
     assert all(t is None for t in got[:-1]) and got[-1] is not None
     _assert_same_table(got[-1], load_calibration(a1.cal))
+
+
+def test_the_angle_table_is_named_for_what_it_is(a1) -> None:
+    import re
+    from pathlib import Path
+
+    import drivers.ml30s as ml30s
+    from drivers.ml30s.calibration import AngleTable
+
+    assert isinstance(ml30s.load_calibration(a1.cal), AngleTable)
+    assert "AngleTable" in ml30s.__all__ and "Calibration" not in ml30s.__all__
+    # No module imports the ML-30S table under its old name.
+    root = Path(__file__).resolve().parents[2]
+    old = re.compile(r"from drivers\.ml30s(\.calibration)? import [^\n]*\bCalibration\b")
+    users = [p for room in ("app", "drivers", "sim", "fusion")
+             for p in (root / room).rglob("*.py") if old.search(p.read_text())]  # fmt: skip
+    assert users == []
