@@ -4,9 +4,10 @@
   ``reflectivity`` (N,) uint8, ``point_index`` (N,) int32, ``frame`` (N,) int32 frame id,
   ``t_ns`` (N,) int64 device time, ``missing`` (N,) bool — every slot of every frame, so each
   frame's block lines up like a range image.
-* ``.ply`` (binary little-endian) and ``.pcd`` (binary): valid returns only, with fields
-  x y z (float32, m), intensity (float32, the reflectivity byte), point_index and frame (uint32),
-  which Open3D, PCL, CloudCompare and Wireshark-era tools read.
+* ``.ply`` and ``.pcd``: valid returns only, in the project's one cloud layout
+  (:mod:`drivers.cloudio`): x y z (float32, m), intensity (float32, the reflectivity byte),
+  point_index and frame (int32), every field named in Open3D (both readers), PCL and
+  CloudCompare.
 
 Files are written to a temporary name and renamed, so a reader never sees half a file.
 """
@@ -19,15 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.fileio import atomic_write, atomic_write_bytes
+from drivers.cloudio import write_cloud
+from drivers.fileio import atomic_write
 from drivers.types import LidarFrame
 
 FORMATS = (".npz", ".ply", ".pcd")
-
-_CLOUD_DTYPE = np.dtype(
-    [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"),
-     ("point_index", "<u4"), ("frame", "<u4")]
-)  # fmt: skip
 
 
 def stack_frames(frames: Iterable[LidarFrame]) -> dict[str, np.ndarray]:
@@ -49,39 +46,6 @@ def stack_frames(frames: Iterable[LidarFrame]) -> dict[str, np.ndarray]:
     return {k: np.concatenate(v) for k, v in parts.items()}
 
 
-def _cloud(arrays: dict[str, np.ndarray]) -> np.ndarray:
-    keep = (arrays["distance"] > 0) & ~arrays["missing"]
-    cloud = np.empty(int(keep.sum()), dtype=_CLOUD_DTYPE)
-    xyz = arrays["xyz"][keep]
-    cloud["x"], cloud["y"], cloud["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    cloud["intensity"] = arrays["reflectivity"][keep]
-    cloud["point_index"] = arrays["point_index"][keep]
-    cloud["frame"] = arrays["frame"][keep]
-    return cloud
-
-
-def _ply_header(n: int) -> bytes:
-    props = "".join(
-        f"property {'float' if _CLOUD_DTYPE[name].kind == 'f' else 'uint'} {name}\n"
-        for name in _CLOUD_DTYPE.names or ()
-    )
-    return (
-        f"ply\nformat binary_little_endian 1.0\ncomment polarfuse ML-30S export, metres\n"
-        f"element vertex {n}\n{props}end_header\n"
-    ).encode("ascii")
-
-
-def _pcd_header(n: int) -> bytes:
-    names = _CLOUD_DTYPE.names or ()
-    types = " ".join("F" if _CLOUD_DTYPE[k].kind == "f" else "U" for k in names)
-    return (
-        "# .PCD v0.7 - polarfuse ML-30S export, metres\nVERSION 0.7\n"
-        f"FIELDS {' '.join(names)}\nSIZE {' '.join('4' for _ in names)}\nTYPE {types}\n"
-        f"COUNT {' '.join('1' for _ in names)}\nWIDTH {n}\nHEIGHT 1\n"
-        f"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n"
-    ).encode("ascii")
-
-
 def export_frames(frames: Iterable[LidarFrame], path: str | os.PathLike[str]) -> int:
     """Write ``frames`` to ``path`` (format from the suffix); return the points written.
 
@@ -97,7 +61,9 @@ def export_frames(frames: Iterable[LidarFrame], path: str | os.PathLike[str]) ->
     if suffix == ".npz":
         atomic_write(p, lambda f: np.savez(f, **arrays))  # type: ignore[arg-type]  # numpy stubs misread **kwargs
         return len(arrays["distance"])
-    cloud = _cloud(arrays)
-    header = _ply_header(len(cloud)) if suffix == ".ply" else _pcd_header(len(cloud))
-    atomic_write_bytes(p, header + cloud.tobytes())
-    return len(cloud)
+    keep = (arrays["distance"] > 0) & ~arrays["missing"]
+    return write_cloud(
+        p, arrays["xyz"][keep], arrays["reflectivity"][keep],
+        fields={"point_index": arrays["point_index"][keep], "frame": arrays["frame"][keep]},
+        comment="polarfuse ML-30S export, metres, LiDAR frame (+Y boresight, +Z up)",
+    )  # fmt: skip

@@ -66,6 +66,9 @@ def test_export_clouds_read_back_in_open3d(a1: Capture, tmp_path: Path, capsys, 
     pc = o3d.t.io.read_point_cloud(str(out))
     np.testing.assert_array_equal(pc.point.positions.numpy(), ref.xyz[keep])
     np.testing.assert_array_equal(pc.point.intensity.numpy()[:, 0], ref.reflectivity[keep])
+    # Every field by name, none dropped as an unsupported type.
+    np.testing.assert_array_equal(pc.point.point_index.numpy()[:, 0], ref.point_index[keep])
+    assert (pc.point.frame.numpy() == 1).all()
 
 
 def test_usage_errors_exit_2_with_one_line(a1: Capture, tmp_path: Path, capsys) -> None:
