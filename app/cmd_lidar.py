@@ -8,6 +8,7 @@ port; ``calibration`` reads a device's angle table over TCP into a ``.cal`` file
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import logging
 import math
 import sys
@@ -16,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from app.common import UsageError, emit, group, number_arg
+from drivers.fileio import OutputError, check_output
 
 log = logging.getLogger(__name__)
 
@@ -37,10 +39,49 @@ def _frame_range(text: str) -> slice:
     return sel
 
 
-def _check_out(path: str | None, flag: str) -> None:
-    """Refuse an output path whose folder does not exist, naming the option, before any work."""
-    if path is not None and not Path(path).parent.is_dir():
+def _ipv4(text: str) -> str:
+    """An IPv4 dotted quad (``--device-ip``)."""
+    try:
+        return str(ipaddress.IPv4Address(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: not an IPv4 address") from None
+
+
+def _check_out(path: str | None, flag: str, *, overwrite: bool) -> None:
+    """Refuse, before any work, an output whose folder does not exist or that exists already
+    (unless ``overwrite``), naming the option."""
+    if path is None:
+        return
+    if not Path(path).parent.is_dir():
         raise UsageError(f"{flag} {path}: no such directory {Path(path).parent}")
+    try:
+        check_output(path, overwrite=overwrite)
+    except OutputError as exc:
+        raise UsageError(f"{flag} {exc}") from None
+
+
+def _input(path: str, what: str, flag: str = "") -> Path:
+    """An input file that exists and is not a folder, or a one-line refusal naming it."""
+    p = Path(path)
+    name = f"{flag} {path}" if flag else path
+    if p.is_dir():
+        raise UsageError(f"{name}: is a folder, not a {what}")
+    if not p.exists():
+        raise UsageError(f"{name}: no such {what}")
+    return p
+
+
+def _table(path: str | None, flag: str = "--cal") -> Any:
+    """The angle table a ``--cal`` option names (None when not given)."""
+    from drivers.ml30s import load_calibration
+
+    if path is None:
+        return None
+    p = _input(path, ".cal angle table", flag)
+    try:
+        return load_calibration(p)
+    except OSError as exc:
+        raise UsageError(f"{flag} {path}: cannot read: {exc.strerror or exc}") from None
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -54,6 +95,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     )
     data_port.add_argument(
         "--device-ip",
+        type=_ipv4,
         default=None,
         metavar="IP",
         help="only packets from this device (default: any)",
@@ -74,11 +116,12 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument(
         "--frames",
         type=_frame_range,
-        default=slice(0, None),
+        default=None,
         metavar="A:B",
         help="frames A to B-1, 0-based (default: all)",
     )
     p.add_argument("--out", required=True, metavar="OUT", help="OUT.ply, OUT.pcd or OUT.npz")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
     p.add_argument(
         "--plus-correction",
         action="store_true",
@@ -90,6 +133,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--host", default="", help="local address to bind (default: all)")
     p.add_argument("--group", default=None, help="multicast group to join")
     p.add_argument("--record", default=None, metavar="OUT.pcap", help="also record to a pcap")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT.pcap")
     p.add_argument("--cal", default=None, metavar="FILE.cal", help="angle table (for XYZ)")
     p.add_argument(
         "--seconds",
@@ -122,6 +166,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         help="which read protocol (default ML30S: A1/B1)",
     )
     p.add_argument("--out", required=True, metavar="OUT.cal", help="where to write the table")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT.cal")
     p.add_argument("--timeout", type=float, default=5.0, metavar="S")
     p.set_defaults(func=_calibration)
 
@@ -131,9 +176,8 @@ def _info(args: argparse.Namespace) -> int:
 
     layouts: dict[str, int] = {}
     frames = complete = 0
-    with PcapSource(
-        args.file, port=args.port, device_ip=args.device_ip, table_from_file=False
-    ) as src:
+    path = _input(args.file, "capture file")
+    with PcapSource(path, port=args.port, device_ip=args.device_ip, table_from_file=False) as src:
         for f in src:
             frames += 1
             complete += f.complete
@@ -164,31 +208,45 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_correction(args: argparse.Namespace, layout: Any) -> None:
+    if args.plus_correction and not layout.model.startswith("ML30S+"):
+        raise UsageError(
+            f"--plus-correction: the ML30S+ far-range correction does not apply to {args.file}, "
+            f"which holds {layout.name} packets"
+        )
+
+
 def _export(args: argparse.Namespace) -> int:
-    from drivers.ml30s import PcapSource, load_calibration
+    from drivers.ml30s import PcapSource
     from drivers.ml30s.export import FORMATS, export_frames
 
     out = Path(args.out)
     if out.suffix.lower() not in FORMATS:
         raise UsageError(f"--out {args.out}: expected a .ply, .pcd or .npz file")
-    _check_out(args.out, "--out")
-    cal = load_calibration(args.cal)
-    sel: slice = args.frames
+    _check_out(args.out, "--out", overwrite=args.overwrite)
+    path = _input(args.file, "capture file")
+    cal = _table(args.cal)
+    sel: slice = args.frames or slice(0, None)
     with PcapSource(
-        args.file, cal=cal, port=args.port, device_ip=args.device_ip,
+        path, cal=cal, port=args.port, device_ip=args.device_ip,
         plus_correction=args.plus_correction,
     ) as src:  # fmt: skip
         # Keep only the frames asked for: a long recording does not fit in memory whole.
         chosen: list = []
         seen: int | None = 0
         for f in src:
+            _check_correction(args, f.meta["layout"])
             if sel.stop is not None and f.frame_id >= sel.stop:
                 seen = None  # stopped early: the total is not known
                 break
             seen = f.frame_id + 1
             if f.frame_id >= sel.start:
                 chosen.append(f)
+        port = src.port
     if not chosen:
+        if seen == 0:
+            who = f" from {args.device_ip}" if args.device_ip else ""
+            raise UsageError(f"{args.file}: no ML-30S frames on UDP port {port}{who}")
         has = "" if seen is None else f" (it has {seen})"
         raise UsageError(
             f"--frames {sel.start}:{'' if sel.stop is None else sel.stop} selects no frame "
@@ -215,13 +273,13 @@ def _read_until(src: Any, until_mono_s: float) -> None:
 
 def _listen(args: argparse.Namespace) -> int:
     from drivers.errors import DeviceTimeout
-    from drivers.ml30s import UdpSource, load_calibration
+    from drivers.ml30s import UdpSource
     from drivers.ml30s.live import DATA_PORT
 
-    cal = load_calibration(args.cal) if args.cal else None
+    cal = _table(args.cal)
     if args.seconds is not None and not args.seconds > 0:
         raise UsageError(f"--seconds {args.seconds}: must be > 0")
-    _check_out(args.record, "--record")
+    _check_out(args.record, "--record", overwrite=args.overwrite)
     port = DATA_PORT if args.port is None else args.port
     t0 = time.monotonic()
     with UdpSource(
@@ -245,7 +303,9 @@ def _listen(args: argparse.Namespace) -> int:
             pass
         # What the receiver queued, so the frame counts are final.
         _read_until(src, time.monotonic())
-        counters = src.counters()
+    # After the close, which delivers the frames still open: a recording's last frame is
+    # counted as ``info`` counts it.
+    counters = src.counters()
     if counters["datagrams"] == 0:
         raise DeviceTimeout(f"udp port {port}: no packets in {time.monotonic() - t0:.1f} s")
     counters["seconds"] = round(time.monotonic() - t0, 3)
@@ -286,7 +346,7 @@ def _calibration(args: argparse.Namespace) -> int:
 
     if not args.timeout > 0:
         raise UsageError(f"--timeout {args.timeout}: must be > 0")
-    _check_out(args.out, "--out")
+    _check_out(args.out, "--out", overwrite=args.overwrite)
     cal = read_calibration_tcp(
         args.host, port=args.tcp_port, model=args.model, timeout_s=args.timeout
     )

@@ -17,6 +17,7 @@ fragments and other ports are skipped.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import ipaddress
 import itertools
@@ -30,6 +31,8 @@ from pathlib import Path
 from typing import BinaryIO
 
 import numpy as np
+
+from drivers.fileio import OutputError
 
 log = logging.getLogger(__name__)
 
@@ -115,7 +118,8 @@ class PcapWriter:
 
     Parameters
     ----------
-    path : file to create (truncated if it exists).
+    path : file to create (truncated if it exists: the caller decides whether it may,
+        :func:`drivers.fileio.check_output`).
 
     Each :meth:`write_udp` hands one complete record to the OS, so everything written survives
     the process dying; :meth:`flush` is therefore cheap, and :meth:`sync` also asks the OS to put
@@ -125,19 +129,36 @@ class PcapWriter:
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
-        self._f: BinaryIO | None = open(self.path, "wb", buffering=0)  # noqa: SIM115
+        try:
+            self._f: BinaryIO | None = open(self.path, "wb", buffering=0)  # noqa: SIM115
+        except OSError as exc:
+            raise OutputError(f"{self.path}: cannot write: {exc.strerror or exc}") from exc
         self._ip_id = 0
         self.packets = 0
+        self._size = 0
         self._write(struct.pack("<IHHiIII", MAGIC_NS, 2, 4, 0, 0, SNAPLEN, LINKTYPE_ETHERNET))
 
     def _write(self, data: bytes) -> None:
-        if self._f is None:
+        f = self._f
+        if f is None:
             raise ValueError(f"{self.path}: pcap writer is closed")
         view = memoryview(data)
-        while view:
-            # An unbuffered write may be partial (signals, full pipes); finish the record.
-            n = self._f.write(view)
-            view = view[n or 0 :]
+        try:
+            while view:
+                # An unbuffered write may be partial (signals, full pipes); finish the record.
+                n = f.write(view)
+                view = view[n or 0 :]
+        except OSError as exc:
+            # A full disk (or a file size limit) mid-record: cut the file back to its last
+            # whole record, so what was recorded stays a readable capture, and say so.
+            with contextlib.suppress(OSError):
+                f.truncate(self._size)
+            self.close()
+            raise OutputError(
+                f"{self.path}: cannot write: {exc.strerror or exc} "
+                f"(the {self.packets} packets before it are kept)"
+            ) from exc
+        self._size += len(data)
 
     def write_udp(
         self,

@@ -29,7 +29,7 @@ import numpy as np
 
 from drivers.errors import DeviceError, DeviceTimeout, LinkLost
 from drivers.fileio import atomic_write_text
-from drivers.ml30s.packet import Layout, slot_tables
+from drivers.ml30s.packet import MODEL_ML30S, MODEL_ML30S_PLUS, Layout, slot_tables
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +77,30 @@ class AngleTable:
     @property
     def rows(self) -> int:
         return int(self.azimuth_deg.shape[0])
+
+    @property
+    def model(self) -> str | None:
+        """The device family the table is for, as far as it says: ``"ML30S+"`` (a ``Mode
+        ML30SPlus_…`` header), ``"ML30S"`` (``Mode ML30S_…``, or no header and 6400 rows, which
+        the vendor's readers take for an ML30S A1/B1), None when it does not say."""
+        if self.mode is not None:
+            if self.mode.startswith("ML30SPlus"):
+                return MODEL_ML30S_PLUS
+            return MODEL_ML30S if self.mode.startswith("ML30S") else None
+        return MODEL_ML30S if self.rows == 6400 else None
+
+    def mismatch(self, layout: Layout) -> str | None:
+        """Why this table is not the one of ``layout``'s device (None when nothing says so)."""
+        mine = self.model
+        family = MODEL_ML30S_PLUS if layout.model.startswith(MODEL_ML30S_PLUS) else layout.model
+        if mine is None or mine == family:
+            return None
+        what = f"Mode {self.mode}" if self.mode else f"no Mode header, {self.rows} rows"
+        return (
+            f"{self.source} is an {mine} angle table ({what}) but the packets are from an "
+            f"{layout.name} (type byte 0x{layout.type_byte:02x}); pair the capture with its "
+            "device's own table"
+        )
 
     def _check_rows(self, layout: Layout) -> None:
         if self.rows != layout.rows:
@@ -221,7 +245,11 @@ def parse_cal_packets(data: bytes, *, source: str = "<cal packets>") -> AngleTab
     ordered[seq] = floats
     code = bytes(pk[0, 3:9]).decode("ascii", "replace")
     ds = {1: "_1_2", 2: "_1_4"}.get(int(pk[0, 13]), "") if code.startswith("30S_") else ""
-    mode = f"ML30S_160{ds}" if ds else None
+    if code.startswith("30S+"):
+        # An ML30S+ table says so in its header, as the vendor's ML30S+ files do.
+        mode: str | None = "ML30SPlus_160"
+    else:
+        mode = f"ML30S_160{ds}" if ds else None
     return table_from_pairs(ordered, mode=mode, source=source)
 
 

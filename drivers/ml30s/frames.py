@@ -137,6 +137,7 @@ class FrameAssembler:
         self._profile: dict[Layout, np.ndarray] = {}
         self._cal_stream = CalCollector(source="CAL packets on the data port")
         self.frames_lost = 0
+        self._checked: set[tuple[int, Layout]] = set()
 
     # ------------------------------------------------------------------ intake
 
@@ -395,6 +396,21 @@ class FrameAssembler:
             self._prev = None
         return out
 
+    def _check_options(self, layout: Layout) -> None:
+        """Warn, once per table and layout, of a table or correction not for these packets."""
+        key = (id(self.cal), layout)
+        if key in self._checked:
+            return
+        self._checked.add(key)
+        why = self.cal.mismatch(layout) if self.cal is not None else None
+        if why is not None:
+            log.warning("%s", why)
+        if self.plus_correction and not layout.model.startswith(MODEL_ML30S_PLUS):
+            log.warning(
+                "the ML30S+ far-range correction does not apply to %s packets; not applied",
+                layout.name,
+            )
+
     def _slot_info(self, layout: Layout) -> tuple[SlotTables, np.ndarray]:
         info = self._tables.get(layout)
         if info is None:
@@ -410,6 +426,7 @@ class FrameAssembler:
         missing_pk = int((~filled[lo : hi + 1]).sum())
         frame.stats.missing = missing_pk
         self.totals.missing += missing_pk
+        self._check_options(frame.layout)
         lf = decode_frame(
             frame.buf, filled, frame.t_dev, frame.layout, self.cal,
             tables=self._slot_info(frame.layout), frame_id=self.frames_delivered,

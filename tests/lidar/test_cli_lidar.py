@@ -110,9 +110,11 @@ def test_listen_counts_and_records(a1: Capture, tmp_path: Path, capsys) -> None:
     got = _json(capsys, [*argv, "--record", str(rec), "--json"])
     t.join()
     assert got["datagrams"] == 1600 and got["packets"]["received"] == 1600
-    assert got["packets"]["missing"] == 0 and got["complete_frames"] >= 9
+    assert got["packets"]["missing"] == 0
     info = _json(capsys, ["lidar", "info", str(rec), "--port", str(port), "--json"])
     assert (info["frames"], info["complete_frames"]) == (10, 10)
+    # The same recording, the same count: the frames still open at the end are counted too.
+    assert (got["frames"], got["complete_frames"]) == (10, 10)
 
 
 def _free_udp_port() -> int:
@@ -177,7 +179,8 @@ def test_calibration_read_over_tcp(a1: Capture, tmp_path: Path, capsys) -> None:
                                   load_calibration(a1.cal).azimuth_deg)  # fmt: skip
     with CalServer(a1.cal, fault="nack") as server:
         host, port = server.address
-        argv = ["lidar", "calibration", host, "--tcp-port", str(port), "--out", str(out)]
+        argv = ["lidar", "calibration", host, "--tcp-port", str(port), "--out", str(out),
+                "--overwrite"]  # fmt: skip
         assert main(argv) == 3
     assert "refused" in capsys.readouterr().err
 
