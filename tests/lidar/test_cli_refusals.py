@@ -189,3 +189,18 @@ def test_listen_stopped_mid_stream_counts_the_frames_info_counts(a1: Capture, tm
     assert 0 < got["datagrams"] < 6400  # stopped before the sender was done
     assert (got["frames"], got["complete_frames"]) == (info["frames"], info["complete_frames"])
     assert got["packets"] == info["packets"]
+
+
+def test_every_lidar_verb_is_in_the_readme_table() -> None:
+    import argparse
+    import re
+
+    from app.cli import build_parser
+
+    parser = build_parser()
+    top = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    lidar = top.choices["lidar"]
+    verbs = next(a for a in lidar._actions if isinstance(a, argparse._SubParsersAction)).choices
+    readme = (REPO / "README.md").read_text()
+    listed = set(re.findall(r"^\| `lidar (\w+)", readme, flags=re.MULTILINE))
+    assert set(verbs) == listed
