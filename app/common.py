@@ -18,17 +18,33 @@ EXIT_USAGE = 2
 EXIT_DEVICE = 3
 
 
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports it
+
+
 class UsageError(ValueError):
     """Bad input from the user: the message names the file, line or argument."""
 
 
-def common_parser() -> argparse.ArgumentParser:
-    """The options every verb takes, usable after the verb (``polarfuse polar ... --json``)."""
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C, caught by a command that has made things safe: its message says what was
+    interrupted and what was done about it (the dispatcher prints it, exit 130)."""
+
+
+def common_parser(*, defaults: bool = True) -> argparse.ArgumentParser:
+    """The options every verb takes, before or after the verb (``polarfuse --json lidar info X``
+    and ``polarfuse lidar info X --json`` alike).
+
+    The top-level parser gets them with their defaults; every group and verb gets them with
+    ``defaults=False`` (``argparse.SUPPRESS``), because argparse copies a subparser's defaults
+    over what the parser above it parsed, so a flag given before the verb would be undone.
+    """
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    keep: dict[str, Any] = {} if defaults else {"default": argparse.SUPPRESS}
+    common.add_argument("--json", action="store_true", **keep,
+                        help="print one JSON document on stdout (on failure: {\"error\": ...})")
     common.add_argument(
         "--log-level",
-        default="warning",
+        default="warning" if defaults else argparse.SUPPRESS,
         choices=["debug", "info", "warning", "error"],
         help="logging threshold on stderr (default: warning)",
     )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -56,3 +57,39 @@ def test_number_arg_keeps_the_edges_it_includes() -> None:
     assert number_arg(int, lo=0, hi=65535)("65535") == 65535
     assert number_arg(float, lo=0, hi=360, hi_open=True)("0") == 0.0
     assert number_arg(float, lo=0, lo_open=True)("1e-9") == 1e-9
+
+
+A1 = "ml30s/ML30S_A1_Default.pcap"
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True,
+                          text=True, timeout=120)  # fmt: skip
+
+
+def test_json_and_log_level_before_the_verb_are_honoured(shared_data) -> None:
+    # Both used to be undone by the verb's own defaults: text came out, and no debug lines.
+    path = str(shared_data / A1)
+    out = _cli("--json", "--log-level", "debug", "lidar", "info", path)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["frames"] == 10
+    assert "DEBUG drivers.pcap" in out.stderr
+    after = _cli("lidar", "info", path, "--json")
+    assert json.loads(after.stdout) == json.loads(out.stdout) and "DEBUG" not in after.stderr
+
+
+def test_with_json_a_failure_is_a_document_on_stdout(tmp_path) -> None:
+    out = _cli("--json", "lidar", "info", str(tmp_path / "none.pcap"))
+    assert out.returncode == 2 and out.stderr.count("\n") == 1
+    assert json.loads(out.stdout) == {"error": f"{tmp_path / 'none.pcap'}: no such capture file",
+                                      "exit": 2}  # fmt: skip
+    out = _cli("lidar", "info", "--json")  # a usage error argparse reports
+    assert out.returncode == 2 and "usage:" in out.stderr
+    doc = json.loads(out.stdout)
+    assert doc["exit"] == 2 and "FILE.pcap" in doc["error"]
+
+
+def test_the_help_lists_the_common_flags_at_every_level() -> None:
+    for args in ((), ("lidar",), ("lidar", "info")):
+        out = _cli(*args, "--help")
+        assert "--json" in out.stdout and "--log-level" in out.stdout
