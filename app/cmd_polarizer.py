@@ -1,8 +1,9 @@
-"""``polarfuse polarizer identify|home|status|move DEG`` and ``polarfuse sim controller``.
+"""``polarfuse polarizer identify|home|status|move DEG|stop`` and ``polarfuse sim controller``.
 
 Thin over ``drivers.polarizer`` and ``sim.controller``. Without ``--port`` the controller is found
 by its USB VID:PID (``firmware/PROTOCOL.md`` §6). When no device answers, the dispatcher turns the
-driver's error into exit code 3 with one line.
+driver's error into exit code 3 with one line. Ctrl-C during ``move`` or ``home`` stops the motor
+before the command ends (exit 130, saying where it stopped): the device would go on otherwise.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import sys
 import threading
 from typing import Any
 
-from app.common import emit, group, number_arg, to_json
+from app.common import Interrupted, emit, group, number_arg, to_json
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +44,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p = verbs.add_parser("move", help="move to an absolute angle and wait", parents=parents)
     p.add_argument("deg", type=_angle, metavar="DEG", help="target angle, degrees in [0, 360)")
     p.set_defaults(func=_move)
+    p = verbs.add_parser("stop", help="stop the motor now (decelerating) and say where",
+                         parents=parents)  # fmt: skip
+    p.set_defaults(func=_stop)
 
     sim_verbs = group(sub, "sim", help="the simulated bench", common=common)
     p = sim_verbs.add_parser(
@@ -82,18 +86,65 @@ def _status(args: argparse.Namespace) -> int:
     return 0
 
 
+_STOP_WAIT_S = 3.0  # deceleration from the fastest vmax takes well under a second
+
+
+def _stop_motor(pol: Any) -> Any:
+    """``STOP``, then the status once the motor stands (or after ``_STOP_WAIT_S``)."""
+    pol.stop()
+    status = pol.status()
+    deadline = pol.clock.monotonic_ns() + _STOP_WAIT_S * 1e9
+    while status.moving and pol.clock.monotonic_ns() < deadline:
+        pol.poll(0.05)
+        status = pol.status()
+    return status
+
+
+def _where(status: Any) -> str:
+    return "an unknown angle" if status.deg is None else f"{status.deg:.3f} deg"
+
+
+def _interrupted(pol: Any, what: str) -> Interrupted:
+    """Ctrl-C during ``what``: stop the motor, and say so (or say that it could not be)."""
+    from drivers.errors import DriverError
+
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut it
+    try:
+        status = _stop_motor(pol)
+    except DriverError as exc:
+        return Interrupted(f"{what}; the motor could not be stopped: {exc}")
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    state = "still moving" if status.moving else "stopped"
+    return Interrupted(f"{what}; motor {state} at {_where(status)}")
+
+
 def _home(args: argparse.Namespace) -> int:
     with _open(args) as pol:
-        payload = pol.home(timeout_s=40.0 if args.timeout is None else args.timeout).as_dict()
-    emit(args, payload)
+        try:
+            status = pol.home(timeout_s=40.0 if args.timeout is None else args.timeout)
+        except KeyboardInterrupt:
+            raise _interrupted(pol, "homing") from None
+    emit(args, status.as_dict())
     return 0
 
 
 def _move(args: argparse.Namespace) -> int:
     with _open(args) as pol:
-        result = pol.start_move(args.deg).wait(args.timeout)
+        try:
+            result = pol.start_move(args.deg).wait(args.timeout)
+        except KeyboardInterrupt:
+            raise _interrupted(pol, f"move to {args.deg:.3f} deg") from None
     payload = result.as_dict()
     emit(args, payload, f"reached {result.reached_deg:.3f} deg in {result.elapsed_s:.3f} s")
+    return 0
+
+
+def _stop(args: argparse.Namespace) -> int:
+    with _open(args) as pol:
+        status = _stop_motor(pol)
+    emit(args, status.as_dict(), f"stopped at {_where(status)}" if not status.moving
+         else f"still moving at {_where(status)}")  # fmt: skip
     return 0
 
 

@@ -429,6 +429,8 @@ class Polarizer:
             return handle
         handle.distance_usteps = int(reply.fields.get("steps", "0"))
         handle.planned_us = int(reply.fields.get("us", "0"))
+        log.info("%s: moving to %s (%d µsteps, %.3f s planned)", self.port, text,
+                 handle.distance_usteps, handle.planned_us * 1e-6)  # fmt: skip
         return handle
 
     def _move_duration_s(self, distance_usteps: int) -> float:
@@ -520,7 +522,28 @@ class Polarizer:
 
     # ------------------------------------------------------------------ what the device says
     def _wait_move(self, move: MoveHandle, timeout_s: float) -> None:
-        self._engine.wait(lambda: move.done, timeout_s, f"move to {move.target_text}")
+        try:
+            self._engine.wait(lambda: move.done, timeout_s, f"move to {move.target_text}")
+        except DeviceTimeout as exc:
+            raise DeviceTimeout(self._unfinished(move, timeout_s)) from exc
+
+    def _unfinished(self, move: MoveHandle, timeout_s: float) -> str:
+        """What the device said about a move that outlasted its wait: it accepted it, and where
+        it is now (asked again; the last report if it does not answer)."""
+        planned = (f" ({move.distance_usteps} µsteps, {move.planned_us * 1e-6:.2f} s planned)"
+                   if move.planned_us else "")  # fmt: skip
+        try:
+            st: Status | None = self.status()
+        except DriverError:
+            st = self.last_status
+        if st is None:
+            now = "then said nothing more"
+        else:
+            where = "an unknown angle" if st.deg is None else f"{st.deg:.3f} deg"
+            now = (f"reports {'moving' if st.moving else 'stopped'} at {where}"
+                   + ("; it keeps moving ('polarizer stop' stops it)" if st.moving else ""))
+        return (f"{self.port}: move to {move.target_text} not done in {timeout_s:g} s: the device "
+                f"accepted it{planned} and {now}")
 
     def _on_message(self, msg: Message) -> list[Callable[[], None]]:
         if isinstance(msg, StatusFrame):

@@ -88,7 +88,9 @@ def test_no_device_is_exit_3_with_one_line(tmp_path: Path):
     out = polarfuse("polarizer", "--port", str(tmp_path / "nothing"), "status", "--json")
     assert out.returncode == 3
     assert out.stderr.count("\n") == 1 and str(tmp_path / "nothing") in out.stderr
-    assert out.stdout == ""
+    # With --json the failure is a document on stdout too (it used to print nothing there).
+    doc = json.loads(out.stdout)
+    assert doc["exit"] == 3 and str(tmp_path / "nothing") in doc["error"]
 
 
 @pytest.mark.parametrize("deg", ["360", "-1", "north"])
@@ -103,3 +105,59 @@ def test_bad_timeout_is_exit_2_naming_it_before_any_device_is_opened(timeout: st
     # mean the 40 s default.
     out = polarfuse("polarizer", "--port", "/dev/null", "home", "--timeout", timeout)
     assert out.returncode == 2 and "argument --timeout" in out.stderr
+
+
+def test_flags_before_the_verb_are_honoured(controller):
+    # --json given before the verb used to be undone by the verb's own default: text came out.
+    _, port = controller
+    for args in (("polarizer", "--port", port, "--json", "identify"),
+                 ("--json", "polarizer", "--port", port, "identify")):
+        out = polarfuse(*args)
+        assert out.returncode == 0, out.stderr
+        assert json.loads(out.stdout)["protocol"] == 1
+
+
+def _home(port: str) -> None:
+    out = polarfuse("polarizer", "--port", port, "home", "--json")
+    assert out.returncode == 0, out.stderr
+
+
+def test_ctrl_c_during_a_move_stops_the_motor_and_says_so(controller):
+    # Ctrl-C used to end the command silently (rc 130) while the motor went on to 180°.
+    _, port = controller
+    _home(port)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "--log-level", "info", "polarizer", "--port", port,
+         "move", "180"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert proc.stderr is not None
+    seen = []
+    for line in proc.stderr:  # wait until the device has accepted the move: 2.02 s planned
+        seen.append(line)
+        if "moving to 180.000" in line:
+            break
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    err = "".join(seen) + err
+    assert proc.returncode == 130, err
+    assert "interrupted: move to 180.000 deg; motor stopped at" in err
+    status = json.loads(polarfuse("polarizer", "--port", port, "status", "--json").stdout)
+    assert status["moving"] is False and 0.0 < status["deg"] < 180.0
+    said = float(err.split("motor stopped at ")[1].split(" deg")[0])
+    assert said == status["deg"]
+
+
+def test_a_move_that_outlasts_its_timeout_says_what_the_device_said_and_stop_stops_it(controller):
+    # --timeout 0.01 used to say "no answer" though the device had answered and was moving.
+    _, port = controller
+    _home(port)
+    out = polarfuse("polarizer", "--port", port, "move", "180", "--timeout", "0.01")
+    assert out.returncode == 3
+    assert "accepted it (6400 µsteps, 2.02 s planned) and reports moving at" in out.stderr
+    assert "no answer" not in out.stderr and out.stderr.count("\n") == 1
+    out = polarfuse("polarizer", "--port", port, "stop", "--json")
+    assert out.returncode == 0, out.stderr
+    status = json.loads(out.stdout)
+    assert status["moving"] is False and 0.0 < status["deg"] < 180.0
+    out = polarfuse("polarizer", "--port", port, "stop")
+    assert out.returncode == 0 and out.stdout == f"stopped at {status['deg']:.3f} deg\n"
