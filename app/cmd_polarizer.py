@@ -150,8 +150,8 @@ def _stop(args: argparse.Namespace) -> int:
 
 def _serve(args: argparse.Namespace) -> int:
     """Serve until SIGTERM or SIGINT; SIGUSR1 unplugs (0.2 s), SIGUSR2 resets the MCU."""
+    from drivers.polarizer_protocol import DEG_PER_USTEP
     from sim.controller import PtyController, VirtualController
-    from sim.shaft import DEG_PER_USTEP
 
     rest = None if args.rest_deg is None else round(args.rest_deg / DEG_PER_USTEP)
     vc = VirtualController(

@@ -18,14 +18,20 @@ from pathlib import Path
 PROTOCOL_VERSION = 1
 USB_VID = 0x1209  # pid.codes; PROTOCOL.md §6
 USB_PID = 0x0001
-USTEPS_PER_REV = 12_800
-DEG_PER_USTEP = 0.028125
+# The mount's stepper: 1.8° full steps, 64 microsteps each (PROTOCOL.md §5). The device counts and
+# reports in these microsteps; the host and the simulated shaft take them from here.
+FULL_STEPS_PER_REV = 200
+MICROSTEPS_PER_STEP = 64
+USTEPS_PER_REV = FULL_STEPS_PER_REV * MICROSTEPS_PER_STEP  # 12 800
+DEG_PER_USTEP = 360.0 / USTEPS_PER_REV  # 0.028125
+# The polarizer angles a capture takes, in order (physics.md: Stokes from 0/45/90/135°).
+NOMINAL_ANGLES_DEG: tuple[float, ...] = (0.0, 45.0, 90.0, 135.0)
 MAX_LINE_BYTES = 64  # host → device, before the line end
 MAX_DEVICE_LINE_BYTES = 160
 MAX_CAL_ENTRIES = 8  # correction table size (PROTOCOL.md §4, err:12 beyond)
 ERRORS_CSV = Path(__file__).resolve().parent.parent / "firmware" / "errors.csv"
-CTRL_X = b"\x18"  # real-time abort
-REALTIME_CHARS = frozenset("?!\x18")  # acted on wherever they appear, even inside a line
+# Real-time bytes (status, stop, Ctrl-X abort): acted on wherever they appear, even inside a line.
+REALTIME_CHARS = frozenset("?!\x18")
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,7 @@ from drivers.fileio import shared_data_dir
 from drivers.pcap import PcapWriter
 from drivers.polarizer import Polarizer
 from drivers.polarizer_link import ByteLog
+from drivers.polarizer_protocol import NOMINAL_ANGLES_DEG
 from drivers.session import SessionWriter
 from sim.camera import FRAME_S, AngleAt, CameraSim
 from sim.controller import VirtualController, VirtualLink
@@ -49,7 +50,6 @@ from sim.scene import Scene, make_scene, scene_truth
 
 log = logging.getLogger(__name__)
 
-NOMINAL_ANGLES_DEG = (0.0, 45.0, 90.0, 135.0)
 LIDAR_PTP_EPOCH_S = 36.0  # the A1 sample's unsynchronised PTP clock reads ~36 s (ml30s.md §2.5)
 LIDAR_SRC = ("192.168.1.200", 2368)  # the sample device's address and port (ml30s.md §1)
 LIDAR_DST = ("255.255.255.255", 2368)

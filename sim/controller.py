@@ -21,12 +21,12 @@ from typing import overload
 import numpy as np
 
 from drivers.errors import LinkLost
+from drivers.polarizer_protocol import USTEPS_PER_REV
 from sim.core import FirmwareCore
 from sim.shaft import Shaft, ShaftParams
 
 log = logging.getLogger(__name__)
 
-USTEPS_PER_REV = 12_800  # 200 full steps × 64 microsteps
 _MAX_STEP_US = 1000  # longest single MCU step: its main loop runs at least once a millisecond
 _FEED_EVERY_US = 500_000  # bench time between step-log drains into the shaft
 _TIME_SLACK_S = 1e-9  # float rounding allowed when asking about "now"

@@ -37,9 +37,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers.polarizer_protocol import DEG_PER_USTEP
+
 log = logging.getLogger(__name__)
 
-DEG_PER_USTEP = 0.028125  # 1.8° full step / 64 microsteps
 _PULLOUT_WINDOW = 8  # steps over which speed and acceleration are estimated
 _BLOCK_S = 1.0  # span of one reference block of the ringing sum, seconds
 

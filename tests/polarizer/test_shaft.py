@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from sim.shaft import DEG_PER_USTEP, Shaft, ShaftParams
+from drivers.polarizer_protocol import DEG_PER_USTEP
+from sim.shaft import Shaft, ShaftParams
 
 
 def trapezoid_step_times(n_steps: int, v_usteps_s: float, a_usteps_s2: float) -> np.ndarray:
