@@ -6,6 +6,11 @@ reader (or a crash, a full disk, Ctrl-C) never leaves half a file under that nam
 the temporary file is removed. The file gets the mode the process umask gives a new file (0666 &
 ~umask), like a plain ``open(path, "w")``, not mkstemp's 0600.
 
+A stream that grows while a device runs (a byte log, a session's ``*.jsonl``) cannot be written
+atomically: an unplug or a crash must leave every record already received on disk. It goes through
+:class:`AppendStream`, the one appender: append mode, each record flushed to the kernel as it is
+written, the same umask mode, and the same :class:`OutputError` for a full disk.
+
 Errors a user can mend (the disk is full, the folder is read-only, the output exists) are raised as
 :class:`OutputError`, a ``ValueError`` that names the final path, so the command line reports them
 as bad input (exit 2) in one line.
@@ -13,6 +18,7 @@ as bad input (exit 2) in one line.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import os
 import tempfile
@@ -20,8 +26,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO
 
-__all__ = ["OutputError", "atomic_write", "atomic_write_bytes", "atomic_write_text",
-           "check_output", "shared_data_dir", "umask_mode"]
+__all__ = ["AppendStream", "OutputError", "atomic_write", "atomic_write_bytes",
+           "atomic_write_text", "check_output", "shared_data_dir", "umask_mode"]
 
 _USER_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG,
                 errno.ENOTDIR, errno.EISDIR, errno.ENAMETOOLONG}
@@ -95,6 +101,48 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
 def atomic_write_text(path: str | os.PathLike[str], text: str, *, encoding: str = "utf-8") -> None:
     """:func:`atomic_write` of one string."""
     atomic_write_bytes(path, text.encode(encoding))
+
+
+class AppendStream:
+    """A file that grows by whole records, each flushed to the kernel before ``write`` returns.
+
+    Opening creates the folder and the file (mode from the umask) or appends to it. ``write`` of a
+    record is one ``write`` call on an unbuffered file, so a record is on disk whole or, on a
+    full disk, the error is raised naming the file (``OutputError``) and the file is cut back to
+    the records before it.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._f: IO[bytes] | None = open(self.path, "ab", buffering=0)  # noqa: SIM115
+        except OSError as exc:
+            raise (_user_error(self.path, exc) or exc) from exc
+        self.bytes = self._f.tell()
+
+    def write(self, record: bytes) -> None:
+        if self._f is None:
+            raise ValueError(f"{self.path}: stream already closed")
+        try:
+            n = self._f.write(record)
+            if n != len(record):  # a short write on a full disk: the rest is never written
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        except OSError as exc:
+            with contextlib.suppress(OSError):  # a device (not a file) cannot be cut back
+                self._f.truncate(self.bytes)
+            raise (_user_error(self.path, exc) or exc) from exc
+        self.bytes += len(record)
+
+    def sync(self) -> None:
+        """Force what was written to the disk (fsync)."""
+        if self._f is not None:
+            os.fsync(self._f.fileno())
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
 
 
 def shared_data_dir() -> Path:

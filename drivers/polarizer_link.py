@@ -19,10 +19,11 @@ import logging
 import threading
 from collections.abc import Iterable
 from pathlib import Path
-from typing import IO, Any, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 from drivers.clock import SYSTEM_CLOCK, Clock
 from drivers.errors import LinkLost
+from drivers.fileio import AppendStream
 
 log = logging.getLogger(__name__)
 
@@ -175,7 +176,7 @@ class ByteLog:
     def __init__(self, path: str | Path, *, clock: Clock = SYSTEM_CLOCK) -> None:
         self.path = Path(path)
         self.clock = clock
-        self._fh: IO[str] = open(self.path, "a", encoding="ascii")  # noqa: SIM115 - kept open
+        self._out = AppendStream(self.path)
         self._lock = threading.Lock()
 
     def record(self, direction: str, data: bytes, *, t_ns: int | None = None) -> None:
@@ -189,12 +190,11 @@ class ByteLog:
             ensure_ascii=True,
         )
         with self._lock:
-            self._fh.write(line + "\n")
-            self._fh.flush()
+            self._out.write(line.encode("ascii") + b"\n")
 
     def close(self) -> None:
         with self._lock:
-            self._fh.close()
+            self._out.close()
 
 
 def read_byte_log(path: str | Path) -> list[tuple[int, str, bytes]]:

@@ -29,11 +29,11 @@ import os
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 
-from drivers.fileio import atomic_write
+from drivers.fileio import AppendStream, atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -87,7 +87,7 @@ class SessionWriter:
             "settings": {},
             "files": {},
         }
-        self._streams: dict[str, IO[bytes]] = {}
+        self._streams: dict[str, AppendStream] = {}
         self._write_manifest()
 
     # -- manifest ---------------------------------------------------------------------------
@@ -184,12 +184,11 @@ class SessionWriter:
         rel = _check_rel(rel)
         f = self._streams.get(rel)
         if f is None:
-            f = self.path(rel).open("ab")
+            f = AppendStream(self.path(rel))
             self._streams[rel] = f
             self.manifest["files"].setdefault(rel, {"sha256": None, "bytes": 0})
             self._write_manifest()
         f.write(line.rstrip("\n").encode() + b"\n")
-        f.flush()
 
     def append_jsonl(self, rel: str, record: dict[str, Any]) -> None:
         self.append_line(rel, json.dumps(_plain(record), allow_nan=False))
@@ -197,8 +196,7 @@ class SessionWriter:
     def flush(self) -> None:
         """Sync every open stream and bring its size and sha256 in the manifest up to date."""
         for rel, f in self._streams.items():
-            f.flush()
-            os.fsync(f.fileno())
+            f.sync()
             self._record(rel)
         self._write_manifest()
 

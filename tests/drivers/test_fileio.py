@@ -54,3 +54,30 @@ def test_existing_output_refused_unless_overwrite(tmp_path: Path) -> None:
     assert check_output(out, overwrite=True) == out
     with pytest.raises(OutputError, match="is a folder"):
         check_output(tmp_path, overwrite=True)
+
+
+def test_append_stream_grows_by_whole_records_with_the_umask_mode(tmp_path: Path) -> None:
+    from drivers.fileio import AppendStream, umask_mode
+
+    path = tmp_path / "streams" / "log.jsonl"
+    s = AppendStream(path)
+    s.write(b'{"a": 1}\n')
+    assert path.read_bytes() == b'{"a": 1}\n'  # on disk before close: a crash keeps it
+    s.close()
+    s = AppendStream(path)  # reopening appends
+    s.write(b'{"b": 2}\n')
+    s.sync()
+    s.close()
+    assert path.read_bytes() == b'{"a": 1}\n{"b": 2}\n' and s.bytes == 18
+    assert path.stat().st_mode & 0o777 == umask_mode()
+    with pytest.raises(ValueError, match="closed"):
+        s.write(b"x")
+
+
+def test_append_stream_on_a_full_disk_names_the_file() -> None:
+    from drivers.fileio import AppendStream
+
+    s = AppendStream("/dev/full")  # every write: ENOSPC
+    with pytest.raises(OutputError, match="/dev/full: cannot write: No space left on device"):
+        s.write(b"record\n")
+    s.close()
