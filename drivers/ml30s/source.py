@@ -16,12 +16,13 @@ from typing import Any
 
 from drivers.clock import SYSTEM_CLOCK, Clock
 from drivers.errors import EndOfStream
-from drivers.ml30s.calibration import CalCollector, Calibration, load_calibration
+from drivers.ml30s.calibration import AngleTable, CalCollector, load_calibration
 from drivers.ml30s.datagrams import PacketFilter, frames_from, lidar_counters
 from drivers.ml30s.frames import FrameAssembler
 from drivers.ml30s.heartbeat import HEARTBEAT_PORT
 from drivers.ml30s.live import DATA_PORT, UdpSource
 from drivers.ml30s.packet import PACKET_LEN
+from drivers.ml30s.recording import recording_frames
 from drivers.pcap import UdpDatagram, read_udp
 from drivers.types import LidarFrame, LidarSource, SourceBase
 
@@ -58,7 +59,7 @@ class PcapSource(SourceBase):
         self,
         path: str | os.PathLike[str],
         *,
-        cal: Calibration | None = None,
+        cal: AngleTable | None = None,
         realtime: bool = False,
         speed: float = 1.0,
         port: int | None = DATA_PORT,
@@ -87,7 +88,11 @@ class PcapSource(SourceBase):
         )
         self._keep = PacketFilter(port=self.port, device_ip=device_ip)
         self.heartbeats = self._keep.heartbeats
-        self._frames = frames_from(self._datagrams(), self._keep, self.assembler)
+        # As fast as possible, a chunk of the file at a time (drivers.ml30s.recording).
+        self._frames = (
+            frames_from(self._datagrams(), self._keep, self.assembler) if realtime
+            else recording_frames(self.path, self._keep, self.assembler, stop=self._is_closed)
+        )  # fmt: skip
         self._items = 0
         self._closed = False
 
@@ -123,6 +128,9 @@ class PcapSource(SourceBase):
     def close(self) -> None:
         self._closed = True
 
+    def _is_closed(self) -> bool:
+        return self._closed
+
 
 def data_port_in_file(path: str | os.PathLike[str], *, scan: int = 4000) -> int:
     """The UDP port that carries most point-packet-sized datagrams among the first ``scan``.
@@ -145,7 +153,7 @@ def data_port_in_file(path: str | os.PathLike[str], *, scan: int = 4000) -> int:
     return port
 
 
-def table_in_file(path: str | os.PathLike[str]) -> Calibration | None:
+def table_in_file(path: str | os.PathLike[str]) -> AngleTable | None:
     """The first complete set of CAL packets in a recording, as a table (None if there is none)."""
     collector = CalCollector(source=f"{path} (CAL packets)")
     for d in read_udp(path):
@@ -156,8 +164,8 @@ def table_in_file(path: str | os.PathLike[str]) -> Calibration | None:
     return None
 
 
-def _resolve_cal(cal: str | os.PathLike[str] | Calibration | None) -> Calibration | None:
-    if cal is None or isinstance(cal, Calibration):
+def _resolve_cal(cal: str | os.PathLike[str] | AngleTable | None) -> AngleTable | None:
+    if cal is None or isinstance(cal, AngleTable):
         return cal
     return load_calibration(cal)
 
@@ -165,7 +173,7 @@ def _resolve_cal(cal: str | os.PathLike[str] | Calibration | None) -> Calibratio
 def open_source(
     pcap_path_or_udp_port: str | os.PathLike[str] | int,
     *,
-    cal: str | os.PathLike[str] | Calibration | None = None,
+    cal: str | os.PathLike[str] | AngleTable | None = None,
     realtime: bool = False,
     speed: float = 1.0,
     port: int | None = DATA_PORT,
@@ -184,7 +192,7 @@ def open_source(
     ----------
     pcap_path_or_udp_port : a ``.pcap``/``.pcapng`` path, or a UDP port (an int, a string of
         digits, or ``udp://[host]:port``) to listen on.
-    cal : a ``.cal`` path or a loaded :class:`Calibration` (None: xyz is NaN).
+    cal : a ``.cal`` path or a loaded :class:`AngleTable` (None: xyz is NaN).
     realtime, speed, port : recordings only (:class:`PcapSource`).
     host, group, record : live ports only (:class:`UdpSource`).
     device_ip, hold_packets, ep1, plus_correction, clock : both.
