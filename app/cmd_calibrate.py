@@ -7,7 +7,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from app.common import UsageError, emit, group, to_json
+from app.common import UsageError, emit, group
 
 log = logging.getLogger(__name__)
 
@@ -65,8 +65,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.io_calib import read_camera_json, read_pairs_csv
-    from fusion import calibration
+    from app.io_calib import read_camera_json, read_pairs_csv, write_json
+    from app.io_out import writing
+    from fusion.calibration import calibrate_and_evaluate
 
     if not args.tau_px > 0:
         raise UsageError(f"--tau-px must be > 0, got {args.tau_px}")
@@ -74,29 +75,22 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--ransac-sigmas must be > 0, got {args.ransac_sigmas}")
     camera = read_camera_json(args.k_json) if args.k_json else None
     pairs = read_pairs_csv(args.pairs)
-    options = {"ransac_sigmas": args.ransac_sigmas}
-    cal = calibration.calibrate(pairs, method=args.method, camera=camera, seed=args.seed,
-                                **options)
     if camera is None:
         log.warning("no --K: the intrinsics are estimated from the pairs, and the rotation is "
                     "then limited by the principal point (about 0.15 deg at 60 pairs of 1 px); "
                     "give K.json from chessboard views ('polarfuse camera intrinsics')")
-    metrics = calibration.evaluate(cal, pairs, tau_px=args.tau_px)
-    try:
-        heldout = calibration.kfold(pairs, method=args.method, camera=camera, seed=args.seed,
-                                    tau_px=args.tau_px, **options)
-    except ValueError as exc:
-        log.warning("no held-out evaluation: %s", exc)
-        heldout = None
-    doc = calibration.to_record(cal, metrics, heldout,
-                                size=None if camera is None else camera.size)
-    _write_json(args.out, doc)
+    fit = calibrate_and_evaluate(pairs, method=args.method, camera=camera, seed=args.seed,
+                                 ransac_sigmas=args.ransac_sigmas, tau_px=args.tau_px)
+    doc = fit.record()
+    with writing("--out", args.out):
+        write_json(args.out, doc)
 
+    cal, metrics, heldout = fit.calibration, fit.metrics, fit.heldout
     held = "n/a" if heldout is None else f"{heldout.matching_rate:.1%}"
     text = (
         f"{args.out}: method {cal.method}, {int(cal.inliers.sum())}/{len(pairs)} inliers\n"
         f"matching rate {metrics.matching_rate:.1%} at tau = {metrics.tau_px:g} px "
-        f"(5-fold held out: {held})\n"
+        f"({fit.folds}-fold held out: {held})\n"
         f"E_avg {metrics.e_avg_px:.3f} px / {metrics.e_avg_mm:.1f} mm, "
         f"E_max {metrics.e_max_px:.3f} px / {metrics.e_max_mm:.1f} mm"
     )
@@ -112,20 +106,12 @@ def _pattern(text: str) -> tuple[int, int]:
     raise UsageError(f"--pattern must be COLSxROWS inner corners (e.g. 9x6), got {text!r}")
 
 
-def _write_json(path: Path, doc: dict) -> None:
-    from drivers.fileio import atomic_write
-
-    body = (to_json(doc) + "\n").encode()
-    try:
-        atomic_write(path, lambda f: f.write(body))
-    except OSError as exc:
-        raise UsageError(f"--out {path}: cannot write ({exc.strerror or exc})") from None
-
-
 def run_intrinsics(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from app.io_calib import write_json
     from app.io_images import read_gray
+    from app.io_out import writing
     from fusion.camera import calibrate_chessboard
 
     pattern = _pattern(args.pattern)
@@ -149,7 +135,8 @@ def run_intrinsics(args: argparse.Namespace) -> int:
         "views": [str(args.images[i]) for i in result.used],
         "per_view_rms_px": result.per_view_rms_px,
     }
-    _write_json(args.out, doc)
+    with writing("--out", args.out):
+        write_json(args.out, doc)
     k = result.camera.K
     text = (f"{args.out}: fx {k[0, 0]:.2f} fy {k[1, 1]:.2f} cx {k[0, 2]:.2f} cy {k[1, 2]:.2f} px, "
             f"RMS {result.rms_px:.3f} px over {len(result.used)}/{len(images)} views")

@@ -5,8 +5,14 @@ from __future__ import annotations
 import argparse
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from app.common import UsageError, emit
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from fusion.polar_recipe import PolarImage
 
 log = logging.getLogger(__name__)
 
@@ -48,12 +54,25 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    import numpy as np
+# Library parameter → the option that sets it, so that a refusal from the library names what
+# the user typed.
+_OPTION_OF = {
+    "angles_deg": "--angles", "extinction_ratio": "--extinction-ratio", "s0_floor": "--s0-floor",
+    "noise_dn": "--noise-dn", "sigma_px": "--sigma-px", "radius_px": "--radius-px",
+    "black_level": "--black-level", "saturation": "--saturation", "filter": "--filter",
+}
 
-    from app import io_images as imageio
-    from fusion import polarization
 
+def _usage(exc: ValueError) -> UsageError:
+    """The library's ``ValueError`` as a usage error naming the option, not the parameter."""
+    text = str(exc)
+    for name, option in _OPTION_OF.items():
+        if text.startswith(name):
+            return UsageError(option + text[len(name):])
+    return UsageError(f"--angles/--extinction-ratio: {text}")
+
+
+def _angles(args: argparse.Namespace) -> list[float]:
     angles = list(args.angles) if args.angles else None
     if angles is None:
         if len(args.images) != len(NOMINAL_ANGLES_DEG):
@@ -64,84 +83,78 @@ def run(args: argparse.Namespace) -> int:
         angles = list(NOMINAL_ANGLES_DEG)
     if len(angles) != len(args.images):
         raise UsageError(f"--angles: {len(angles)} angles for {len(args.images)} images")
-    if not args.s0_floor >= 0:
-        raise UsageError(f"--s0-floor must be >= 0, got {args.s0_floor}")
-    if args.noise_dn is not None and not args.noise_dn > 0:
-        raise UsageError(f"--noise-dn must be > 0, got {args.noise_dn}")
-    if args.noise_dn is not None and args.filter == "guided":
-        raise UsageError("--noise-dn: bias correction needs --filter none or gaussian (the "
-                         "guided filter's noise gain follows the image, so no variance is known)")
-    if args.filter == "gaussian" and not args.sigma_px > 0:
-        raise UsageError(f"--sigma-px must be > 0, got {args.sigma_px}")
-    if args.filter == "guided" and args.radius_px < 1:
-        raise UsageError(f"--radius-px must be >= 1, got {args.radius_px}")
+    return angles
 
-    raw = [imageio.read_gray(path) for path in args.images]
-    for path, im in zip(args.images, raw, strict=True):
+
+def _read_stack(paths: list[Path]) -> np.ndarray:
+    import numpy as np
+
+    from app.io_images import read_gray
+
+    raw = [read_gray(path) for path in paths]
+    for path, im in zip(paths, raw, strict=True):
         if im.shape != raw[0].shape:
-            raise UsageError(f"{path}: shape {im.shape} differs from {args.images[0]}'s "
+            raise UsageError(f"{path}: shape {im.shape} differs from {paths[0]}'s "
                              f"{raw[0].shape}")
         if im.dtype != raw[0].dtype:
-            raise UsageError(f"{path}: pixel type {im.dtype} differs from {args.images[0]}'s "
+            raise UsageError(f"{path}: pixel type {im.dtype} differs from {paths[0]}'s "
                              f"{raw[0].dtype}")
-    stack = np.stack(raw)
-    saturation = args.saturation
-    if saturation is None and np.issubdtype(stack.dtype, np.integer):
-        saturation = float(np.iinfo(stack.dtype).max)
-    images = stack.astype(np.float32) - np.float32(args.black_level)
+    return np.stack(raw)
+
+
+def run(args: argparse.Namespace) -> int:
+    from fusion.polar_recipe import analyse
+
+    angles = _angles(args)
+    stack = _read_stack([Path(p) for p in args.images])
     try:
-        s = polarization.stokes(
-            images,
-            angles,
-            extinction_ratio=args.extinction_ratio,
-            saturation=None if saturation is None else saturation - args.black_level,
-        )
+        result = analyse(stack, angles, black_level=args.black_level, saturation=args.saturation,
+                         extinction_ratio=args.extinction_ratio, s0_floor=args.s0_floor,
+                         filter=args.filter, sigma_px=args.sigma_px, radius_px=args.radius_px,
+                         noise_dn=args.noise_dn)
     except ValueError as exc:
-        raise UsageError(f"--angles/--extinction-ratio: {exc}") from exc
-    raw_s = s
-    s = polarization.filter_stokes(s, method=args.filter, sigma_px=args.sigma_px,
-                                   radius_px=args.radius_px)
-    dop, aop = polarization.dop_aop(s, s0_floor=args.s0_floor)
-    if args.noise_dn is not None:
-        var = np.full(images.shape, args.noise_dn**2, dtype=np.float32)
-        svar = polarization.stokes_variance(var, angles, extinction_ratio=args.extinction_ratio)
-        # The smoothed planes carry less noise than the raw ones; correcting them with the raw
-        # variance would push DoP below the truth.
-        svar = polarization.filter_variance(svar, raw_s, method=args.filter,
-                                            sigma_px=args.sigma_px)
-        dop = polarization.debias_dop(s, svar, s0_floor=args.s0_floor)
-
-    out: Path = args.out
-    arrays = {"S0": s[0], "S1": s[1], "S2": s[2], "dop": dop, "aop": aop}
-    # An existing file, a read-only folder or a full disk is the user's to fix: one line naming
-    # --out, not a traceback.
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out}: exists and is not a folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        for name, arr in arrays.items():
-            imageio.write_npy(out / f"{name}.npy", np.ascontiguousarray(arr, dtype=np.float32))
-        imageio.write_scalar_png(out / "S0.png", s[0], colormap="gray")
-        imageio.write_scalar_png(out / "dop.png", dop, lo=0.0, hi=1.0, colormap="viridis")
-        imageio.write_scalar_png(out / "aop.png", aop, lo=0.0, hi=180.0, colormap="twilight")
-    except OSError as exc:
-        raise UsageError(f"--out {out}: cannot write ({exc.strerror or exc})") from None
-
-    measured = np.isfinite(dop)
+        raise _usage(exc) from None
+    files = _write_outputs(args.out, result)
+    median = result.dop_median
+    dop = result.dop
     payload = {
-        "out": str(out),
+        "out": str(args.out),
         "shape": list(dop.shape),
         "angles_deg": angles,
         "filter": args.filter,
-        "bias_corrected": args.noise_dn is not None,
-        "measured_fraction": float(measured.mean()),
-        "dop_median": float(np.median(dop[measured])) if measured.any() else None,
-        "files": [f"{n}.npy" for n in arrays] + ["S0.png", "dop.png", "aop.png"],
+        "bias_corrected": result.bias_corrected,
+        "measured_fraction": result.measured_fraction,
+        "dop_median": median,
+        "files": files,
     }
-    median = payload["dop_median"]
     text = (
-        f"{out}: {dop.shape[1]}x{dop.shape[0]} px, {payload['measured_fraction']:.1%} measured, "
+        f"{args.out}: {dop.shape[1]}x{dop.shape[0]} px, {result.measured_fraction:.1%} measured, "
         f"median DoP {'n/a' if median is None else f'{median:.4f}'}"
     )
     emit(args, payload, text)
     return 0
+
+
+def _write_outputs(out: Path, result: PolarImage) -> list[str]:
+    """S0/S1/S2/dop/aop as float32 ``.npy`` and three pseudo-colour PNGs in ``out``."""
+    import numpy as np
+
+    from app import io_images
+    from app.io_out import writing
+
+    s = result.stokes
+    arrays = {"S0": s[0], "S1": s[1], "S2": s[2], "dop": result.dop, "aop": result.aop_deg}
+    # An existing file, a read-only folder or a full disk is the user's to fix: one line naming
+    # --out, not a traceback.
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a folder")
+    with writing("--out", out):
+        out.mkdir(parents=True, exist_ok=True)
+        for name, arr in arrays.items():
+            io_images.write_npy(out / f"{name}.npy", np.ascontiguousarray(arr, dtype=np.float32))
+        io_images.write_scalar_png(out / "S0.png", s[0], colormap="gray")
+        io_images.write_scalar_png(out / "dop.png", result.dop, lo=0.0, hi=1.0,
+                                   colormap="viridis")
+        io_images.write_scalar_png(out / "aop.png", result.aop_deg, lo=0.0, hi=180.0,
+                                   colormap="twilight")
+    return [f"{n}.npy" for n in arrays] + ["S0.png", "dop.png", "aop.png"]

@@ -14,20 +14,13 @@ import argparse
 import sys
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from fusion.camera import Camera
 from fusion.pairs import Pairs
-
-IMAGE_SIZE = (720, 576)
-# f = 6 mm over the PAL sampling pitch of a 1/2-inch CCD: 8.9 µm per sample across, 8.3 µm per line.
-K_TRUE = np.array([[674.0, 0.0, 361.5], [0.0, 723.0, 287.5], [0.0, 0.0, 1.0]])
-# LiDAR axes (X right, Y boresight, Z up) into camera axes (x right, y down, z forward).
-R_AXES = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
-# The LiDAR sits 12 cm above and 5 cm left of the camera, 2 cm behind it (camera frame, m).
-T_TRUE_M = np.array([-0.05, -0.12, 0.02])
-MIN_OUTLIER_OFFSET_PX = 20.0
+from sim.stimulus import calibration_pairs
 
 # The paper's Table 4 (Yin et al. 2025), errors in mm; it gives no pixel errors and no τ.
 PAPER_ROWS = (
@@ -53,79 +46,12 @@ class Scene:
     outlier: np.ndarray
 
 
-def _small_rotation(rng: np.random.Generator, max_deg: float) -> np.ndarray:
-    import cv2
-
-    axis = rng.normal(size=3)
-    axis /= np.linalg.norm(axis)
-    r, _ = cv2.Rodrigues(axis * np.deg2rad(rng.uniform(0.5, max_deg)))
-    return np.asarray(r)
-
-
-def make_scene(
-    rng: np.random.Generator,
-    *,
-    n_pairs: int = 200,
-    pixel_sigma_px: float = 1.0,
-    range_sigma_m: float = 0.02,
-    outlier_fraction: float = 0.10,
-    depth_m: tuple[float, float] = (3.0, 12.0),
-    walk_m_per_decade: float = -0.01,
-    camera: Camera | None = None,
-    t_m: np.ndarray | None = None,
-) -> Scene:
-    """Pairs from a known camera and LiDAR pose, with the errors of the module docstring.
-
-    Each point is drawn in a direction that lands in the image and at a uniform camera depth in
-    ``depth_m``, put into the LiDAR frame with the true pose, then moved along its LiDAR ray by
-    the range error (Gaussian ``range_sigma_m`` plus a time-walk of ``walk_m_per_decade`` per
-    decade of the reflectivity byte). Labelled pixels are the true projections (OpenCV's
-    ``projectPoints``) plus Gaussian ``pixel_sigma_px`` per axis; outliers get a uniform pixel
-    at least 20 px away.
-    DoP, AoP and intensity are drawn uniformly (DoP ≤ 0.6).
-    """
-    import cv2
-
-    cam = camera or Camera(K=K_TRUE, size=IMAGE_SIZE)
-    w, h = cam.size or IMAGE_SIZE
-    r_true = _small_rotation(rng, 3.0) @ R_AXES
-    t_true = T_TRUE_M if t_m is None else np.asarray(t_m, dtype=np.float64)
-    n = n_pairs
-    # Directions over a cone wider than the view, kept where they land in the image: no
-    # undistortion needed, so the truth does not lean on the code under test.
-    x_cam = np.empty((0, 3))
-    while len(x_cam) < n:
-        z = rng.uniform(*depth_m, 4 * n)
-        xy = rng.uniform(-1.0, 1.0, (4 * n, 2)) * (np.array([w, h]) / np.diag(cam.K)[:2])
-        cand = np.column_stack([xy * z[:, None], z])
-        uvc, _ = cv2.projectPoints(cand.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), cam.K,
-                                   cam.dist)
-        uvc = uvc.reshape(-1, 2)
-        inside = (uvc[:, 0] >= 0) & (uvc[:, 0] <= w - 1) & (uvc[:, 1] >= 0) & (uvc[:, 1] <= h - 1)
-        x_cam = np.vstack([x_cam, cand[inside]])
-    x_cam = x_cam[:n]
-    x_lidar = (x_cam - t_true) @ r_true  # Rᵀ·(x_cam − t), row-wise
-    intensity = rng.integers(0, 256, n).astype(np.float64)
-    dop = rng.uniform(0.0, 0.6, n)
-    aop = rng.uniform(0.0, 180.0, n)
-    ray = x_lidar / np.linalg.norm(x_lidar, axis=1, keepdims=True)
-    walk = walk_m_per_decade * np.log10(1.0 + intensity)
-    x_meas = x_lidar + ray * (rng.normal(0.0, range_sigma_m, n) + walk)[:, None]
-    rvec, _ = cv2.Rodrigues(r_true)
-    uv_true, _ = cv2.projectPoints(x_lidar.reshape(-1, 1, 3), rvec, t_true, cam.K, cam.dist)
-    uv = uv_true.reshape(-1, 2) + rng.normal(0.0, pixel_sigma_px, (n, 2))
-    outlier = np.zeros(n, bool)
-    outlier[rng.choice(n, round(outlier_fraction * n), replace=False)] = True
-    for i in np.flatnonzero(outlier):
-        while True:
-            cand = np.array([rng.uniform(0, w - 1), rng.uniform(0, h - 1)])
-            if np.hypot(*(cand - uv_true[i, 0])) >= MIN_OUTLIER_OFFSET_PX:
-                uv[i] = cand
-                break
-    sigma = np.full(n, pixel_sigma_px) if pixel_sigma_px > 0 else None
-    pairs = Pairs(uv, x_meas, sigma_px=sigma, dop=dop, aop_deg=aop,
-                  intensity=intensity, source="demo")
-    return Scene(pairs, cam, r_true, t_true, outlier)
+def make_scene(rng: np.random.Generator, *, n_pairs: int = 200, **options: Any) -> Scene:
+    """:func:`sim.stimulus.calibration_pairs` (its keyword options) as fusion's records."""
+    st = calibration_pairs(rng, n_pairs=n_pairs, **options)
+    pairs = Pairs(st.uv_px, st.xyz_m, sigma_px=st.sigma_px, dop=st.dop, aop_deg=st.aop_deg,
+                  intensity=st.intensity, source="demo")
+    return Scene(pairs, Camera(K=st.K, dist=st.dist, size=st.size), st.R, st.t, st.outlier)
 
 
 def _truth_row(scene: Scene, tau_px: float) -> tuple[str, dict[str, float]]:
@@ -152,7 +78,7 @@ def _truth_row(scene: Scene, tau_px: float) -> tuple[str, dict[str, float]]:
 
 
 def _rows(scene: Scene, tau_px: float) -> list[tuple[str, dict[str, float]]]:
-    from fusion.calibration import calibrate, evaluate, kfold, rotation_angle_deg
+    from fusion.calibration import calibrate_and_evaluate, evaluate, rotation_angle_deg
 
     runs = [
         ("dlt", "dlt", None),
@@ -164,17 +90,16 @@ def _rows(scene: Scene, tau_px: float) -> list[tuple[str, dict[str, float]]]:
     rows = [_truth_row(scene, tau_px)]
     for label, method, cam in runs:
         t0 = time.perf_counter()
-        cal = calibrate(scene.pairs, method=method, camera=cam)
+        fit = calibrate_and_evaluate(scene.pairs, method=method, camera=cam, tau_px=tau_px)
         ms = (time.perf_counter() - t0) * 1e3
-        fit = evaluate(cal, scene.pairs, tau_px=tau_px)
-        held = kfold(scene.pairs, method=method, camera=cam, tau_px=tau_px)
+        cal, m = fit.calibration, fit.metrics
         clean = ~scene.outlier
         on_clean = evaluate(cal, scene.pairs.subset(clean), tau_px=tau_px)
         rows.append((label, {
-            "matching_rate": fit.matching_rate,
-            "e_avg_px": fit.e_avg_px, "e_max_px": fit.e_max_px,
-            "e_avg_mm": fit.e_avg_mm, "e_max_mm": fit.e_max_mm,
-            "heldout_rate": held.matching_rate,
+            "matching_rate": m.matching_rate,
+            "e_avg_px": m.e_avg_px, "e_max_px": m.e_max_px,
+            "e_avg_mm": m.e_avg_mm, "e_max_mm": m.e_max_mm,
+            "heldout_rate": float("nan") if fit.heldout is None else fit.heldout.matching_rate,
             "clean_e_avg_px": on_clean.e_avg_px, "clean_e_avg_mm": on_clean.e_avg_mm,
             "clean_within_tau": float(np.mean(cal.residuals_px[clean] <= tau_px)),
             "outliers_rejected": float(np.mean(~cal.inliers[scene.outlier])),

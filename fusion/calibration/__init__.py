@@ -77,13 +77,14 @@ from fusion.calibration.model import (
     RangeCorrection,
     range_features,
 )
+from fusion.calibration.recipe import CalibrationRun, calibrate_and_evaluate
 from fusion.calibration.record import read_calibration, to_record
 from fusion.calibration.solve import MIN_PAIRS, calibrate, check_pairs
 from fusion.metrics import DEFAULT_TAU_PX
 
 __all__ = [
-    "DEFAULT_METHOD", "DEFAULT_TAU_PX", "METHODS", "MIN_PAIRS", "Calibration", "PointFeatures",
-    "RangeCorrection", "calibrate", "check_pairs", "compose", "decompose", "dlt", "evaluate",
-    "kfold", "normalise_m", "pair_errors", "pose_given_k", "range_features", "read_calibration",
-    "rotation_angle_deg", "to_record",
+    "DEFAULT_METHOD", "DEFAULT_TAU_PX", "METHODS", "MIN_PAIRS", "Calibration", "CalibrationRun",
+    "PointFeatures", "RangeCorrection", "calibrate", "calibrate_and_evaluate", "check_pairs",
+    "compose", "decompose", "dlt", "evaluate", "kfold", "normalise_m", "pair_errors",
+    "pose_given_k", "range_features", "read_calibration", "rotation_angle_deg", "to_record",
 ]
