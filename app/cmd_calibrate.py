@@ -7,7 +7,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from app.common import UsageError, emit, group
+from app.common import UsageError, emit, group, number_arg
 
 log = logging.getLogger(__name__)
 
@@ -35,12 +35,15 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                    "pnp-lm (default, most accurate, robust): RANSAC then robust LM (PnP when K "
                    "is given, else DLT start and refinement of K, R, t); paper-polar: pnp-lm plus "
                    "a DoP/AoP/intensity-dependent range correction")
-    p.add_argument("--tau-px", type=float, default=3.0,
+    p.add_argument("--tau-px", type=number_arg(float, lo=0.0, lo_open=True, hi=1e6), default=3.0,
                    help="a pair is matched when its error is <= this, pixels (default 3)")
-    p.add_argument("--ransac-sigmas", type=float, default=4.0,
+    p.add_argument("--ransac-sigmas", type=number_arg(float, lo=0.0, lo_open=True, hi=1e6),
+                   default=4.0,
                    help="inlier threshold in units of each pair's sigma_px (default 4)")
-    p.add_argument("--seed", type=int, default=0, help="RANSAC and fold seed (default 0)")
+    p.add_argument("--seed", type=number_arg(int, lo=0, hi=2**32 - 1), default=0,
+                   help="RANSAC and fold seed (default 0)")
     p.add_argument("--out", required=True, type=Path, metavar="CALIB.json")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing CALIB.json")
     p.set_defaults(func=run)
 
     verbs = group(sub, "camera", help="the low-light camera", common=common)
@@ -56,23 +59,22 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                    help="8-bit grey views of the board (PNG, JPEG, TIFF), all the same size")
     q.add_argument("--pattern", default="9x6", metavar="COLSxROWS",
                    help="inner corners of the board, columns x rows (default 9x6)")
-    q.add_argument("--square-m", type=float, default=0.025,
+    q.add_argument("--square-m", type=number_arg(float, lo=0.0, lo_open=True, hi=100.0),
+                   default=0.025,
                    help="side of one square, metres (default 0.025)")
     q.add_argument("--fix-aspect-ratio", action="store_true",
                    help="hold fx = fy (square pixels)")
     q.add_argument("--out", required=True, type=Path, metavar="K.json")
+    q.add_argument("--overwrite", action="store_true", help="replace an existing K.json")
     q.set_defaults(func=run_intrinsics)
 
 
 def run(args: argparse.Namespace) -> int:
     from app.io_calib import read_camera_json, read_pairs_csv, write_json
-    from app.io_out import writing
+    from app.io_out import refuse_existing, writing
     from fusion.calibration import calibrate_and_evaluate
 
-    if not args.tau_px > 0:
-        raise UsageError(f"--tau-px must be > 0, got {args.tau_px}")
-    if not args.ransac_sigmas > 0:
-        raise UsageError(f"--ransac-sigmas must be > 0, got {args.ransac_sigmas}")
+    refuse_existing("--out", [args.out], overwrite=args.overwrite)
     camera = read_camera_json(args.k_json) if args.k_json else None
     pairs = read_pairs_csv(args.pairs)
     if camera is None:
@@ -82,6 +84,10 @@ def run(args: argparse.Namespace) -> int:
     fit = calibrate_and_evaluate(pairs, method=args.method, camera=camera, seed=args.seed,
                                  ransac_sigmas=args.ransac_sigmas, tau_px=args.tau_px)
     doc = fit.record()
+    quality = fit.quality
+    if quality.reasons:
+        log.warning("poor calibration (%s): check the pairs (axes, units, which rig)",
+                    "; ".join(quality.reasons))
     with writing("--out", args.out):
         write_json(args.out, doc)
 
@@ -92,10 +98,12 @@ def run(args: argparse.Namespace) -> int:
         f"matching rate {metrics.matching_rate:.1%} at tau = {metrics.tau_px:g} px "
         f"({fit.folds}-fold held out: {held})\n"
         f"E_avg {metrics.e_avg_px:.3f} px / {metrics.e_avg_mm:.1f} mm, "
-        f"E_max {metrics.e_max_px:.3f} px / {metrics.e_max_mm:.1f} mm"
+        f"E_max {metrics.e_max_px:.3f} px / {metrics.e_max_mm:.1f} mm\n"
+        f"quality {quality.grade}"
     )
     emit(args, {"out": str(args.out), **doc["metrics"], "method": cal.method,
-                "inliers": int(cal.inliers.sum()), "pairs": len(pairs)}, text)
+                "inliers": int(cal.inliers.sum()), "pairs": len(pairs),
+                "quality": doc["quality"]}, text)
     return 0
 
 
@@ -111,12 +119,11 @@ def run_intrinsics(args: argparse.Namespace) -> int:
 
     from app.io_calib import write_json
     from app.io_images import read_gray
-    from app.io_out import writing
+    from app.io_out import refuse_existing, writing
     from fusion.camera import calibrate_chessboard
 
     pattern = _pattern(args.pattern)
-    if not args.square_m > 0:
-        raise UsageError(f"--square-m must be > 0, got {args.square_m}")
+    refuse_existing("--out", [args.out], overwrite=args.overwrite)
     images = [read_gray(path) for path in args.images]
     for path, im in zip(args.images, images, strict=True):
         if im.dtype != np.uint8:
@@ -124,8 +131,12 @@ def run_intrinsics(args: argparse.Namespace) -> int:
         if im.shape != images[0].shape:
             raise UsageError(f"{path}: shape {im.shape} differs from {args.images[0]}'s "
                              f"{images[0].shape}")
-    result = calibrate_chessboard(images, pattern=pattern, square_m=args.square_m,
-                                  fix_aspect_ratio=args.fix_aspect_ratio)
+    try:
+        result = calibrate_chessboard(images, pattern=pattern, square_m=args.square_m,
+                                      fix_aspect_ratio=args.fix_aspect_ratio)
+    except ValueError as exc:
+        text = str(exc)
+        raise UsageError(f"--{text}" if text.startswith("pattern ") else text) from None
     unused = [str(p) for i, p in enumerate(args.images) if i not in result.used]
     for name in unused:
         log.warning("%s: no %dx%d chessboard found; view left out", name, *pattern)
@@ -134,11 +145,17 @@ def run_intrinsics(args: argparse.Namespace) -> int:
         "rms_px": result.rms_px,
         "views": [str(args.images[i]) for i in result.used],
         "per_view_rms_px": result.per_view_rms_px,
+        "quality": {"grade": result.quality, "reasons": list(result.quality_reasons),
+                    "focal_std_px": list(result.focal_std_px)},
     }
+    if result.quality_reasons:
+        log.warning("poor intrinsics (%s): add views that tilt the board and fill the image "
+                    "corners", "; ".join(result.quality_reasons))
     with writing("--out", args.out):
         write_json(args.out, doc)
     k = result.camera.K
     text = (f"{args.out}: fx {k[0, 0]:.2f} fy {k[1, 1]:.2f} cx {k[0, 2]:.2f} cy {k[1, 2]:.2f} px, "
-            f"RMS {result.rms_px:.3f} px over {len(result.used)}/{len(images)} views")
+            f"RMS {result.rms_px:.3f} px over {len(result.used)}/{len(images)} views, "
+            f"quality {result.quality}")
     emit(args, {"out": str(args.out), **doc, "unused": unused}, text)
     return 0

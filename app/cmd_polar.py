@@ -7,7 +7,7 @@ import logging
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from app.common import UsageError, emit
+from app.common import UsageError, emit, number_arg
 
 if TYPE_CHECKING:
     import numpy as np
@@ -31,26 +31,37 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         "(float32) and pseudo-colour PNGs. No filtering and no bias correction unless asked.",
     )
     p.add_argument("images", nargs="+", metavar="IMG", help="8/16-bit PNG or TIFF (float32 too)")
-    p.add_argument("--angles", nargs="+", type=float, metavar="DEG",
+    p.add_argument("--angles", nargs="+", type=number_arg(float, lo=-360.0, hi=360.0),
+                   metavar="DEG",
                    help="polarizer angle of each image, degrees (default 0 45 90 135)")
-    p.add_argument("--black-level", type=float, default=0.0, metavar="DN",
+    p.add_argument("--black-level", type=number_arg(float, lo=0.0, hi=1e6), default=0.0,
+                   metavar="DN",
                    help="subtracted from every image before solving (default 0)")
-    p.add_argument("--saturation", type=float, metavar="DN",
+    p.add_argument("--saturation", type=number_arg(float, lo=0.0, lo_open=True),
+                   metavar="DN",
                    help="raw value at or above which a pixel is unmeasurable "
                    "(default: the integer type's maximum; none for float images)")
-    p.add_argument("--extinction-ratio", type=float, metavar="ER",
+    p.add_argument("--extinction-ratio", type=number_arg(float, lo=1.0, lo_open=True, hi=1e12),
+                   metavar="ER",
                    help="polarizer T1/T2 (default: ideal)")
-    p.add_argument("--s0-floor", type=float, default=0.0, metavar="DN",
+    p.add_argument("--s0-floor", type=number_arg(float, lo=0.0), default=0.0,
+                   metavar="DN",
                    help="DoP/AoP are NaN where S0 <= this (default 0)")
     p.add_argument("--filter", choices=["none", "gaussian", "guided"], default="none",
                    help="smoothing of the Stokes planes: the paper's Gaussian, or a guided "
                    "(edge-preserving) filter steered by S0 (default none)")
-    p.add_argument("--sigma-px", type=float, default=1.5,
-                   help="Gaussian sigma, pixels (default 1.5)")
-    p.add_argument("--radius-px", type=int, default=4, help="guided-filter radius (default 4)")
-    p.add_argument("--noise-dn", type=float, metavar="SIGMA",
+    p.add_argument("--sigma-px", type=number_arg(float, lo=0.0, lo_open=True),
+                   default=1.5,
+                   help="Gaussian sigma, pixels (default 1.5; 4 sigma at most half the image's "
+                   "shorter side)")
+    p.add_argument("--radius-px", type=number_arg(int, lo=1), default=4,
+                   help="guided-filter radius (default 4; at most half the image's shorter side)")
+    p.add_argument("--noise-dn", type=number_arg(float, lo=0.0, lo_open=True),
+                   metavar="SIGMA",
                    help="per-image noise sigma in DN; when given, DoP is bias-corrected")
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the outputs of an earlier run in --out (refused otherwise)")
     p.set_defaults(func=run)
 
 
@@ -77,13 +88,18 @@ def _angles(args: argparse.Namespace) -> list[float]:
     if angles is None:
         if len(args.images) != len(NOMINAL_ANGLES_DEG):
             raise UsageError(
-                f"--angles: {len(args.images)} images given; say each one's angle "
+                f"--angles: {_count(len(args.images), 'image')} given; say each one's angle "
                 "(the default 0 45 90 135 needs exactly 4)"
             )
         angles = list(NOMINAL_ANGLES_DEG)
     if len(angles) != len(args.images):
-        raise UsageError(f"--angles: {len(angles)} angles for {len(args.images)} images")
+        raise UsageError(f"--angles: {_count(len(angles), 'angle')} for "
+                         f"{_count(len(args.images), 'image')}")
     return angles
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
 
 
 def _read_stack(paths: list[Path]) -> np.ndarray:
@@ -102,10 +118,19 @@ def _read_stack(paths: list[Path]) -> np.ndarray:
     return np.stack(raw)
 
 
+OUTPUT_FILES = ("S0.npy", "S1.npy", "S2.npy", "dop.npy", "aop.npy", "S0.png", "dop.png",
+                "aop.png")
+
+
 def run(args: argparse.Namespace) -> int:
+    from app.io_out import refuse_existing
     from fusion.polar_recipe import analyse
 
     angles = _angles(args)
+    out: Path = args.out
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a folder")
+    refuse_existing("--out", [out / name for name in OUTPUT_FILES], overwrite=args.overwrite)
     stack = _read_stack([Path(p) for p in args.images])
     try:
         result = analyse(stack, angles, black_level=args.black_level, saturation=args.saturation,
@@ -144,10 +169,8 @@ def _write_outputs(out: Path, result: PolarImage) -> list[str]:
 
     s = result.stokes
     arrays = {"S0": s[0], "S1": s[1], "S2": s[2], "dop": result.dop, "aop": result.aop_deg}
-    # An existing file, a read-only folder or a full disk is the user's to fix: one line naming
-    # --out, not a traceback.
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out}: exists and is not a folder")
+    # A read-only folder or a full disk is the user's to fix: one line naming --out and the
+    # file, not a traceback, and no file left half-written.
     with writing("--out", out):
         out.mkdir(parents=True, exist_ok=True)
         for name, arr in arrays.items():
@@ -157,4 +180,4 @@ def _write_outputs(out: Path, result: PolarImage) -> list[str]:
                                    colormap="viridis")
         io_images.write_scalar_png(out / "aop.png", result.aop_deg, lo=0.0, hi=180.0,
                                    colormap="twilight")
-    return [f"{n}.npy" for n in arrays] + ["S0.png", "dop.png", "aop.png"]
+    return list(OUTPUT_FILES)

@@ -182,6 +182,17 @@ def undistort_image(image: np.ndarray, camera: Camera) -> np.ndarray:
     return cv2.undistort(np.asarray(image), camera.K, camera.dist)
 
 
+# A chessboard square must span at least this many pixels for the corner finder to see it.
+MIN_SQUARE_PX = 4
+# Two views whose corners agree to this RMS (pixels) show the board from the same pose: they add
+# no constraint on the intrinsics.
+SAME_VIEW_RMS_PX = 0.5
+# Quality limits of an intrinsic calibration: the reprojection RMS, pixels, and the standard
+# deviation of fx or fy relative to its value, beyond which the result is "poor".
+MAX_GOOD_RMS_PX = 1.0
+MAX_GOOD_FOCAL_REL_STD = 0.02
+
+
 @dataclass(frozen=True)
 class ChessboardCalibration:
     """Result of :func:`calibrate_chessboard`.
@@ -190,12 +201,70 @@ class ChessboardCalibration:
     rms_px : RMS reprojection error over all corners, pixels.
     per_view_rms_px : ndarray (V,), RMS per image used, pixels.
     used : indices of the input images in which the board was found.
+    focal_std_px : (σ fx, σ fy), pixels — OpenCV's standard deviations of the focal lengths.
+    quality : "good", or "poor" when ``rms_px`` > :data:`MAX_GOOD_RMS_PX` or σ fx/fx or σ fy/fy
+        > :data:`MAX_GOOD_FOCAL_REL_STD`; ``quality_reasons`` says which.
     """
 
     camera: Camera
     rms_px: float
     per_view_rms_px: np.ndarray
     used: list[int]
+    focal_std_px: tuple[float, float] = (float("nan"), float("nan"))
+    quality: str = "good"
+    quality_reasons: tuple[str, ...] = ()
+
+
+def check_pattern(pattern: tuple[int, int], size: tuple[int, int]) -> None:
+    """Refuse a board of ``pattern`` inner corners that cannot fit an image of ``size`` (w, h).
+
+    A board of c × r inner corners has (c + 1) × (r + 1) squares, each at least
+    :data:`MIN_SQUARE_PX` pixels across; either orientation may fit.
+    """
+    cols, rows = pattern
+    if cols < 2 or rows < 2:
+        raise ValueError(f"pattern {cols}x{rows}: need at least 2x2 inner corners")
+    need = ((cols + 1) * MIN_SQUARE_PX, (rows + 1) * MIN_SQUARE_PX)
+    w, h = size
+    if not ((need[0] <= w and need[1] <= h) or (need[0] <= h and need[1] <= w)):
+        raise ValueError(f"pattern {cols}x{rows}: {cols + 1}x{rows + 1} squares of at least "
+                         f"{MIN_SQUARE_PX} px cannot fit the {w}x{h} images")
+
+
+def _distinct_views(corners: list[np.ndarray]) -> list[tuple[int, int]]:
+    """Pairs (i, j), i < j, of views whose corners agree to :data:`SAME_VIEW_RMS_PX`."""
+    same = []
+    for i in range(len(corners)):
+        for j in range(i + 1, len(corners)):
+            d = corners[i].reshape(-1, 2) - corners[j].reshape(-1, 2)
+            if np.sqrt(np.mean(np.sum(d * d, axis=1))) < SAME_VIEW_RMS_PX:
+                same.append((i, j))
+    return same
+
+
+def _per_view_rms(obj: list[np.ndarray], img: list[np.ndarray], rvecs: Sequence[np.ndarray],
+                  tvecs: Sequence[np.ndarray], k: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """RMS reprojection error (pixels) of each view, shape (V,)."""
+    import cv2
+
+    out = []
+    for o, c, r, t in zip(obj, img, rvecs, tvecs, strict=True):
+        proj, _ = cv2.projectPoints(o, r, t, k, dist)
+        # Both as (n, 2): OpenCV 5 returns the corners as (n, 2) where 4.x gave (n, 1, 2), and
+        # the difference of (n, 1, 2) and (n, 2) would broadcast to (n, n, 2).
+        d = proj.reshape(-1, 2).astype(np.float64) - c.reshape(-1, 2).astype(np.float64)
+        out.append(float(np.sqrt(np.mean(np.sum(d * d, axis=1)))))
+    return np.asarray(out)
+
+
+def _quality(rms_px: float, k: np.ndarray, focal_std: tuple[float, float]) -> tuple[str, ...]:
+    reasons = []
+    if rms_px > MAX_GOOD_RMS_PX:
+        reasons.append(f"RMS {rms_px:.3f} px > {MAX_GOOD_RMS_PX} px")
+    for name, f, sd in (("fx", k[0, 0], focal_std[0]), ("fy", k[1, 1], focal_std[1])):
+        if not sd <= MAX_GOOD_FOCAL_REL_STD * f:  # NaN (unknown) counts as poor
+            reasons.append(f"sigma {name} {sd:.3g} px > {MAX_GOOD_FOCAL_REL_STD:.0%} of {name}")
+    return tuple(reasons)
 
 
 def calibrate_chessboard(
@@ -210,17 +279,20 @@ def calibrate_chessboard(
     Parameters
     ----------
     images : sequence of (H, W) uint8 arrays, all the same size.
-    pattern : inner corners (columns, rows).
+    pattern : inner corners (columns, rows); refused when it cannot fit the images
+        (:func:`check_pattern`).
     square_m : side of one square, metres (scales only the extrinsics).
     fix_aspect_ratio : hold fx/fy at 1 (``CALIB_FIX_ASPECT_RATIO``).
 
-    Raises ``ValueError`` naming the image when sizes differ or fewer than 3 views show the board.
+    Raises ``ValueError`` naming the image when sizes differ, or when fewer than 3 views show
+    the board from distinct poses (the same view repeated constrains nothing more).
     """
     import cv2
 
     if not images:
         raise ValueError("images: no chessboard images given")
     size = (int(images[0].shape[1]), int(images[0].shape[0]))
+    check_pattern(pattern, size)
     board = np.zeros((pattern[0] * pattern[1], 3), np.float32)
     board[:, :2] = np.mgrid[: pattern[0], : pattern[1]].T.reshape(-1, 2) * square_m
     obj, img, used = [], [], []
@@ -237,17 +309,27 @@ def calibrate_chessboard(
         img.append(corners)
         used.append(i)
     if len(used) < 3:
-        raise ValueError(f"images: chessboard {pattern} found in {len(used)} images, need >= 3")
+        raise ValueError(f"images: chessboard {pattern} found in {len(used)} "
+                         f"image{'' if len(used) == 1 else 's'}, need >= 3")
+    same = _distinct_views(img)
+    n_distinct = len(used) - len({j for _, j in same})
+    if n_distinct < 3:
+        i, j = same[0]
+        raise ValueError(f"images[{used[i]}] and images[{used[j]}] show the board from the same "
+                         f"pose: {n_distinct} distinct view{'' if n_distinct == 1 else 's'} of "
+                         f"the board, need >= 3 (move the board between views)")
     flags = cv2.CALIB_FIX_ASPECT_RATIO if fix_aspect_ratio else 0
     k0 = np.eye(3)
     try:
-        rms, k, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, size, k0, None, flags=flags)
+        rms, k, dist, rvecs, tvecs, std_int, _, _ = cv2.calibrateCameraExtended(
+            obj, img, size, k0, np.zeros(5), flags=flags)
     except cv2.error as exc:  # e.g. every view of the board seen face-on from one place
         raise ValueError(f"images: OpenCV could not calibrate from {len(used)} views "
                          f"({exc.err})") from None
-    per_view = []
-    for o, c, r, t in zip(obj, img, rvecs, tvecs, strict=True):
-        proj, _ = cv2.projectPoints(o, r, t, k, dist)
-        per_view.append(float(np.sqrt(np.mean(np.sum((proj - c) ** 2, axis=2)))))
+    per_view = _per_view_rms(obj, img, rvecs, tvecs, k, dist)
+    std = np.asarray(std_int, dtype=np.float64).ravel()
+    focal_std = (float(std[0]), float(std[1]))
+    reasons = _quality(float(rms), k, focal_std)
     cam = Camera(K=k, dist=dist.ravel()[:5], size=size)
-    return ChessboardCalibration(cam, float(rms), np.asarray(per_view), used)
+    return ChessboardCalibration(cam, float(rms), per_view, used, focal_std,
+                                 "poor" if reasons else "good", reasons)

@@ -367,13 +367,14 @@ def filter_stokes(
     filled = np.where(bad, np.float32(0.0), s)
 
     if method == "gaussian":
-        kernel = _gaussian_kernel(sigma_px)
+        kernel = _gaussian_kernel(sigma_px, s.shape[1:])
 
         def smooth(x: np.ndarray) -> np.ndarray:
             return _separable(x, kernel)
     else:
         if int(radius_px) < 1:
             raise ValueError(f"radius_px must be >= 1, got {radius_px!r}")
+        _check_window("radius_px", radius_px, int(radius_px), s.shape[1:])
         if not eps > 0:
             raise ValueError(f"eps must be > 0, got {eps!r}")
         k = 2 * int(radius_px) + 1
@@ -407,13 +408,29 @@ def filter_stokes(
     return out.astype(np.float32, copy=False)
 
 
-def _gaussian_kernel(sigma_px: float) -> np.ndarray:
-    """The 1-D unit-sum Gaussian (radius ⌈4σ⌉) that ``filter_stokes`` uses, float64."""
+def _check_window(name: str, value: float, radius: int, shape: tuple[int, ...]) -> None:
+    """Refuse a filter window whose radius exceeds half the image's shorter side.
+
+    Beyond that the window sees the whole image from every pixel (the smoothing is a constant),
+    while its cost grows with the radius without bound (a huge one exhausts time or memory).
+    """
+    limit = min(shape) // 2
+    if radius > limit:
+        raise ValueError(f"{name} {value:g} gives a window radius of {radius} px; at most "
+                         f"{limit} px (half the shorter side of the {shape[1]}x{shape[0]} image)")
+
+
+def _gaussian_kernel(sigma_px: float, shape: tuple[int, ...]) -> np.ndarray:
+    """The 1-D unit-sum Gaussian (radius ⌈4σ⌉) that ``filter_stokes`` uses, float64, refused
+    when it would not fit an image of ``shape`` (H, W) (:func:`_check_window`)."""
     import cv2
 
     if not sigma_px > 0:
         raise ValueError(f"sigma_px must be > 0, got {sigma_px!r}")
+    if not np.isfinite(sigma_px):
+        raise ValueError(f"sigma_px must be finite, got {sigma_px!r}")
     radius = int(np.ceil(4.0 * sigma_px))
+    _check_window("sigma_px", sigma_px, radius, shape)
     return np.asarray(cv2.getGaussianKernel(2 * radius + 1, sigma_px, cv2.CV_64F)).ravel()
 
 
@@ -466,7 +483,7 @@ def filter_variance(
     if method == "none":
         out = var.copy()
     else:
-        kernel = _gaussian_kernel(sigma_px)
+        kernel = _gaussian_kernel(sigma_px, var.shape[1:])
         valid = np.asarray(~bad, dtype=np.float32)
         with np.errstate(divide="ignore", invalid="ignore"):
             weight = _separable(valid, kernel)

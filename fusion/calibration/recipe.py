@@ -17,6 +17,32 @@ from fusion.pairs import Pairs
 
 log = logging.getLogger(__name__)
 
+# A calibration is "poor" when the share of pairs it matches (all pairs, or held out) or the
+# share it keeps as inliers falls below this: most pairs are then not explained by the fit (a
+# mirrored axis, wrong units, pairs from another rig), whatever its residuals on the rest.
+MIN_GOOD_RATE = 0.5
+
+
+@dataclass(frozen=True)
+class Quality:
+    """How far a calibration can be trusted.
+
+    grade : "good", or "poor" when any rate is below ``min_rate`` (``reasons`` says which).
+    matching_rate, heldout_rate (None without k-fold), inlier_fraction : the rates judged.
+    """
+
+    grade: str
+    min_rate: float
+    matching_rate: float
+    heldout_rate: float | None
+    inlier_fraction: float
+    reasons: tuple[str, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"grade": self.grade, "min_rate": self.min_rate,
+                "matching_rate": self.matching_rate, "heldout_rate": self.heldout_rate,
+                "inlier_fraction": self.inlier_fraction, "reasons": list(self.reasons)}
+
 
 @dataclass(frozen=True)
 class CalibrationRun:
@@ -35,9 +61,25 @@ class CalibrationRun:
     heldout_note: str | None
     folds: int
 
+    @property
+    def quality(self) -> Quality:
+        """:class:`Quality` against :data:`MIN_GOOD_RATE`."""
+        inl = self.calibration.inliers
+        rates = {
+            "matching rate": self.metrics.matching_rate,
+            "held-out matching rate": None if self.heldout is None else self.heldout.matching_rate,
+            "inlier share": float(inl.mean()) if inl.size else 0.0,
+        }
+        reasons = tuple(f"{name} {rate:.1%} < {MIN_GOOD_RATE:.0%}" for name, rate in rates.items()
+                        if rate is not None and not rate >= MIN_GOOD_RATE)
+        return Quality("poor" if reasons else "good", MIN_GOOD_RATE, self.metrics.matching_rate,
+                       rates["held-out matching rate"], rates["inlier share"] or 0.0, reasons)
+
     def record(self) -> dict[str, Any]:
-        """The CALIB.json document (:func:`fusion.calibration.to_record`)."""
-        return to_record(self.calibration, self.metrics, self.heldout, folds=self.folds)
+        """The CALIB.json document (:func:`fusion.calibration.to_record`) with its ``quality``."""
+        doc = to_record(self.calibration, self.metrics, self.heldout, folds=self.folds)
+        doc["quality"] = self.quality.to_dict()
+        return doc
 
 
 def calibrate_and_evaluate(

@@ -121,16 +121,25 @@ def test_polar_bad_input_exits_2_naming_the_culprit(tmp_path: Path, rng, capsys,
         expect = "is a folder, not an image file"
     elif problem == "floor":
         args += ["--s0-floor", "-1"]
-        expect = "--s0-floor must be >= 0"
+        expect = "argument --s0-floor: must be >= 0.0"
     elif problem == "sigma":
         args += ["--filter", "gaussian", "--sigma-px", "0"]
-        expect = "--sigma-px must be > 0"
+        expect = "argument --sigma-px: must be > 0.0"
     else:
         args = ["polar", *files[:3], "--out", str(tmp_path / "o")]
         expect = "--angles"
-    assert main(args) == 2
+    assert _exit_code(args) == 2
     err = capsys.readouterr().err.strip()
-    assert expect in err and len(err.splitlines()) == 1 and "Traceback" not in err
+    # A bad option value is argparse's: its usage line, then one line naming the option.
+    assert expect in err.splitlines()[-1] and "Traceback" not in err
+    assert len(err.splitlines()) == 1 or err.startswith("usage:")
+
+
+def _exit_code(args: list[str]) -> int:
+    try:
+        return main(args)
+    except SystemExit as exc:
+        return int(exc.code or 0)
 
 
 def _calib_inputs(tmp_path: Path, rng, n=60):
@@ -274,6 +283,7 @@ def test_demo_truth_row_scores_the_generating_pose(rng):
     assert row["rot_err_deg"] == 0.0 and label.startswith("truth")
 
 
+@pytest.mark.slow
 def test_camera_intrinsics_writes_the_k_json_calibrate_reads(shared_data: Path, tmp_path: Path,
                                                              capsys):
     from app.io_calib import read_camera_json
@@ -293,6 +303,32 @@ def test_camera_intrinsics_writes_the_k_json_calibrate_reads(shared_data: Path, 
     assert cam.K[1, 2] == pytest.approx(235.5708, abs=1.5)
     assert cam.size == (640, 480)
     assert report["rms_px"] < 0.45
+    per_view = np.asarray(report["per_view_rms_px"])
+    # Every view has the same 54 corners, so OpenCV's overall RMS is the RMS of the views'.
+    assert np.sqrt(np.mean(per_view**2)) == pytest.approx(report["rms_px"], rel=1e-6)
+    # By hand for left01: its corners, the pose that fits them best under the written K, and
+    # the RMS of the 54 distances (the same minimum calibrateCamera's own pose sits at).
+    assert report["views"][0].endswith("left01.jpg")
+    assert per_view[0] == pytest.approx(_hand_rms(views[0], cam), abs=2e-3)
+    assert per_view[0] == pytest.approx(0.193, abs=0.005)
+    assert report["quality"]["grade"] == "good"
+
+
+def _hand_rms(path: Path, cam) -> float:
+    import cv2
+
+    im = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    found, corners = cv2.findChessboardCorners(im, (9, 6))
+    assert found
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 30, 1e-3)
+    corners = cv2.cornerSubPix(im, corners, (11, 11), (-1, -1), crit).reshape(-1, 2)
+    board = np.zeros((54, 3))
+    board[:, :2] = np.mgrid[:9, :6].T.reshape(-1, 2) * 0.025
+    _, rvec, tvec = cv2.solvePnP(board, corners, cam.K, cam.dist)
+    rvec, tvec = cv2.solvePnPRefineLM(board, corners, cam.K, cam.dist, rvec, tvec)
+    proj, _ = cv2.projectPoints(board, rvec, tvec, cam.K, cam.dist)
+    d = proj.reshape(-1, 2) - corners
+    return float(np.sqrt(np.mean(d[:, 0] ** 2 + d[:, 1] ** 2)))
 
 
 def test_camera_intrinsics_bad_input_exits_2_with_one_line(tmp_path: Path, rng, capsys):
@@ -300,13 +336,15 @@ def test_camera_intrinsics_bad_input_exits_2_with_one_line(tmp_path: Path, rng, 
     deep = _write(tmp_path / "deep.png", np.zeros((48, 64), np.uint16))
     for args, expect in (
         ([blank, "--pattern", "9"], "--pattern must be COLSxROWS"),
-        ([blank, "--square-m", "0"], "--square-m must be > 0"),
+        ([blank, "--square-m", "0"], "argument --square-m: must be in (0.0, 100.0], got '0'"),
         ([blank, deep], "deep.png: pixel type uint16"),
         ([blank, blank, blank], "found in 0 images"),
+        ([blank, "--pattern", "100000x100000"], "--pattern 100000x100000: 100001x100001 squares"),
     ):
-        assert main(["camera", "intrinsics", *args, "--out", str(tmp_path / "K.json")]) == 2
+        assert _exit_code(["camera", "intrinsics", *args, "--out", str(tmp_path / "K.json")]) == 2
         err = capsys.readouterr().err.strip()
-        assert expect in err and len(err.splitlines()) == 1, err
+        assert expect in err.splitlines()[-1], err
+        assert len(err.splitlines()) == 1 or err.startswith("usage:"), err
     assert not (tmp_path / "K.json").exists()
 
 
