@@ -178,6 +178,12 @@ def _vertical_plane(pts: np.ndarray, distance_m: float, seed: int, max_tilt_deg:
     return best
 
 
+def beam_spacing_rad(dirs_lidar: np.ndarray) -> float:
+    """The typical angle between neighbouring beams of (S, 3) unit directions, radians."""
+    d = np.asarray(dirs_lidar, float)
+    return _spacing_rad(d, cKDTree(d))
+
+
 def _spacing_rad(dirs: np.ndarray, tree: cKDTree) -> float:
     """The beams' typical row/column spacing, radians: the median angle to the 4th nearest
     beam (the ML-30S's FOVs interleave, so the nearest beam is often much closer)."""
