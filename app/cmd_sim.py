@@ -19,7 +19,7 @@ import sys
 import threading
 from typing import Any
 
-from app.common import emit, group, number_arg
+from app.common import group, number_arg
 
 log = logging.getLogger(__name__)
 
@@ -75,18 +75,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 
 def cmd_render(args: argparse.Namespace) -> int:
-    from sim.bench import render_session
+    from app.simrender import cmd_render as render
 
-    summary = render_session(
-        args.out, scene=args.scene, seed=args.seed, lux=args.lux,
-        frames_per_angle=args.frames_per_angle, pose=args.pose, cal=args.cal,
-        overwrite=args.overwrite,
-    )
-    emit(args, summary, text=(
-        f"{summary['session']}: {summary['scene']} at {summary['lux']:g} lx, "
-        f"{summary['camera_frames']} camera frames, {summary['lidar_frames']} LiDAR frames, "
-        f"{summary['wall_s']:.1f} s"))
-    return 0
+    return render(args)
 
 
 def _free_udp_port() -> int:

@@ -16,13 +16,16 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import overload
+from typing import TYPE_CHECKING, overload
 
 import numpy as np
 
 from drivers.errors import LinkLost
 from sim.core import FirmwareCore
 from sim.shaft import Shaft, ShaftParams
+
+if TYPE_CHECKING:
+    from sim.vtime import VirtualClock
 
 log = logging.getLogger(__name__)
 
@@ -196,14 +199,23 @@ class VirtualLink:
     ``read(timeout_s)`` returns what the device has sent; when it has sent nothing, the bench clock
     is advanced in steps of ``poll_s`` until it does or ``timeout_s`` of bench time has passed.
     So a driver's timeouts are bench seconds, and no real time is spent waiting.
+
+    Parameters
+    ----------
+    controller : the simulated MCU.
+    clock : the bench's ``sim.vtime.VirtualClock`` that drives ``controller`` and every other
+        device; None: the link advances ``controller`` alone.
+    poll_s : bench time between looks at the device while waiting, seconds.
     """
 
     virtual_time = True
 
-    def __init__(self, controller: VirtualController, *, poll_s: float = 1e-3) -> None:
+    def __init__(self, controller: VirtualController, *, clock: VirtualClock | None = None,
+                 poll_s: float = 1e-3) -> None:
         if not poll_s > 0:
             raise ValueError(f"poll_s: {poll_s!r} must be > 0")
         self.controller = controller
+        self.clock = clock
         self.poll_s = poll_s
         self.port = f"virtual:{id(controller):x}"
         self.closed = False
@@ -211,6 +223,12 @@ class VirtualLink:
     def write(self, data: bytes) -> None:
         self._check()
         self.controller.write(data)
+
+    def _advance_us(self, t_us: int) -> None:
+        if self.clock is not None:
+            self.clock.advance_us(t_us)
+        else:
+            self.controller.advance_us(t_us)
 
     def read(self, timeout_s: float) -> bytes:
         self._check()
@@ -220,17 +238,22 @@ class VirtualLink:
         deadline_us = vc._now_us + (math.ceil(timeout_s * 1e6) if timeout_s > 0 else 0)
         poll_us = max(1, round(self.poll_s * 1e6))
         while not vc.pending() and vc._now_us < deadline_us:
-            vc.advance_us(min(deadline_us, vc._now_us + poll_us))
+            self._advance_us(min(deadline_us, vc._now_us + poll_us))
+            self._check()
         return vc.read()
 
     def sleep(self, dt_s: float) -> None:
         """Let ``dt_s`` of bench time pass (what ``time.sleep`` is on a real link)."""
         vc = self.controller
-        vc.advance_us(vc._now_us + (math.ceil(dt_s * 1e6) if dt_s > 0 else 0))
+        self._advance_us(vc._now_us + (math.ceil(dt_s * 1e6) if dt_s > 0 else 0))
 
     def monotonic_s(self) -> float:
         """The link's clock: bench seconds."""
         return self.controller.now_s
+
+    def unplug(self) -> None:
+        """Pull the cable: every later read or write raises ``LinkLost``."""
+        self.closed = True
 
     def _check(self) -> None:
         if self.closed:

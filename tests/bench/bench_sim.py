@@ -108,7 +108,7 @@ def _figure(key: str) -> float:
 def _render_s() -> float:
     import tempfile
 
-    from sim.bench import render_session
+    from app.simrender import render_session
 
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()

@@ -16,8 +16,9 @@ import numpy as np
 import pytest
 
 from app.cli import main
+from app.simrender import render_session
 from drivers.session import open_session, verify
-from sim.bench import Devices, render_session
+from sim.bench import Devices
 from sim.serve import Bench
 
 REPO = Path(__file__).resolve().parents[2]
@@ -289,7 +290,7 @@ def test_a_render_that_dies_midway_leaves_its_streams_listed_and_readable(tmp_pa
                                                                           shared_data):
     # A crash mid-capture must leave the session readable with everything received so far;
     # the pcap was once listed in the manifest only after the last packet.
-    import sim.bench as bench
+    import sim.virtual as bench
 
     real_encode = bench.encode_frame
     calls = []
