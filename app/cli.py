@@ -26,6 +26,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "app.cmd_polarizer",
     "app.cmd_lidar",
     "app.cmd_sim",
+    "app.cmd_capture",
+    "app.cmd_session",
 )
 
 
