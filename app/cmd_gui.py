@@ -1,0 +1,91 @@
+"""``polarfuse gui``: the desktop app, on the simulated bench unless devices are given.
+
+    polarfuse gui                                   # the sim bench (glass-cart) as a child
+    polarfuse gui --sim SCENE [--seed N]            # another scene
+    polarfuse gui --replay SESSION                  # a recorded session's LiDAR, opened
+    polarfuse gui --polarizer PORT --camera URL --lidar SOURCE   # hardware (any subset)
+
+The sim bench is ``polarfuse sim serve`` in a child process, stopped when the window closes.
+Without a display (``$DISPLAY`` and ``$WAYLAND_DISPLAY`` unset, no ``QT_QPA_PLATFORM``) the
+command says so and exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+from pathlib import Path
+
+from app.common import EXIT_USAGE, number_arg
+
+log = logging.getLogger(__name__)
+
+
+def has_display(env: dict[str, str] | None = None) -> bool:
+    """Whether Qt has somewhere to draw: X11, Wayland, or a platform chosen explicitly."""
+    e = os.environ if env is None else env
+    return bool(e.get("DISPLAY") or e.get("WAYLAND_DISPLAY") or e.get("QT_QPA_PLATFORM"))
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    p = sub.add_parser("gui", parents=[common], help="the desktop app (simulated bench by default)",
+                       description="The desktop app. With no device given it starts the "
+                       "simulated bench (polarfuse sim serve) as a child process.")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--sim", metavar="SCENE", default=None,
+                     help="run the simulated bench with this scene (default glass-cart)")
+    src.add_argument("--replay", metavar="SESSION", default=None,
+                     help="open a recorded session and replay its LiDAR stream")
+    p.add_argument("--seed", type=number_arg(int, lo=0, hi=2**32 - 1), default=0,
+                   help="seed of the simulated bench")
+    p.add_argument("--polarizer", metavar="PORT", help="the polarizer controller's serial port")
+    p.add_argument("--camera", metavar="URL", help="the camera (tcp://HOST:PORT)")
+    p.add_argument("--lidar", metavar="SOURCE",
+                   help="the LiDAR: a UDP port, udp://HOST:PORT, or a .pcap")
+    p.add_argument("--cal", default=None,
+                   help="the LiDAR's .cal angle table (default: the shared ML30S-A1 table)")
+    p.add_argument("--sessions", default=None, help="folder the Sessions page lists")
+    p.set_defaults(func=cmd_gui)
+
+
+def _endpoints(args: argparse.Namespace) -> tuple[object, object]:
+    """(Endpoints, SimBench or None) from the options; raises ValueError on a bad mix."""
+    from app.gui.simbench import Endpoints, SimBench
+
+    hardware = any((args.polarizer, args.camera, args.lidar))
+    if hardware and (args.sim or args.replay):
+        raise ValueError("--sim/--replay cannot be combined with --polarizer/--camera/--lidar")
+    if args.replay:
+        session = Path(args.replay)
+        pcap = session / "streams" / "lidar.pcap"
+        if not (session / "session.json").is_file():
+            raise FileNotFoundError(f"{session}: no session manifest (session.json)")
+        return Endpoints(lidar=str(pcap) if pcap.is_file() else None), None
+    if hardware:
+        return Endpoints(polarizer=args.polarizer, camera=args.camera, lidar=args.lidar), None
+    bench = SimBench(scene=args.sim or "glass-cart", seed=args.seed)
+    return bench.start(), bench
+
+
+def cmd_gui(args: argparse.Namespace) -> int:
+    if not has_display():
+        sys.stderr.write("polarfuse gui: no display ($DISPLAY and $WAYLAND_DISPLAY are unset); "
+                         "run `make demo` for the headless demo\n")
+        return EXIT_USAGE
+    from sim.bench import default_cal_path
+
+    cal = args.cal or str(default_cal_path())
+    if not Path(cal).is_file():
+        raise FileNotFoundError(f"--cal: {cal}: no such angle table")
+    endpoints, bench = _endpoints(args)
+    try:
+        from app.gui.app import run
+
+        return run(endpoints, cal=cal,  # type: ignore[arg-type]
+                   sessions_dir=Path(args.sessions) if args.sessions else None,
+                   session=Path(args.replay) if args.replay else None)
+    finally:
+        if bench is not None:
+            bench.stop()  # type: ignore[attr-defined]

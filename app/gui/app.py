@@ -1,0 +1,69 @@
+"""Assembly: the bridge, the controllers, the window and its pages, and a clean exit.
+
+``build(endpoints)`` makes everything without starting the event loop (the tests drive it with
+``qtbot``); ``run(endpoints)`` is what ``polarfuse gui`` calls.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from PySide6 import QtWidgets
+
+from app.gui.bridge import BridgeLogHandler, EventBridge, attach_log_handler, detach_log_handler
+from app.gui.controllers import DeviceSet
+from app.gui.devices_page import DevicesPage
+from app.gui.sessions_page import SessionsPage
+from app.gui.simbench import Endpoints
+from app.gui.window import MainWindow
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Gui:
+    """What ``build`` made; ``close()`` stops the controllers and detaches the log handler."""
+
+    window: MainWindow
+    bridge: EventBridge
+    devices: DeviceSet
+    log_handler: BridgeLogHandler
+
+    def close(self) -> None:
+        self.devices.close()
+        self.bridge.drain()
+        self.bridge.stop()
+        detach_log_handler(self.log_handler)
+
+
+def build(endpoints: Endpoints, *, cal: str | None = None, sessions_dir: Path | None = None,
+          session: Path | None = None, connect: bool = True) -> Gui:
+    """The window with every page, its controllers made from ``endpoints`` (started when
+    ``connect``). A QApplication must exist."""
+    bridge = EventBridge()
+    handler = attach_log_handler(bridge)
+    devices = DeviceSet(endpoints, emit=bridge.post, cal=cal)
+    window = MainWindow(bridge)
+    window.add_page(DevicesPage(devices, bridge), "Devices")
+    window.add_page(SessionsPage(window, folder=sessions_dir), "Sessions")
+    gui = Gui(window, bridge, devices, handler)
+    if session is not None:
+        window.set_session(session)
+    if connect:
+        devices.connect_all()
+    return gui
+
+
+def run(endpoints: Endpoints, **options: object) -> int:
+    """Show the window and run the event loop until it closes; returns the exit code."""
+    app = QtWidgets.QApplication.instance() or QtWidgets.QApplication(sys.argv[:1])
+    app.setApplicationName("polarfuse")
+    gui = build(endpoints, **options)  # type: ignore[arg-type]
+    gui.window.show()
+    try:
+        return int(app.exec())
+    finally:
+        gui.close()

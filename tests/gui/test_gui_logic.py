@@ -1,0 +1,168 @@
+"""The GUI's plain-Python parts, without Qt: lights, imaging, sessions, the child bench line."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from app.cmd_gui import has_display
+from app.gui import health, sessions
+from app.gui.controllers import RecentCount
+from app.gui.imaging import FrameAverager, fps_of, panorama, stretch_u8
+from app.gui.simbench import Endpoints
+from drivers.session import SessionWriter
+
+
+def test_polarizer_light_follows_homed_and_fault():
+    kw = dict(port="/dev/ttyACM0", deg=45.0, moving=False, target_deg=45.0)
+    assert health.polarizer_state(homed=True, error=None, **kw).health is health.Health.GREEN
+    amber = health.polarizer_state(homed=False, error=None, **{**kw, "deg": None})
+    assert amber.health is health.Health.AMBER and "not homed" in amber.reason
+    red = health.polarizer_state(homed=True, error=(7, "stall"), **kw)
+    assert red.health is health.Health.RED and "fault 7: stall" in red.reason
+
+
+@pytest.mark.parametrize(("fps", "recent", "since", "want"), [
+    (25.0, 0, 0.1, health.Health.GREEN),
+    (25.0, 3, 0.1, health.Health.AMBER),
+    (20.0, 0, 0.1, health.Health.AMBER),
+    (25.0, 0, 2.0, health.Health.RED),
+])
+def test_camera_light(fps, recent, since, want):
+    st = health.camera_state(url="tcp://x:1", fps=fps, dropped_recent=recent, dropped_total=recent,
+                             frames=100, since_last_s=since)
+    assert st.health is want
+
+
+def test_lidar_light_names_the_loss():
+    c = {"packets": {"received": 100, "missing": 4, "malformed": 1, "duplicated": 0,
+                     "out_of_order": 0}, "frames": 3, "rcvbuf_bytes": 8 << 20}
+    st = health.lidar_state(url="udp://:2368", packets_per_s=1600, lost_recent=5, counters=c,
+                            since_last_s=0.1)
+    assert st.health is health.Health.AMBER and "missing 4, malformed 1" in st.reason
+    ok = health.lidar_state(url="udp://:2368", packets_per_s=1600, lost_recent=0, counters=c,
+                            since_last_s=0.1)
+    assert ok.health is health.Health.GREEN
+    small = health.lidar_state(url="u", packets_per_s=1600, lost_recent=0,
+                               counters={**c, "rcvbuf_bytes": 212992}, since_last_s=0.1)
+    assert small.health is health.Health.AMBER and "rmem_max" in small.reason
+    gone = health.lidar_state(url="u", packets_per_s=0, lost_recent=0, counters=c,
+                              since_last_s=3.0)
+    assert gone.health is health.Health.RED and "no packet for 3.0 s" in gone.reason
+
+
+def test_recent_count_forgets_after_the_window():
+    rc = RecentCount(window_s=10.0)
+    assert rc.update(0.0, 0) == 0
+    assert rc.update(1.0, 5) == 5
+    assert rc.update(9.0, 5) == 5
+    assert rc.update(12.0, 5) == 0  # the loss at t=1 is older than 10 s
+
+
+def test_averager_is_the_mean_of_the_last_n(rng):
+    frames = rng.integers(0, 256, size=(10, 4, 5), dtype=np.uint8)
+    av = FrameAverager(3)
+    for f in frames:
+        mean = av.push(f)
+    np.testing.assert_allclose(mean, frames[-3:].astype(np.float64).mean(0), atol=1e-4)
+    av.set_n(2)
+    np.testing.assert_allclose(av.push(frames[0]), (frames[-1] + frames[0].astype(float)) / 2,
+                               atol=1e-4)
+    with pytest.raises(ValueError, match="n: 0"):
+        av.set_n(0)
+
+
+def test_averaging_brings_a_low_light_scene_out_of_the_noise(rng):
+    # A 3 DN step under 10 DN of noise, as at 1e-3 lx: after the stretch of 16 averaged frames
+    # the two halves are told apart, in one frame they are not.
+    truth = np.full((96, 128), 16.0)
+    truth[:, 64:] += 3.0
+    frames = np.clip(truth + rng.normal(0, 10, (16, *truth.shape)), 0, 255).astype(np.uint8)
+    one = stretch_u8(frames[0].astype(np.float32)).astype(float)
+    av = FrameAverager(16)
+    for f in frames:
+        mean = av.push(f)
+    many = stretch_u8(mean).astype(float)
+
+    def separation(img):
+        left, right = img[:, :64], img[:, 64:]
+        return (right.mean() - left.mean()) / math.sqrt((left.var() + right.var()) / 2)
+
+    assert separation(many) > 1.0 > separation(one) * 3
+
+
+def test_stretch_maps_percentiles_to_full_scale():
+    img = np.arange(1000, dtype=np.float32).reshape(25, 40)
+    out = stretch_u8(img, lo_pct=0, hi_pct=100, gamma=1.0, step=1)
+    assert out.min() == 0 and out.max() == 255
+    assert abs(int(out.flat[500]) - round(500 / 999 * 255)) <= 1
+    assert not stretch_u8(np.full((4, 4), 7.0)).any()
+    with pytest.raises(ValueError, match="gamma"):
+        stretch_u8(img, gamma=0)
+
+
+def test_panorama_puts_a_slot_where_its_direction_points():
+    az = np.radians([-60.0, 0.0, 60.0])
+    el = np.radians([10.0, 0.0, -10.0])
+    img = panorama(az, el, np.array([1.0, 2.0, 3.0]), np.array([True, True, False]),
+                   shape=(21, 121), extent_deg=(-60.5, 60.5, -10.5, 10.5))
+    assert img[0, 0] == 1.0  # highest elevation in row 0, leftmost azimuth in column 0
+    assert img[10, 60] == 2.0
+    assert np.isnan(img[20, 120])  # not valid: not drawn
+    assert np.isfinite(img).sum() == 2
+
+
+def test_fps_of_frame_times():
+    t = [int(i * 40e6) for i in range(26)]
+    assert fps_of(t) == pytest.approx(25.0)
+    assert fps_of(t[:1]) == 0.0
+
+
+def test_serve_line_round_trip():
+    line = json.dumps({"polarizer": "/dev/pts/3", "lidar": {"host": "127.0.0.1", "port": 5000},
+                       "camera": "tcp://127.0.0.1:6000"})
+    assert Endpoints.from_serve_line(line) == Endpoints("/dev/pts/3", "tcp://127.0.0.1:6000",
+                                                        "udp://127.0.0.1:5000")
+    with pytest.raises(ValueError, match="unexpected first line"):
+        Endpoints.from_serve_line('{"polarizer": 1}')
+
+
+def test_has_display():
+    assert not has_display({})
+    assert has_display({"DISPLAY": ":0"})
+    assert has_display({"WAYLAND_DISPLAY": "wayland-0"})
+
+
+def _session(root, *, products, angles):
+    with SessionWriter(root) as w:
+        w.update(devices={"camera": {"simulated": True}, "lidar": {}},
+                 settings={"scene": "glass-cart"})
+        w.write_bytes("streams/lidar.pcap", b"x" * 10)
+        for rel in products:
+            w.write_bytes(rel, b"img")
+        w.update(angles_reached_deg={a: float(a) for a in angles})
+    return root
+
+
+def test_sessions_complete_and_incomplete(tmp_path):
+    _session(tmp_path / "a", products=sessions.CAPTURE_PRODUCTS, angles=sessions.ANGLES)
+    _session(tmp_path / "b", products=sessions.CAPTURE_PRODUCTS[:2], angles=("0", "45"))
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "session.json").write_text("{not json")
+    rows = {r.path.name: r for r in sessions.scan(tmp_path)}
+    assert rows["a"].complete and rows["a"].scene == "glass-cart" and rows["a"].simulated
+    assert rows["a"].devices == ("camera", "lidar")
+    b = rows["b"]
+    assert not b.complete
+    assert b.lacks == ("capture/I090.tiff", "capture/I135.tiff", "capture/cloud.ply",
+                       "angle 90°", "angle 135°")
+    assert "not JSON" in rows["c"].error
+    assert sessions.check(tmp_path / "a") == []
+    (tmp_path / "a" / "streams" / "lidar.pcap").write_bytes(b"y" * 10)
+    assert sessions.check(tmp_path / "a") == ["streams/lidar.pcap: sha256 differs from the "
+                                              "manifest"]
+    with pytest.raises(NotADirectoryError):
+        sessions.scan(tmp_path / "nope")
