@@ -5,6 +5,8 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 # Debian packages the Python side needs: libusb for Open3D's import.
 APT_PY := libusb-1.0-0
+# The Qt xcb platform's libraries, and Xvfb for the GL views' tests and benches.
+APT_GUI := libxcb-icccm4 libxcb-keysyms1 xvfb xauth
 
 .PHONY: run demo test bench lint venv clean
 
@@ -19,17 +21,21 @@ $(STAMP): pyproject.toml
 	@touch $@
 
 run: $(STAMP)
-	@echo "The GUI is not built yet; running the headless demo on the simulated bench."
-	$(PY) -m app.demo
+	@sh .ci/system-deps $(APT_GUI)
+	@if [ -n "$$DISPLAY$$WAYLAND_DISPLAY" ]; then $(PY) -m app.cli gui; else \
+		echo "No display (DISPLAY and WAYLAND_DISPLAY are unset): running make demo instead."; \
+		$(MAKE) --no-print-directory demo; fi
 
 demo: $(STAMP)
 	$(PY) -m app.demo
 
 test: $(STAMP)
+	@sh .ci/system-deps $(APT_GUI)
 	$(MAKE) -C firmware test
 	$(PY) -m pytest
 
 bench: $(STAMP)
+	@sh .ci/system-deps $(APT_GUI)
 	$(PY) -m tests.bench.run
 
 lint: $(STAMP)
