@@ -47,6 +47,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--cal", default=None,
                    help="the LiDAR's .cal angle table (default: the shared ML30S-A1 table)")
     p.add_argument("--sessions", default=None, help="folder the Sessions page lists")
+    p.add_argument("--quit-after", type=number_arg(float, lo=0, lo_open=True), default=None,
+                   metavar="S", help="close the window after S seconds (demos, smoke tests)")
     p.set_defaults(func=cmd_gui)
 
 
@@ -85,7 +87,8 @@ def cmd_gui(args: argparse.Namespace) -> int:
 
         return run(endpoints, cal=cal,  # type: ignore[arg-type]
                    sessions_dir=Path(args.sessions) if args.sessions else None,
-                   session=Path(args.replay) if args.replay else None)
+                   session=Path(args.replay) if args.replay else None,
+                   quit_after_s=args.quit_after)
     finally:
         if bench is not None:
             bench.stop()  # type: ignore[attr-defined]

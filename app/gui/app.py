@@ -11,7 +11,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from PySide6 import QtWidgets
+from PySide6 import QtCore, QtWidgets
 
 from app.gui.bridge import BridgeLogHandler, EventBridge, attach_log_handler, detach_log_handler
 from app.gui.controllers import DeviceSet
@@ -57,12 +57,15 @@ def build(endpoints: Endpoints, *, cal: str | None = None, sessions_dir: Path | 
     return gui
 
 
-def run(endpoints: Endpoints, **options: object) -> int:
-    """Show the window and run the event loop until it closes; returns the exit code."""
+def run(endpoints: Endpoints, *, quit_after_s: float | None = None, **options: object) -> int:
+    """Show the window and run the event loop until it closes (or ``quit_after_s`` passes);
+    returns the exit code."""
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication(sys.argv[:1])
     app.setApplicationName("polarfuse")
     gui = build(endpoints, **options)  # type: ignore[arg-type]
     gui.window.show()
+    if quit_after_s is not None:
+        QtCore.QTimer.singleShot(round(quit_after_s * 1000), gui.window.close)
     try:
         return int(app.exec())
     finally:

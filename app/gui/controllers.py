@@ -25,7 +25,7 @@ import numpy as np
 from app.gui import health
 from app.gui.imaging import FrameAverager, fps_of, stretch_u8
 from drivers.camera import open_camera
-from drivers.errors import DeviceTimeout, DriverError
+from drivers.errors import DeviceTimeout, DriverError, EndOfStream
 from drivers.ml30s.calibration import Calibration, load_calibration
 from drivers.ml30s.source import open_source
 from drivers.polarizer import Polarizer
@@ -36,7 +36,8 @@ log.addHandler(logging.NullHandler())
 
 Emit = Callable[[object], None]
 STATE_PERIOD_S = 0.5  # how often a controller re-reports its light (rates, "no data for …")
-STREAM_HZ = 20  # polarizer status frames per second for the live dial
+STREAM_HZ = 20
+RATE_WINDOW_S = 3.0  # polarizer status frames per second for the live dial
 
 
 class WorkerStatus(enum.Enum):
@@ -188,8 +189,9 @@ class DeviceController:
 
 
 class CameraController(DeviceController):
-    """Reads every frame (the display may skip some; the capture must not), counts gaps in the
-    sequence as dropped frames, averages the last ``average`` frames and stretches the mean."""
+    """Reads every frame (the display may skip some; the capture must not), reports the
+    source's own counters (sequence gaps and queue drops are dropped frames), averages the last
+    ``average`` frames and stretches the mean."""
 
     device = "camera"
 
@@ -203,9 +205,9 @@ class CameraController(DeviceController):
         self._src: Any = None
         self._times: collections.deque[int] = collections.deque(maxlen=26)
         self._recent = RecentCount()
-        self._last_seq: int | None = None
         self._last_rx = time.monotonic()
         self._last_state = 0.0
+        self._dropped_before = 0  # by sources closed earlier (counters restart per source)
 
     def set_average(self, n: int) -> None:
         """Frames in the displayed mean (1..256); takes effect at the next frame."""
@@ -213,7 +215,6 @@ class CameraController(DeviceController):
 
     def startup(self) -> None:
         self._src = open_camera(self.endpoint, timeout_s=health.STALE_S / 3)
-        self._last_seq = None
         self._times.clear()
         self._last_rx = time.monotonic()
         log.info("camera %s connected", self.endpoint)
@@ -221,7 +222,7 @@ class CameraController(DeviceController):
     def execute(self) -> None:
         while not self.should_stop():
             try:
-                frame = self._src.read()
+                frame = self._src.read(STATE_PERIOD_S)
             except DeviceTimeout:
                 self._report(time.monotonic())
                 continue
@@ -230,9 +231,8 @@ class CameraController(DeviceController):
     def _take(self, frame: Frame) -> None:
         now = time.monotonic()
         self._last_rx = now
-        if self._last_seq is not None and frame.seq > self._last_seq + 1:
-            self.dropped += frame.seq - self._last_seq - 1
-        self._last_seq = frame.seq
+        c = self._src.counters()
+        self.dropped = self._dropped_before + int(c.get("seq_gaps", 0)) + int(c.get("dropped", 0))
         self.frames += 1
         self._times.append(frame.t_ns)
         mean = self.averager.push(frame.image)
@@ -249,6 +249,7 @@ class CameraController(DeviceController):
             frames=self.frames, since_last_s=now - self._last_rx))
 
     def shutdown(self) -> None:
+        self._dropped_before = self.dropped
         if self._src is not None:
             self._src.close()
             self._src = None
@@ -268,28 +269,30 @@ class LidarController(DeviceController):
         self._src: Any = None
         self._recent = RecentCount()
         self._last_state = 0.0
-        self._last_count: tuple[float, int] = (time.monotonic(), 0)
+        # (time, packets received) over the last RATE_WINDOW_S: packets come in bursts of a
+        # frame's 160, so a rate over one half-second report would swing by a frame.
+        self._counts: collections.deque[tuple[float, int]] = collections.deque()
         self._last_rx = time.monotonic()
 
     def startup(self) -> None:
-        self._src = open_source(self.endpoint, cal=self.cal, realtime=True)
+        live = self.endpoint.startswith("udp://") or self.endpoint.isdigit()
+        self._src = (open_source(self.endpoint, cal=self.cal) if live else
+                     open_source(self.endpoint, cal=self.cal, realtime=True))
         self._last_rx = time.monotonic()
-        self._last_count = (self._last_rx, 0)
+        self._counts.clear()
         log.info("lidar %s listening", self.endpoint)
 
     def execute(self) -> None:
-        if not hasattr(self._src, "read"):  # a recording: frames at the recorded pace
-            for frame in self._src:
-                if self.should_stop():
-                    return
-                self._take(frame)
-            return
         while not self.should_stop():
             try:
-                frame = self._src.read(timeout_s=STATE_PERIOD_S)
+                frame = self._src.read(STATE_PERIOD_S)
             except DeviceTimeout:
                 self._report(time.monotonic())
                 continue
+            except EndOfStream:  # a recording played to its end: say so, keep the last frame
+                self._lost(f"{self.endpoint}: end of recording")
+                self._stop.wait()
+                return
             self._take(frame)
 
     def _take(self, frame: LidarFrame) -> None:
@@ -299,13 +302,7 @@ class LidarController(DeviceController):
 
     def counters(self) -> dict[str, Any]:
         src = self._src
-        if src is None:
-            return {}
-        if hasattr(src, "counters"):
-            return dict(src.counters())
-        a = src.assembler
-        return {"frames": a.frames_delivered, "packets": a.totals.as_dict(),
-                "frames_lost": a.frames_lost}
+        return {} if src is None else dict(src.counters())
 
     def _report(self, now: float) -> None:
         if now - self._last_state < STATE_PERIOD_S:
@@ -313,11 +310,13 @@ class LidarController(DeviceController):
         self._last_state = now
         c = self.counters()
         received = int(c.get("packets", {}).get("received", 0))
-        t0, n0 = self._last_count
-        if received > n0:
+        if not self._counts or received > self._counts[-1][1]:
             self._last_rx = now
+        self._counts.append((now, received))
+        while len(self._counts) > 2 and self._counts[1][0] <= now - RATE_WINDOW_S:
+            self._counts.popleft()
+        t0, n0 = self._counts[0]
         pps = (received - n0) / (now - t0) if now > t0 else 0.0
-        self._last_count = (now, received)
         pk = c.get("packets", {})
         lost = int(pk.get("missing", 0)) + int(pk.get("malformed", 0))
         self.emit(health.lidar_state(url=self.endpoint, packets_per_s=pps, counters=c,
