@@ -27,6 +27,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "app.cmd_lidar",
     "app.cmd_sim",
     "app.cmd_gui",
+    "app.cmd_capture",
+    "app.cmd_session",
 )
 
 
