@@ -13,6 +13,7 @@ import logging
 import math
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -109,10 +110,18 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.set_defaults(func=_info)
 
     p = verbs.add_parser(
-        "export", help="points of a recording to .ply, .pcd or .npz", parents=parents
-    )
-    p.add_argument("file", metavar="FILE.pcap", help="a pcap or pcapng recording")
-    p.add_argument("--cal", required=True, metavar="FILE.cal", help="the device's angle table")
+        "export", help="points of a recording to .ply, .pcd or .npz, or one file per frame",
+        parents=parents,
+    )  # fmt: skip
+    p.add_argument("file", metavar="FILE.pcap|SESSION",
+                   help="a pcap or pcapng recording, or a session folder (its streams/lidar.pcap)")
+    p.add_argument("--cal", default=None, metavar="FILE.cal",
+                   help="the device's angle table (default for a session: its streams/lidar.cal)")
+    p.add_argument("--per-frame", action="store_true",
+                   help="OUT is a folder: one file per frame, named by frame id (000000.bin …)")
+    p.add_argument("--format", choices=["bin", "ply", "pcd", "npz"], default="bin",
+                   help="with --per-frame: bin (KITTI velodyne: float32 x y z reflectance), "
+                   "ply, pcd or npz (default bin)")  # fmt: skip
     p.add_argument(
         "--frames",
         type=_frame_range,
@@ -120,7 +129,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         metavar="A:B",
         help="frames A to B-1, 0-based (default: all)",
     )
-    p.add_argument("--out", required=True, metavar="OUT", help="OUT.ply, OUT.pcd or OUT.npz")
+    p.add_argument("--out", required=True, metavar="OUT",
+                   help="OUT.ply, OUT.pcd or OUT.npz; a folder with --per-frame")
     p.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
     p.add_argument(
         "--plus-correction",
@@ -216,32 +226,60 @@ def _check_correction(args: argparse.Namespace, layout: Any) -> None:
         )
 
 
+def _recording(args: argparse.Namespace) -> tuple[Path, Any]:
+    """The recording and angle table ``export`` reads: a pcap and ``--cal``, or a session folder
+    and its own table unless ``--cal`` names another."""
+    p = Path(args.file)
+    if p.is_dir() and (p / "session.json").is_file():
+        pcap = _input(str(p / "streams" / "lidar.pcap"), "LiDAR recording in the session")
+        own = p / "streams" / "lidar.cal"
+        if args.cal is None and not own.is_file():
+            raise UsageError(
+                f"{p}: the session holds no angle table (streams/lidar.cal); pass --cal"
+            )
+        return pcap, _table(args.cal or str(own))
+    path = _input(args.file, "capture file")
+    if args.cal is None:
+        raise UsageError("--cal: the recording's angle table is needed (FILE.cal)")
+    return path, _table(args.cal)
+
+
 def _export(args: argparse.Namespace) -> int:
     from drivers.ml30s import PcapSource
     from drivers.ml30s.export import FORMATS, export_frames
 
     out = Path(args.out)
-    if out.suffix.lower() not in FORMATS:
+    if args.per_frame:
+        _check_out_folder(out, overwrite=args.overwrite)
+    elif out.suffix.lower() == ".bin":
+        raise UsageError(f"--out {args.out}: a KITTI .bin holds one frame; add --per-frame")
+    elif out.suffix.lower() not in FORMATS:
         raise UsageError(f"--out {args.out}: expected a .ply, .pcd or .npz file")
-    _check_out(args.out, "--out", overwrite=args.overwrite)
-    path = _input(args.file, "capture file")
-    cal = _table(args.cal)
+    else:
+        _check_out(args.out, "--out", overwrite=args.overwrite)
+    path, cal = _recording(args)
     sel: slice = args.frames or slice(0, None)
     with PcapSource(
         path, cal=cal, port=args.port, device_ip=args.device_ip,
         plus_correction=args.plus_correction,
     ) as src:  # fmt: skip
-        # Keep only the frames asked for: a long recording does not fit in memory whole.
+        # Keep only the frames asked for (per frame: write each as it comes): a long recording
+        # does not fit in memory whole.
         chosen: list = []
         seen: int | None = 0
+        points = 0
         for f in src:
             _check_correction(args, f.meta["layout"])
             if sel.stop is not None and f.frame_id >= sel.stop:
                 seen = None  # stopped early: the total is not known
                 break
             seen = f.frame_id + 1
-            if f.frame_id >= sel.start:
-                chosen.append(f)
+            if f.frame_id < sel.start:
+                continue
+            if args.per_frame:
+                points += _write_frame(f, out, args.format)
+                f = _Written(f.frame_id)
+            chosen.append(f)
         port = src.port
     if not chosen:
         if seen == 0:
@@ -252,11 +290,36 @@ def _export(args: argparse.Namespace) -> int:
             f"--frames {sel.start}:{'' if sel.stop is None else sel.stop} selects no frame "
             f"of {args.file}{has}"
         )
-    n = export_frames(chosen, out)
+    n = points if args.per_frame else export_frames(chosen, out)
     payload = {"out": str(out), "frames": len(chosen), "points": n,
                "first_frame": chosen[0].frame_id, "last_frame": chosen[-1].frame_id}  # fmt: skip
+    if args.per_frame:
+        payload["format"] = args.format
     emit(args, payload, f"{out}: {n} points from {len(chosen)} frames")
     return 0
+
+
+@dataclass(frozen=True)
+class _Written:
+    """A frame already written to its own file: only its id is kept."""
+
+    frame_id: int
+
+
+def _check_out_folder(out: Path, *, overwrite: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: is a file; --per-frame writes a folder")
+    if not out.parent.is_dir():
+        raise UsageError(f"--out {out}: no such directory {out.parent}")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise UsageError(f"--out {out}: a folder with files in it (pass --overwrite to "
+                         "replace its frames)")  # fmt: skip
+
+
+def _write_frame(frame: Any, out: Path, fmt: str) -> int:
+    from drivers.ml30s.export import frame_file_name, write_frame
+
+    return write_frame(frame, out / frame_file_name(frame, f".{fmt}"))
 
 
 def _read_until(src: Any, until_mono_s: float) -> None:

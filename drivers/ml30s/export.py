@@ -9,6 +9,10 @@
   point_index and frame (int32), every field named in Open3D (both readers), PCL and
   CloudCompare.
 
+* ``.bin``, one file per frame (:func:`write_frame`): KITTI's velodyne layout, float32 x, y, z
+  (m) and reflectance per valid return, no header; reflectance is the reflectivity byte / 255
+  (KITTI's 0–1 scale), so ``round(reflectance * 255)`` gives the byte back.
+
 Files are written to a temporary name and renamed, so a reader never sees half a file.
 """
 
@@ -20,11 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.cloudio import write_cloud
+from drivers.cloudio import write_cloud, write_kitti_bin
 from drivers.fileio import atomic_write
 from drivers.types import LidarFrame
 
 FORMATS = (".npz", ".ply", ".pcd")
+FRAME_FORMATS = (".bin", *FORMATS)  # one file per frame; .bin is KITTI's
 
 
 def stack_frames(frames: Iterable[LidarFrame]) -> dict[str, np.ndarray]:
@@ -67,3 +72,27 @@ def export_frames(frames: Iterable[LidarFrame], path: str | os.PathLike[str]) ->
         fields={"point_index": arrays["point_index"][keep], "frame": arrays["frame"][keep]},
         comment="polarfuse ML-30S export, metres, LiDAR frame (+Y boresight, +Z up)",
     )  # fmt: skip
+
+
+def frame_file_name(frame: LidarFrame, suffix: str) -> str:
+    """``000042.bin``: the frame's id, six digits, as KITTI numbers its scans."""
+    return f"{frame.frame_id:06d}{suffix}"
+
+
+def write_frame(frame: LidarFrame, path: str | os.PathLike[str]) -> int:
+    """Write one frame to ``path`` (``.bin``, ``.ply``, ``.pcd`` or ``.npz``); return its points.
+
+    Raises
+    ------
+    ValueError : an unknown suffix.
+    """
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix not in FRAME_FORMATS:
+        raise ValueError(f"{p}: unknown format {suffix!r}; expected one of "
+                         f"{', '.join(FRAME_FORMATS)}")  # fmt: skip
+    if suffix != ".bin":
+        return export_frames([frame], p)
+    keep = frame.valid
+    reflectance = frame.reflectivity[keep].astype(np.float32) / np.float32(255)
+    return write_kitti_bin(p, frame.xyz[keep], reflectance)
