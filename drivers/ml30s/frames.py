@@ -535,7 +535,7 @@ def decode_frame(
     )  # fmt: skip
     words = point_words(packets).reshape(-1)
     raw = words >> 13
-    flags = (words & 0x1FFF).astype(np.uint16)
+    flags = np.bitwise_and(words, 0x1FFF, out=np.empty(len(words), np.uint16), casting="unsafe")
     dist64 = raw * RANGE_UNIT_M
     # Per packet to per slot by broadcasting: np.repeat copies element by element.
     missing = np.broadcast_to(~filled[:, None], (len(filled), POINTS_PER_PACKET)).reshape(-1)
