@@ -18,7 +18,7 @@ SessionFactory = Callable[..., Path]
 
 @pytest.fixture(scope="session")
 def fuse_session(tmp_path_factory: pytest.TempPathFactory) -> SessionFactory:
-    from sim.bench import render_session
+    from app.simrender import render_session
 
     cache: dict[tuple[str, int, float, int], Path] = {}
     cal = shared_data_dir() / "ml30s" / "ML30S_A1_Default.cal"
