@@ -14,7 +14,17 @@ import numpy as np
 from tests.bench.run import Case, Measurement, time_ms
 from tests.conftest import shared_data_dir
 
-ON_ONE_CORE = "1 core"
+
+def _simd() -> str:
+    """The widest x86 vector extension numpy found on this CPU (the figures depend on it)."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as have
+    except ImportError:  # numpy < 2
+        from numpy.core._multiarray_umath import __cpu_features__ as have
+    return next((k for k in ("AVX512_SKX", "AVX512F", "AVX2", "SSE42") if have.get(k)), "no SIMD")
+
+
+ON_ONE_CORE = f"1 core, {_simd()}"
 DEVICE_RATE = 1600  # packets/s of a full-rate ML30S (160 packets per frame, 10 Hz)
 REPO = Path(__file__).resolve().parents[2]
 
@@ -116,7 +126,17 @@ def _long_recording() -> Path:
     return _LONG["path"]
 
 
+_REPLAY: dict[str, tuple[float, int]] = {}
+
+
 def _replay_wall_s() -> tuple[float, int]:
+    """Median wall time of replaying the long recording to XYZ frames, and its frames (once)."""
+    if "got" not in _REPLAY:
+        _REPLAY["got"] = _time_replay()
+    return _REPLAY["got"]
+
+
+def _time_replay() -> tuple[float, int]:
     from drivers.ml30s import PcapSource
 
     _, cal_path = _a1()
