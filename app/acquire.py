@@ -47,7 +47,7 @@ import numpy as np
 
 from drivers.clock import Clock
 from drivers.errors import DeviceError, DeviceTimeout, DriverError, LinkLost
-from drivers.ml30s.calibration import Calibration, load_calibration
+from drivers.ml30s.calibration import AngleTable, load_calibration
 from drivers.polarizer import MoveHandle, MoveResult, MoveStopped, Polarizer
 from drivers.polarizer_link import ByteLog, PolarizerLink
 from drivers.session import SessionWriter
@@ -217,7 +217,7 @@ class BenchDevices:
     clock: Clock
     polarizer_link: Callable[[], PolarizerLink]
     camera: Callable[[], FrameSource]
-    lidar: Callable[[Path, Calibration | None], Any] | None = None
+    lidar: Callable[[Path, AngleTable | None], Any] | None = None
     lidar_cal: bytes | None = None
     light: Callable[[bool], None] | None = None
     info: dict[str, Any] = field(default_factory=dict)

@@ -32,7 +32,7 @@ from app.acquire import (
     CaptureSettings,
 )
 from drivers.errors import LinkLost
-from drivers.ml30s.calibration import Calibration
+from drivers.ml30s.calibration import AngleTable
 from drivers.session import SessionWriter
 from sim.bench import LIDAR_DST, LIDAR_PTP_EPOCH_S, LIDAR_SRC, Devices
 from sim.camera import FIELD_S, FRAME_S
@@ -96,7 +96,7 @@ class VirtualBench:
                                  "angle_end_deg": meta["angle_end_deg"],
                                  "moving": bool(meta["moving"])}
 
-    def open_lidar(self, record: Path, cal: Calibration | None) -> VirtualLidar:
+    def open_lidar(self, record: Path, cal: AngleTable | None) -> VirtualLidar:
         self.lidar = VirtualLidar(self.dev.lidar, self.clock, cal=cal, record=record,
                                   src=LIDAR_SRC, dst=LIDAR_DST, ptp_epoch_s=LIDAR_PTP_EPOCH_S)
         return self.lidar

@@ -29,7 +29,7 @@ import numpy as np
 
 from drivers.clock import Clock
 from drivers.errors import DeviceTimeout, LinkLost
-from drivers.ml30s.calibration import Calibration
+from drivers.ml30s.calibration import AngleTable
 from drivers.ml30s.frames import FrameAssembler
 from drivers.pcap import PcapWriter
 from drivers.types import Frame, LidarFrame, SourceBase
@@ -163,7 +163,7 @@ class VirtualLidar(SourceBase):
 
     is_live = False
 
-    def __init__(self, lidar: LidarSim, clock: VirtualClock, *, cal: Calibration | None,
+    def __init__(self, lidar: LidarSim, clock: VirtualClock, *, cal: AngleTable | None,
                  record: str | os.PathLike[str] | None, src: tuple[str, int],
                  dst: tuple[str, int], ptp_epoch_s: float, max_frames: int = 16) -> None:
         self.url = "virtual:lidar"

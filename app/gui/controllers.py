@@ -26,7 +26,7 @@ from app.gui import health
 from app.gui.imaging import FrameAverager, fps_of, stretch_u8
 from drivers.camera import open_camera
 from drivers.errors import DeviceTimeout, DriverError, EndOfStream
-from drivers.ml30s.calibration import Calibration, load_calibration
+from drivers.ml30s.calibration import AngleTable, load_calibration
 from drivers.ml30s.source import open_source
 from drivers.polarizer import Polarizer
 from drivers.types import AngleReport, Frame, LidarFrame
@@ -67,7 +67,7 @@ class LidarScan:
     """One LiDAR frame and the angle table it was decoded with (None: xyz is NaN)."""
 
     frame: LidarFrame
-    cal: Calibration | None
+    cal: AngleTable | None
 
 
 @dataclass(frozen=True)
@@ -261,7 +261,7 @@ class LidarController(DeviceController):
 
     device = "lidar"
 
-    def __init__(self, source: str, *, emit: Emit, cal: str | Calibration | None = None,
+    def __init__(self, source: str, *, emit: Emit, cal: str | AngleTable | None = None,
                  retry_s: float = 1.0) -> None:
         super().__init__(source, emit=emit, retry_s=retry_s)
         self.cal = load_calibration(cal) if isinstance(cal, str) else cal
@@ -420,7 +420,7 @@ class DeviceSet:
 
     NAMES = ("polarizer", "camera", "lidar")
 
-    def __init__(self, endpoints: Any, *, emit: Emit, cal: str | Calibration | None = None,
+    def __init__(self, endpoints: Any, *, emit: Emit, cal: str | AngleTable | None = None,
                  retry_s: float = 1.0) -> None:
         self.endpoints = endpoints
         self.emit = emit
