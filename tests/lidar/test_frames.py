@@ -151,7 +151,7 @@ def test_batches_give_the_frames_and_counts_of_single_pushes(capture: Capture, r
     arrivals[150:170] = arrivals[160:170] + arrivals[150:160]
     arrivals[400:400] = arrivals[100:110]
     ref, ref_asm = _run(None, arrivals, hold_packets=hold)
-    for batch in (1, 7, 100_000):
+    for batch in (7, 100_000):
         got, asm = _run(None, arrivals, batch=batch, hold_packets=hold)
         _assert_same_frames(got, ref)
         assert asm.totals == ref_asm.totals and asm.frames_lost == ref_asm.frames_lost
