@@ -13,8 +13,9 @@ is raised again by the consumer's :meth:`BoundedReader.get` once the items befor
 other exception as ``LinkLost`` too (logged with its traceback: a reader must not die silently).
 An error raised after ``stop()`` was asked for is the close itself and is dropped.
 
-Waits are measured on the source's clock (``monotonic_ns``); with a virtual clock they still
-take real time, since the thread reads a real wire.
+Waits are real time (``SYSTEM_CLOCK``) whatever clock the source stamps with: the thread reads
+a real wire, which a virtual clock does not speed up, and a wait measured on a clock nobody
+advances would never end.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import threading
 from collections.abc import Callable
 from typing import Generic, TypeVar
 
-from drivers.clock import SYSTEM_CLOCK, Clock
+from drivers.clock import SYSTEM_CLOCK
 from drivers.errors import DeviceTimeout, DriverError, EndOfStream, LinkLost
 
 log = logging.getLogger(__name__)
@@ -45,7 +46,6 @@ class BoundedReader(Generic[T]):
     produce : ``produce(put, stopping)``, see the module docstring.
     url : what is read, for messages and the thread's name.
     max_items : the queue's size (>= 1); the oldest item goes when it is full.
-    clock : the clock waits are measured on.
     timeout_message : ``f(timeout_s)`` -> the text of ``DeviceTimeout`` after the URL (default
         ``"no answer within {timeout_s} s"``), so a source can say what it was waiting for.
 
@@ -60,13 +60,12 @@ class BoundedReader(Generic[T]):
         *,
         url: str,
         max_items: int = 16,
-        clock: Clock = SYSTEM_CLOCK,
         timeout_message: Callable[[float], str] | None = None,
     ) -> None:
         if not isinstance(max_items, int) or max_items < 1:
             raise ValueError(f"max_items={max_items!r}: must be an integer >= 1")
         self.url = url
-        self.clock = clock
+        self.clock = SYSTEM_CLOCK
         self.items = 0
         self.dropped = 0
         self._produce = produce

@@ -7,13 +7,14 @@ Every reader is a :class:`~drivers.types.FrameSource` (``read(timeout_s)``, iter
 ``tcp://HOST:PORT``
     The frame stream ``polarfuse sim serve`` sends (:mod:`drivers.camera.stream`, whose docstring
     gives the wire format).
-``/dev/videoN``, ``v4l2:///dev/videoN``
-    A V4L2 capture card: not built yet; such a URL is refused with a message saying so.
+``/dev/videoN``, ``v4l2:///dev/videoN``, ``v4l2://CARD`` (a card name, ``stk1160``)
+    A V4L2 capture card (:mod:`drivers.camera.v4l2`). Options as a query:
+    ``?std=pal|ntsc&input=N&format=UYVY|YUYV`` (default PAL, input 0, the card's format).
 """
 
 from __future__ import annotations
 
-from urllib.parse import urlparse
+from urllib.parse import parse_qs, urlparse
 
 from drivers.camera.stream import HEADER, MAGIC, VERSION, SeqGaps, TcpFrameSource
 from drivers.clock import SYSTEM_CLOCK, Clock
@@ -37,6 +38,28 @@ def open_camera(
         return TcpFrameSource(
             u.hostname, u.port, timeout_s=timeout_s, max_frames=max_frames, clock=clock
         )
-    if u.scheme == "v4l2" or url.startswith("/dev/video"):
-        raise ValueError(f"camera URL {url!r}: the V4L2 source is not built yet; use tcp://")
-    raise ValueError(f"camera URL {url!r}: unknown scheme; known: tcp://HOST:PORT")
+    if u.scheme == "v4l2" or (not u.scheme and u.path.startswith("/dev/")):
+        return _open_v4l2(url, timeout_s=timeout_s, max_frames=max_frames, clock=clock)
+    raise ValueError(
+        f"camera URL {url!r}: unknown scheme; known: tcp://HOST:PORT, /dev/videoN, v4l2://CARD"
+    )
+
+
+def _open_v4l2(url: str, *, timeout_s: float, max_frames: int, clock: Clock) -> FrameSource:
+    from drivers.camera.v4l2 import V4l2Source
+
+    u = urlparse(url)
+    device = u.path if u.scheme != "v4l2" or not u.netloc else u.netloc
+    query = {k: v[-1] for k, v in parse_qs(u.query).items()}
+    unknown = set(query) - {"std", "input", "format"}
+    if unknown:
+        raise ValueError(f"camera URL {url!r}: unknown option {sorted(unknown)[0]!r}; "
+                         "known: std, input, format")  # fmt: skip
+    try:
+        input_index = int(query.get("input", "0"))
+    except ValueError:
+        raise ValueError(f"camera URL {url!r}: input={query['input']!r} is not a number") from None
+    return V4l2Source(
+        device, input_index=input_index, standard=query.get("std", "pal").lower(),
+        pixel_format=query.get("format"), max_frames=max_frames, timeout_s=timeout_s, clock=clock,
+    )  # fmt: skip

@@ -80,7 +80,7 @@ class TcpFrameSource(SourceBase):
         timeout, before ``DeviceTimeout``. A reader thread takes the records as they come, so a
         timeout in the middle of a record loses nothing: the next ``read`` returns that frame.
     max_frames : frames the queue holds; when the consumer lags, the oldest is dropped (counted).
-    clock : the clock waits are measured on.
+    clock : the source's clock (frames keep the sender's stamps; waits on the wire are real).
     """
 
     is_live = True
@@ -113,7 +113,7 @@ class TcpFrameSource(SourceBase):
         self.gaps = SeqGaps()
         self._closed = False
         self._reader: BoundedReader[Frame] = BoundedReader(
-            self._produce, url=self.url, max_items=max_frames, clock=clock,
+            self._produce, url=self.url, max_items=max_frames,
             timeout_message=self._timeout_text,
         )  # fmt: skip
         self._reader.start()

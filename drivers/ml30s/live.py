@@ -140,7 +140,7 @@ class UdpSource(SourceBase):
     rcvbuf_bytes : receive buffer to ask for.
     hold_packets, ep1, plus_correction : the frame assembly's options
         (:class:`~drivers.ml30s.frames.FrameAssembler`).
-    clock : stamps a datagram the kernel did not stamp, and measures waits.
+    clock : stamps a datagram the kernel did not stamp (waits on the wire are real time).
 
     ``assembler`` is the frame assembler at work (its running ``totals``); callers that hold
     "a LiDAR source" read ``counters()`` instead.
@@ -188,7 +188,7 @@ class UdpSource(SourceBase):
             self._sock.close()
             raise
         self._reader: BoundedReader[LidarFrame] = BoundedReader(
-            self._produce, url=self.url, max_items=max_frames, clock=clock,
+            self._produce, url=self.url, max_items=max_frames,
             timeout_message=lambda s: f"no frame within {s} s",
         )  # fmt: skip
         self._reader.start()
@@ -219,16 +219,16 @@ class UdpSource(SourceBase):
         """The port's datagrams as they come (recorded first); None after a silence."""
         buf = bytearray(65536)
         view = memoryview(buf)
-        clock = self.clock
-        last_rx = clock.monotonic_ns()
+        clock, wire = self.clock, SYSTEM_CLOCK  # silence on a real wire is real time
+        last_rx = wire.monotonic_ns()
         while not stopping():
             try:
                 n, anc, _flags, addr = self._sock.recvmsg_into([view], _ANC_SIZE)
             except TimeoutError:
-                if clock.monotonic_ns() - last_rx > _IDLE_S * 1e9:
+                if wire.monotonic_ns() - last_rx > _IDLE_S * 1e9:
                     yield None
                 continue
-            last_rx = clock.monotonic_ns()
+            last_rx = wire.monotonic_ns()
             t_ns, dst = _ancillary(anc)
             if t_ns is None:
                 t_ns = clock.time_ns()
