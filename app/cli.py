@@ -35,6 +35,7 @@ log = logging.getLogger("polarfuse")
 COMMAND_MODULES: tuple[str, ...] = (
     "app.cmd_polar",
     "app.cmd_calibrate",
+    "app.cmd_camera",
     "app.cmd_polarizer",
     "app.cmd_lidar",
     "app.cmd_sim",
