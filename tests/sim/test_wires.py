@@ -55,7 +55,7 @@ def test_stream_failures_are_driver_errors():
         port = s.getsockname()[1]
     with pytest.raises(LinkLost, match=f"tcp://127.0.0.1:{port}: cannot connect"):
         open_camera(f"tcp://127.0.0.1:{port}")
-    with pytest.raises(ValueError, match="V4L2 source is not built yet"):
+    with pytest.raises(LinkLost, match="/dev/video0: cannot open"):  # no card on this machine
         open_camera("/dev/video0")
     with pytest.raises(ValueError, match="unknown scheme"):
         open_camera("http://example")
