@@ -117,22 +117,28 @@ def test_flags_before_the_verb_are_honoured(controller):
         assert json.loads(out.stdout)["protocol"] == 1
 
 
-def _home(port: str) -> None:
+def _home(port: str, *, vmax: int = 3200) -> None:
+    """Home, and set the cruise speed (the device keeps it until reset): at 400 µsteps/s a half
+    turn takes 16 s, so a second command lands mid-move however loaded the machine is."""
+    from drivers.polarizer import Polarizer
+
     out = polarfuse("polarizer", "--port", port, "home", "--json")
     assert out.returncode == 0, out.stderr
+    with Polarizer.open(port) as pol:
+        assert pol.set_setting("vmax", vmax) == vmax
 
 
 def test_ctrl_c_during_a_move_stops_the_motor_and_says_so(controller):
     # Ctrl-C used to end the command silently (rc 130) while the motor went on to 180°.
     _, port = controller
-    _home(port)
+    _home(port, vmax=400)
     proc = subprocess.Popen(
         [sys.executable, "-m", "app.cli", "--log-level", "info", "polarizer", "--port", port,
          "move", "180"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     assert proc.stderr is not None
     seen = []
-    for line in proc.stderr:  # wait until the device has accepted the move: 2.02 s planned
+    for line in proc.stderr:  # wait until the device has accepted the move: 16 s planned
         seen.append(line)
         if "moving to 180.000" in line:
             break
@@ -150,10 +156,10 @@ def test_ctrl_c_during_a_move_stops_the_motor_and_says_so(controller):
 def test_a_move_that_outlasts_its_timeout_says_what_the_device_said_and_stop_stops_it(controller):
     # --timeout 0.01 used to say "no answer" though the device had answered and was moving.
     _, port = controller
-    _home(port)
+    _home(port, vmax=400)
     out = polarfuse("polarizer", "--port", port, "move", "180", "--timeout", "0.01")
     assert out.returncode == 3
-    assert "accepted it (6400 µsteps, 2.02 s planned) and reports moving at" in out.stderr
+    assert "accepted it (6400 µsteps, 16.00 s planned) and reports moving at" in out.stderr
     assert "no answer" not in out.stderr and out.stderr.count("\n") == 1
     out = polarfuse("polarizer", "--port", port, "stop", "--json")
     assert out.returncode == 0, out.stderr
