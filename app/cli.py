@@ -39,6 +39,10 @@ COMMAND_MODULES: tuple[str, ...] = (
     "app.cmd_polarizer",
     "app.cmd_lidar",
     "app.cmd_sim",
+    "app.cmd_firmware",
+    "app.cmd_gui",
+    "app.cmd_capture",
+    "app.cmd_session",
 )
 
 

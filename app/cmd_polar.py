@@ -5,8 +5,14 @@ from __future__ import annotations
 import argparse
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from app.common import UsageError, emit
+from app.common import UsageError, emit, number_arg
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from fusion.polar_recipe import PolarImage
 
 log = logging.getLogger(__name__)
 
@@ -25,123 +31,153 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         "(float32) and pseudo-colour PNGs. No filtering and no bias correction unless asked.",
     )
     p.add_argument("images", nargs="+", metavar="IMG", help="8/16-bit PNG or TIFF (float32 too)")
-    p.add_argument("--angles", nargs="+", type=float, metavar="DEG",
+    p.add_argument("--angles", nargs="+", type=number_arg(float, lo=-360.0, hi=360.0),
+                   metavar="DEG",
                    help="polarizer angle of each image, degrees (default 0 45 90 135)")
-    p.add_argument("--black-level", type=float, default=0.0, metavar="DN",
+    p.add_argument("--black-level", type=number_arg(float, lo=0.0, hi=1e6), default=0.0,
+                   metavar="DN",
                    help="subtracted from every image before solving (default 0)")
-    p.add_argument("--saturation", type=float, metavar="DN",
+    p.add_argument("--saturation", type=number_arg(float, lo=0.0, lo_open=True),
+                   metavar="DN",
                    help="raw value at or above which a pixel is unmeasurable "
                    "(default: the integer type's maximum; none for float images)")
-    p.add_argument("--extinction-ratio", type=float, metavar="ER",
+    p.add_argument("--extinction-ratio", type=number_arg(float, lo=1.0, lo_open=True, hi=1e12),
+                   metavar="ER",
                    help="polarizer T1/T2 (default: ideal)")
-    p.add_argument("--s0-floor", type=float, default=0.0, metavar="DN",
+    p.add_argument("--s0-floor", type=number_arg(float, lo=0.0), default=0.0,
+                   metavar="DN",
                    help="DoP/AoP are NaN where S0 <= this (default 0)")
     p.add_argument("--filter", choices=["none", "gaussian", "guided"], default="none",
                    help="smoothing of the Stokes planes: the paper's Gaussian, or a guided "
                    "(edge-preserving) filter steered by S0 (default none)")
-    p.add_argument("--sigma-px", type=float, default=1.5,
-                   help="Gaussian sigma, pixels (default 1.5)")
-    p.add_argument("--radius-px", type=int, default=4, help="guided-filter radius (default 4)")
-    p.add_argument("--noise-dn", type=float, metavar="SIGMA",
+    p.add_argument("--sigma-px", type=number_arg(float, lo=0.0, lo_open=True),
+                   default=1.5,
+                   help="Gaussian sigma, pixels (default 1.5; 4 sigma at most half the image's "
+                   "shorter side)")
+    p.add_argument("--radius-px", type=number_arg(int, lo=1), default=4,
+                   help="guided-filter radius (default 4; at most half the image's shorter side)")
+    p.add_argument("--noise-dn", type=number_arg(float, lo=0.0, lo_open=True),
+                   metavar="SIGMA",
                    help="per-image noise sigma in DN; when given, DoP is bias-corrected")
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the outputs of an earlier run in --out (refused otherwise)")
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    import numpy as np
+# Library parameter → the option that sets it, so that a refusal from the library names what
+# the user typed.
+_OPTION_OF = {
+    "angles_deg": "--angles", "extinction_ratio": "--extinction-ratio", "s0_floor": "--s0-floor",
+    "noise_dn": "--noise-dn", "sigma_px": "--sigma-px", "radius_px": "--radius-px",
+    "black_level": "--black-level", "saturation": "--saturation", "filter": "--filter",
+}
 
-    from app import io_images as imageio
-    from fusion import polarization
 
+def _usage(exc: ValueError) -> UsageError:
+    """The library's ``ValueError`` as a usage error naming the option, not the parameter."""
+    text = str(exc)
+    for name, option in _OPTION_OF.items():
+        if text.startswith(name):
+            return UsageError(option + text[len(name):])
+    return UsageError(f"--angles/--extinction-ratio: {text}")
+
+
+def _angles(args: argparse.Namespace) -> list[float]:
     angles = list(args.angles) if args.angles else None
     if angles is None:
         if len(args.images) != len(NOMINAL_ANGLES_DEG):
             raise UsageError(
-                f"--angles: {len(args.images)} images given; say each one's angle "
+                f"--angles: {_count(len(args.images), 'image')} given; say each one's angle "
                 "(the default 0 45 90 135 needs exactly 4)"
             )
         angles = list(NOMINAL_ANGLES_DEG)
     if len(angles) != len(args.images):
-        raise UsageError(f"--angles: {len(angles)} angles for {len(args.images)} images")
-    if not args.s0_floor >= 0:
-        raise UsageError(f"--s0-floor must be >= 0, got {args.s0_floor}")
-    if args.noise_dn is not None and not args.noise_dn > 0:
-        raise UsageError(f"--noise-dn must be > 0, got {args.noise_dn}")
-    if args.noise_dn is not None and args.filter == "guided":
-        raise UsageError("--noise-dn: bias correction needs --filter none or gaussian (the "
-                         "guided filter's noise gain follows the image, so no variance is known)")
-    if args.filter == "gaussian" and not args.sigma_px > 0:
-        raise UsageError(f"--sigma-px must be > 0, got {args.sigma_px}")
-    if args.filter == "guided" and args.radius_px < 1:
-        raise UsageError(f"--radius-px must be >= 1, got {args.radius_px}")
+        raise UsageError(f"--angles: {_count(len(angles), 'angle')} for "
+                         f"{_count(len(args.images), 'image')}")
+    return angles
 
-    raw = [imageio.read_gray(path) for path in args.images]
-    for path, im in zip(args.images, raw, strict=True):
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
+def _read_stack(paths: list[Path]) -> np.ndarray:
+    import numpy as np
+
+    from app.io_images import read_gray
+
+    raw = [read_gray(path) for path in paths]
+    for path, im in zip(paths, raw, strict=True):
         if im.shape != raw[0].shape:
-            raise UsageError(f"{path}: shape {im.shape} differs from {args.images[0]}'s "
+            raise UsageError(f"{path}: shape {im.shape} differs from {paths[0]}'s "
                              f"{raw[0].shape}")
         if im.dtype != raw[0].dtype:
-            raise UsageError(f"{path}: pixel type {im.dtype} differs from {args.images[0]}'s "
+            raise UsageError(f"{path}: pixel type {im.dtype} differs from {paths[0]}'s "
                              f"{raw[0].dtype}")
-    stack = np.stack(raw)
-    saturation = args.saturation
-    if saturation is None and np.issubdtype(stack.dtype, np.integer):
-        saturation = float(np.iinfo(stack.dtype).max)
-    images = stack.astype(np.float32) - np.float32(args.black_level)
-    try:
-        s = polarization.stokes(
-            images,
-            angles,
-            extinction_ratio=args.extinction_ratio,
-            saturation=None if saturation is None else saturation - args.black_level,
-        )
-    except ValueError as exc:
-        raise UsageError(f"--angles/--extinction-ratio: {exc}") from exc
-    raw_s = s
-    s = polarization.filter_stokes(s, method=args.filter, sigma_px=args.sigma_px,
-                                   radius_px=args.radius_px)
-    dop, aop = polarization.dop_aop(s, s0_floor=args.s0_floor)
-    if args.noise_dn is not None:
-        var = np.full(images.shape, args.noise_dn**2, dtype=np.float32)
-        svar = polarization.stokes_variance(var, angles, extinction_ratio=args.extinction_ratio)
-        # The smoothed planes carry less noise than the raw ones; correcting them with the raw
-        # variance would push DoP below the truth.
-        svar = polarization.filter_variance(svar, raw_s, method=args.filter,
-                                            sigma_px=args.sigma_px)
-        dop = polarization.debias_dop(s, svar, s0_floor=args.s0_floor)
+    return np.stack(raw)
 
+
+OUTPUT_FILES = ("S0.npy", "S1.npy", "S2.npy", "dop.npy", "aop.npy", "S0.png", "dop.png",
+                "aop.png")
+
+
+def run(args: argparse.Namespace) -> int:
+    from app.io_out import refuse_existing
+    from fusion.polar_recipe import analyse
+
+    angles = _angles(args)
     out: Path = args.out
-    arrays = {"S0": s[0], "S1": s[1], "S2": s[2], "dop": dop, "aop": aop}
-    # An existing file, a read-only folder or a full disk is the user's to fix: one line naming
-    # --out, not a traceback.
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: exists and is not a folder")
+    refuse_existing("--out", [out / name for name in OUTPUT_FILES], overwrite=args.overwrite)
+    stack = _read_stack([Path(p) for p in args.images])
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        for name, arr in arrays.items():
-            imageio.write_npy(out / f"{name}.npy", np.ascontiguousarray(arr, dtype=np.float32))
-        imageio.write_scalar_png(out / "S0.png", s[0], colormap="gray")
-        imageio.write_scalar_png(out / "dop.png", dop, lo=0.0, hi=1.0, colormap="viridis")
-        imageio.write_scalar_png(out / "aop.png", aop, lo=0.0, hi=180.0, colormap="twilight")
-    except OSError as exc:
-        raise UsageError(f"--out {out}: cannot write ({exc.strerror or exc})") from None
-
-    measured = np.isfinite(dop)
+        result = analyse(stack, angles, black_level=args.black_level, saturation=args.saturation,
+                         extinction_ratio=args.extinction_ratio, s0_floor=args.s0_floor,
+                         filter=args.filter, sigma_px=args.sigma_px, radius_px=args.radius_px,
+                         noise_dn=args.noise_dn)
+    except ValueError as exc:
+        raise _usage(exc) from None
+    files = _write_outputs(args.out, result)
+    median = result.dop_median
+    dop = result.dop
     payload = {
-        "out": str(out),
+        "out": str(args.out),
         "shape": list(dop.shape),
         "angles_deg": angles,
         "filter": args.filter,
-        "bias_corrected": args.noise_dn is not None,
-        "measured_fraction": float(measured.mean()),
-        "dop_median": float(np.median(dop[measured])) if measured.any() else None,
-        "files": [f"{n}.npy" for n in arrays] + ["S0.png", "dop.png", "aop.png"],
+        "bias_corrected": result.bias_corrected,
+        "measured_fraction": result.measured_fraction,
+        "dop_median": median,
+        "files": files,
     }
-    median = payload["dop_median"]
     text = (
-        f"{out}: {dop.shape[1]}x{dop.shape[0]} px, {payload['measured_fraction']:.1%} measured, "
+        f"{args.out}: {dop.shape[1]}x{dop.shape[0]} px, {result.measured_fraction:.1%} measured, "
         f"median DoP {'n/a' if median is None else f'{median:.4f}'}"
     )
     emit(args, payload, text)
     return 0
+
+
+def _write_outputs(out: Path, result: PolarImage) -> list[str]:
+    """S0/S1/S2/dop/aop as float32 ``.npy`` and three pseudo-colour PNGs in ``out``."""
+    import numpy as np
+
+    from app import io_images
+    from app.io_out import writing
+
+    s = result.stokes
+    arrays = {"S0": s[0], "S1": s[1], "S2": s[2], "dop": result.dop, "aop": result.aop_deg}
+    # A read-only folder or a full disk is the user's to fix: one line naming --out and the
+    # file, not a traceback, and no file left half-written.
+    with writing("--out", out):
+        out.mkdir(parents=True, exist_ok=True)
+        for name, arr in arrays.items():
+            io_images.write_npy(out / f"{name}.npy", np.ascontiguousarray(arr, dtype=np.float32))
+        io_images.write_scalar_png(out / "S0.png", s[0], colormap="gray")
+        io_images.write_scalar_png(out / "dop.png", result.dop, lo=0.0, hi=1.0,
+                                   colormap="viridis")
+        io_images.write_scalar_png(out / "aop.png", result.aop_deg, lo=0.0, hi=180.0,
+                                   colormap="twilight")
+    return list(OUTPUT_FILES)
