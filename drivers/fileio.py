@@ -69,15 +69,21 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], obje
 
     Raises
     ------
-    OutputError : the folder cannot be made or written, or the disk filled up; nothing is left
-        behind, and an older file of that name is untouched.
+    OutputError : the folder cannot be made or written, the disk filled up, or the path is
+        something other than a regular file (a device, a fifo); nothing is left behind, and an
+        older file of that name is untouched.
     """
     p = Path(path)
+    if p.exists() and not p.is_file():
+        # A rename would put a file in the place of a device, a fifo or a socket (/dev/full).
+        raise OutputError(f"{p}: is not a regular file; not replaced")
     try:
         p.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
     except OSError as exc:
-        raise (_user_error(p, exc) or exc) from exc
+        # Any failure to create the temporary is the final path's (a folder under /proc refuses
+        # new files with ENOENT): the message names that path, never the temporary.
+        raise OutputError(f"{p}: cannot write: {exc.strerror or exc}") from exc
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)

@@ -81,3 +81,20 @@ def test_append_stream_on_a_full_disk_names_the_file() -> None:
     with pytest.raises(OutputError, match="/dev/full: cannot write: No space left on device"):
         s.write(b"record\n")
     s.close()
+
+
+@pytest.mark.parametrize("path", ["/proc/x.ply", "/proc/self/x.ply"])
+def test_a_folder_that_refuses_new_files_is_named_not_the_temporary(path: str) -> None:
+    # Under /proc mkstemp fails with ENOENT: the message named the temporary '.x.ply.….tmp'.
+    with pytest.raises(OutputError, match=rf"^{path}: cannot write") as exc:
+        atomic_write_bytes(path, b"x")
+    assert ".tmp" not in str(exc.value)
+
+
+def test_a_device_in_the_final_place_is_refused_not_replaced(tmp_path: Path) -> None:
+    # A rename over /dev/full once left a regular file where the device was.
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    with pytest.raises(OutputError, match="is not a regular file"):
+        atomic_write_bytes(fifo, b"x")
+    assert not fifo.is_file() and fifo.exists()
