@@ -37,15 +37,18 @@ class Case:
     run: Callable[[], Measurement]
 
 
-def time_ms(fn: Callable[[], object], *, repeat: int = 30, warmup: int = 3) -> float:
-    """Median wall time of ``fn()`` in milliseconds over ``repeat`` calls after ``warmup``."""
+def time_ms(fn: Callable[[], object], *, repeat: int = 30, warmup: int = 3,
+            clock: Callable[[], int] = time.perf_counter_ns) -> float:
+    """Median time of ``fn()`` in milliseconds over ``repeat`` calls after ``warmup``: wall time,
+    or with ``clock=time.thread_time_ns`` the calling thread's CPU time (which does not count
+    waiting for a core that other work holds)."""
     for _ in range(warmup):
         fn()
     samples = []
     for _ in range(repeat):
-        t0 = time.perf_counter_ns()
+        t0 = clock()
         fn()
-        samples.append((time.perf_counter_ns() - t0) / 1e6)
+        samples.append((clock() - t0) / 1e6)
     return statistics.median(samples)
 
 
