@@ -46,6 +46,8 @@ from typing import Literal
 
 import numpy as np
 
+from fusion import fastmath
+
 log = logging.getLogger(__name__)
 
 FILTERS = ("none", "gaussian", "guided")
@@ -210,9 +212,11 @@ def dop_aop(stokes: np.ndarray, *, s0_floor: float = 0.0) -> tuple[np.ndarray, n
     import cv2  # its SIMD magnitude is one pass where numpy's hypot is several
 
     dop = cv2.magnitude(s1, s2)
+    # min(√(S1² + S2²), S0)/S0 is min(DoP, 1) wherever S0 > 0 (elsewhere the floor masks it),
+    # and numpy's minimum against an array is SIMD where against a scalar it is not.
+    np.minimum(dop, s0, out=dop)
     with np.errstate(divide="ignore", invalid="ignore"):
         dop /= s0
-    np.minimum(dop, np.float32(1.0), out=dop)
     # NaN Stokes propagate by themselves; only the floor needs a mask (NaN S0 compares False).
     unmeasured = s0 <= s0_floor
     any_unmeasured = bool(unmeasured.any())
@@ -220,11 +224,12 @@ def dop_aop(stokes: np.ndarray, *, s0_floor: float = 0.0) -> tuple[np.ndarray, n
         np.copyto(dop, np.float32(np.nan), where=unmeasured)
     # atan2(S2, −S1) = 180° − atan2(S2, S1) (mod 360°), so AoP = 90° − ½·atan2(S2, −S1), which
     # lands in [0°, 180°] without a branch; only the rounding at exactly 180° folds back to 0°.
-    aop = np.negative(s1)
-    np.arctan2(s2, aop, out=aop)
-    aop *= np.float32(-90.0 / np.pi)
+    # The arctangent is fusion.fastmath's: numpy's float32 one is scalar without AVX-512.
+    aop = fastmath.atan2(s2, np.negative(s1), scale=-90.0 / np.pi)
     aop += np.float32(90.0)
-    np.copyto(aop, np.float32(0.0), where=aop >= 180.0)
+    folded = aop >= 180.0
+    if folded.any():  # a masked copy costs a pass even where its mask is empty: test first
+        np.copyto(aop, np.float32(0.0), where=folded)
     if any_unmeasured:
         np.copyto(aop, np.float32(np.nan), where=unmeasured)
     return dop, aop

@@ -3,12 +3,32 @@
 from __future__ import annotations
 
 import functools
+import time
+from collections.abc import Callable
 
 import numpy as np
 
 from tests.bench.run import Case, Measurement, time_ms
 
 ON_ONE_CORE = "1 core, single-threaded BLAS"
+CPU_TIME = "thread CPU time"
+
+
+def cpu_ms(fn: Callable[[], object]) -> float:
+    """Median thread CPU time of ``fn()``, ms (:func:`tests.bench.run.time_ms`)."""
+    return time_ms(fn, repeat=50, warmup=5, clock=time.thread_time_ns)
+
+
+def simd_level() -> str:
+    """The widest x86 SIMD level numpy's own loops run on here (its dispatch: X86_V4 is
+    AVX-512, where numpy's float32 arctan2 is vectorised; X86_V3 is AVX2)."""
+    from numpy._core._multiarray_umath import __cpu_features__ as found
+
+    for level, name in (("X86_V4", "AVX-512"), ("X86_V3", "AVX2"), ("X86_V2", "SSE4.2")):
+        if found.get(level):
+            return f"numpy on {name} ({level})"
+    simd = [k for k in ("ASIMD", "NEON", "VSX") if found.get(k)]
+    return f"numpy on {simd[0] if simd else 'no SIMD found'}"
 
 
 def _stokes_case() -> Measurement:
@@ -17,8 +37,22 @@ def _stokes_case() -> Measurement:
     rng = np.random.default_rng(0)
     images = rng.uniform(0, 255, (4, 576, 720)).astype(np.float32)
     angles = [0.0, 44.9, 90.1, 135.0]
-    median = time_ms(lambda: dop_aop(stokes(images, angles)), repeat=50, warmup=5)
-    return Measurement(median, "ms", f"4 x 720x576 float32, {ON_ONE_CORE}")
+    median = cpu_ms(lambda: dop_aop(stokes(images, angles)))
+    return Measurement(median, "ms",
+                       f"4 x 720x576 float32, {ON_ONE_CORE}, {CPU_TIME}, {simd_level()}")
+
+
+def _atan2_case(which: str) -> Measurement:
+    from fusion.fastmath import atan2
+
+    rng = np.random.default_rng(0)
+    y, x = rng.normal(size=(2, 576, 720)).astype(np.float32)
+    out = np.empty_like(y)
+    fn = (lambda: atan2(y, x, out=out)) if which == "fusion" else (
+        lambda: np.arctan2(y, x, out=out))
+    median = cpu_ms(fn)
+    return Measurement(median, "ms", f"720x576 float32, {ON_ONE_CORE}, {CPU_TIME}, "
+                       f"{simd_level()}")
 
 
 def _stokes_u8_case() -> Measurement:
@@ -27,8 +61,9 @@ def _stokes_u8_case() -> Measurement:
     rng = np.random.default_rng(0)
     images = rng.integers(0, 256, (4, 576, 720), dtype=np.uint8)
     angles = [0.0, 45.0, 90.0, 135.0]
-    median = time_ms(lambda: dop_aop(stokes(images, angles)), repeat=50, warmup=5)
-    return Measurement(median, "ms", f"4 x 720x576 uint8 + saturation mask, {ON_ONE_CORE}")
+    median = cpu_ms(lambda: dop_aop(stokes(images, angles)))
+    return Measurement(median, "ms",
+                       f"4 x 720x576 uint8 + saturation mask, {ON_ONE_CORE}, {CPU_TIME}")
 
 
 def _calibration_case(method: str, k_given: bool) -> Measurement:
@@ -46,6 +81,9 @@ def cases() -> list[Case]:
     out = [
         Case("stokes+dop+aop 4x720x576 float32", _stokes_case),
         Case("stokes+dop+aop 4x720x576 uint8", _stokes_u8_case),
+        Case("atan2 720x576 float32 (fusion.fastmath)", functools.partial(_atan2_case, "fusion")),
+        Case("atan2 720x576 float32 (numpy, for comparison)",
+             functools.partial(_atan2_case, "numpy")),
     ]
     for method, k_given in (("dlt", False), ("wls", False), ("pnp-lm", False), ("pnp-lm", True),
                             ("paper-polar", False)):
