@@ -30,7 +30,13 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         "saturated in any image or S0 <= --s0-floor. Writes S0.npy S1.npy S2.npy dop.npy aop.npy "
         "(float32) and pseudo-colour PNGs. No filtering and no bias correction unless asked.",
     )
-    p.add_argument("images", nargs="+", metavar="IMG", help="8/16-bit PNG or TIFF (float32 too)")
+    p.add_argument("images", nargs="*", metavar="IMG", help="8/16-bit PNG or TIFF (float32 too)")
+    p.add_argument("--mosaic", type=Path, metavar="IMG",
+                   help="instead of IMG...: one raw division-of-focal-plane image (Sony "
+                   "IMX250MZR: 90/45/135/0 deg in each 2x2 cell), demosaiced first")
+    p.add_argument("--demosaic", choices=["bilinear", "edge-aware"], default="edge-aware",
+                   help="how --mosaic is filled in: bilinear, or edge-aware (default: an "
+                   "intensity-guided ratio interpolation that keeps edges out of DoP/AoP)")
     p.add_argument("--angles", nargs="+", type=number_arg(float, lo=-360.0, hi=360.0),
                    metavar="DEG",
                    help="polarizer angle of each image, degrees (default 0 45 90 135)")
@@ -123,20 +129,36 @@ OUTPUT_FILES = ("S0.npy", "S1.npy", "S2.npy", "dop.npy", "aop.npy", "S0.png", "d
 
 
 def run(args: argparse.Namespace) -> int:
+    from app.io_images import read_gray
     from app.io_out import refuse_existing
-    from fusion.polar_recipe import analyse
+    from fusion.polar_recipe import PolarOptions, analyse, analyse_mosaic
 
-    angles = _angles(args)
+    if args.mosaic is not None and (args.images or args.angles):
+        raise UsageError("--mosaic: give one mosaic image or IMG... with --angles, not both")
+    if args.mosaic is None and not args.images:
+        raise UsageError("IMG: give the exposures (or one --mosaic image)")
+    angles = [0.0, 45.0, 90.0, 135.0] if args.mosaic is not None else _angles(args)
     out: Path = args.out
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: exists and is not a folder")
     refuse_existing("--out", [out / name for name in OUTPUT_FILES], overwrite=args.overwrite)
-    stack = _read_stack([Path(p) for p in args.images])
+    options = PolarOptions(black_level=args.black_level, saturation=args.saturation,
+                           extinction_ratio=args.extinction_ratio, s0_floor=args.s0_floor,
+                           filter=args.filter, sigma_px=args.sigma_px,
+                           radius_px=args.radius_px, noise_dn=args.noise_dn)
     try:
-        result = analyse(stack, angles, black_level=args.black_level, saturation=args.saturation,
-                         extinction_ratio=args.extinction_ratio, s0_floor=args.s0_floor,
-                         filter=args.filter, sigma_px=args.sigma_px, radius_px=args.radius_px,
-                         noise_dn=args.noise_dn)
+        if args.mosaic is not None:
+            raw = read_gray(args.mosaic)
+            try:
+                result = analyse_mosaic(raw, demosaic=args.demosaic, options=options)
+            except ValueError as exc:
+                if str(exc).startswith("raw"):
+                    raise UsageError(f"--mosaic {args.mosaic}: {exc}") from None
+                raise
+        else:
+            result = analyse(_read_stack([Path(p) for p in args.images]), angles, options)
+    except UsageError:
+        raise
     except ValueError as exc:
         raise _usage(exc) from None
     files = _write_outputs(args.out, result)
@@ -147,6 +169,7 @@ def run(args: argparse.Namespace) -> int:
         "shape": list(dop.shape),
         "angles_deg": angles,
         "filter": args.filter,
+        "demosaic": None if args.mosaic is None else args.demosaic,
         "bias_corrected": result.bias_corrected,
         "measured_fraction": result.measured_fraction,
         "dop_median": median,

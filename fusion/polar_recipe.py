@@ -5,11 +5,12 @@ correction of DoP (each step in :mod:`fusion.polarization`)."""
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from fusion import polarization
+from fusion import mosaic, polarization
+from fusion.mosaic import MethodName
 from fusion.polarization import FilterName
 
 
@@ -45,18 +46,33 @@ class PolarImage:
         return float(np.median(self.dop[measured])) if measured.any() else None
 
 
+@dataclass(frozen=True)
+class PolarOptions:
+    """How :func:`analyse` turns raw exposures into Stokes, DoP and AoP.
+
+    black_level : DN subtracted from every exposure first.
+    saturation : raw DN at or above which a pixel is unmeasurable; None: the integer type's
+        maximum, no saturation for float input.
+    extinction_ratio : polarizer T1/T2 (> 1), None for ideal.
+    s0_floor : DoP/AoP are NaN where S0 ≤ this, DN (≥ 0).
+    filter, sigma_px, radius_px : smoothing of the Stokes planes
+        (:func:`fusion.polarization.filter_stokes`).
+    noise_dn : per-exposure noise σ, DN (> 0); when given, DoP is bias-corrected with the
+        variance the filter leaves (not with the guided filter, whose variance is unknown).
+    """
+
+    black_level: float = 0.0
+    saturation: float | None = None
+    extinction_ratio: float | None = None
+    s0_floor: float = 0.0
+    filter: FilterName = "none"
+    sigma_px: float = 1.5
+    radius_px: int = 4
+    noise_dn: float | None = None
+
+
 def analyse(
-    raw: np.ndarray,
-    angles_deg: Sequence[float],
-    *,
-    black_level: float = 0.0,
-    saturation: float | None = None,
-    extinction_ratio: float | None = None,
-    s0_floor: float = 0.0,
-    filter: FilterName = "none",
-    sigma_px: float = 1.5,
-    radius_px: int = 4,
-    noise_dn: float | None = None,
+    raw: np.ndarray, angles_deg: Sequence[float], options: PolarOptions | None = None
 ) -> PolarImage:
     """Stokes, DoP and AoP of N raw exposures, as ``polarfuse polar`` computes them.
 
@@ -64,18 +80,14 @@ def analyse(
     ----------
     raw : ndarray (N, H, W), uint8, uint16 or float32, DN as the camera gave them.
     angles_deg : N polarizer angles, degrees (as reached; may repeat).
-    black_level : DN subtracted from every exposure first.
-    saturation : raw DN at or above which a pixel is unmeasurable; default the integer type's
-        maximum, none for float input.
-    extinction_ratio : polarizer T1/T2 (> 1), None for ideal.
-    s0_floor : DoP/AoP are NaN where S0 ≤ this, DN (≥ 0).
-    filter, sigma_px, radius_px : smoothing of the Stokes planes
-        (:func:`fusion.polarization.filter_stokes`).
-    noise_dn : per-exposure noise σ, DN (> 0); when given, DoP is bias-corrected with the
-        variance the filter leaves (not with the guided filter, whose variance is unknown).
+    options : :class:`PolarOptions` (default: its defaults).
 
-    Raises ``ValueError`` naming the parameter.
+    Raises ``ValueError`` naming the option.
     """
+    o = options or PolarOptions()
+    black_level, saturation, extinction_ratio = o.black_level, o.saturation, o.extinction_ratio
+    s0_floor, filter, sigma_px, radius_px, noise_dn = (o.s0_floor, o.filter, o.sigma_px,
+                                                      o.radius_px, o.noise_dn)
     stack = np.asarray(raw)
     if stack.ndim != 3:
         raise ValueError(f"raw must be (N, H, W), got shape {stack.shape}")
@@ -107,3 +119,34 @@ def analyse(
     return PolarImage(stokes=s, dop=dop, aop_deg=aop,
                       angles_deg=tuple(float(a) for a in angles_deg), filter=filter,
                       bias_corrected=noise_dn is not None)
+
+
+def analyse_mosaic(
+    raw: np.ndarray, *, demosaic: MethodName = "edge-aware", options: PolarOptions | None = None
+) -> PolarImage:
+    """:func:`analyse` of one IMX250MZR mosaic, demosaiced (:func:`fusion.mosaic.demosaic`).
+
+    Parameters
+    ----------
+    raw : ndarray (H, W), uint8, uint16 or float32 — the sensor's raw mosaic, DN.
+    demosaic : "bilinear" or "edge-aware".
+    options : as for :func:`analyse`; the saturation is judged on the raw samples (default:
+        the integer type's maximum), and every pixel a saturated sample reaches through the
+        demosaic (:func:`fusion.mosaic.footprint_px`) is unmeasurable.
+    """
+    o = options or PolarOptions()
+    r = np.asarray(raw)
+    saturation = o.saturation
+    if saturation is None and np.issubdtype(r.dtype, np.integer):
+        saturation = float(np.iinfo(r.dtype).max)
+    stack = mosaic.demosaic(r, method=demosaic)
+    if saturation is not None:
+        import cv2
+
+        hot = (r >= saturation).astype(np.uint8)
+        if hot.any():
+            reach = 2 * mosaic.footprint_px(demosaic) + 1
+            spoilt = cv2.dilate(hot, np.ones((reach, reach), np.uint8)).astype(bool)
+            # NaN passes through the Stokes solve as unmeasurable, as a saturated pixel does.
+            stack[:, spoilt] = np.nan
+    return analyse(stack, mosaic.ANGLES_DEG, replace(o, saturation=saturation))
