@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from app.common import UsageError, emit, number_arg
+from drivers.polarizer_protocol import NOMINAL_ANGLES_DEG
 
 if TYPE_CHECKING:
     import numpy as np
@@ -16,7 +17,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-NOMINAL_ANGLES_DEG = (0.0, 45.0, 90.0, 135.0)
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -131,13 +131,14 @@ OUTPUT_FILES = ("S0.npy", "S1.npy", "S2.npy", "dop.npy", "aop.npy", "S0.png", "d
 def run(args: argparse.Namespace) -> int:
     from app.io_images import read_gray
     from app.io_out import refuse_existing
+    from fusion import mosaic
     from fusion.polar_recipe import PolarOptions, analyse, analyse_mosaic
 
     if args.mosaic is not None and (args.images or args.angles):
         raise UsageError("--mosaic: give one mosaic image or IMG... with --angles, not both")
     if args.mosaic is None and not args.images:
         raise UsageError("IMG: give the exposures (or one --mosaic image)")
-    angles = [0.0, 45.0, 90.0, 135.0] if args.mosaic is not None else _angles(args)
+    angles = list(mosaic.ANGLES_DEG) if args.mosaic is not None else _angles(args)
     out: Path = args.out
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: exists and is not a folder")
