@@ -70,6 +70,7 @@ def test_imports_come_from_site_packages(installed: Path, tmp_path: Path) -> Non
     site_dir = next(installed.glob("lib/python*/site-packages"))
     assert all(p.is_relative_to(site_dir) for p in paths), paths
     assert paths[-1].is_file()  # errors.csv shipped
+    assert (site_dir / "drivers" / "wireshark" / "zvision.lua").is_file()  # and the dissector
 
 
 @pytest.mark.slow
