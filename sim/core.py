@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.errors import DriverError
+
 log = logging.getLogger(__name__)
 
 FIRMWARE_DIR = Path(__file__).resolve().parent.parent / "firmware"
@@ -37,10 +39,28 @@ _LEFTOVER_AGE_S = 600.0  # a build or private copy this old was left by a killed
 _DRAIN_CAP = 4096
 
 
+class CoreBuildError(DriverError):
+    """The simulated controller cannot start: its core did not build (make's output included)."""
+
+
 def cache_dir() -> Path:
     """The folder the core is built into: ``$XDG_CACHE_HOME/polarfuse`` (``~/.cache/polarfuse``)."""
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "polarfuse"
+
+
+def _usable(folder: Path) -> Path:
+    """``folder``, created; or, when it cannot be (a read-only home), a per-user one in /tmp."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        if os.access(folder, os.W_OK | os.X_OK):
+            return folder
+    except OSError as exc:
+        log.debug("%s: not usable (%s)", folder, exc)
+    fallback = Path(tempfile.gettempdir()) / f"polarfuse-{os.getuid()}"
+    log.warning("%s is not writable; building the firmware core in %s", folder, fallback)
+    fallback.mkdir(mode=0o700, exist_ok=True)
+    return fallback
 
 
 def source_digest(firmware_dir: Path = FIRMWARE_DIR) -> str:
@@ -84,7 +104,7 @@ def build_core(*, firmware_dir: Path = FIRMWARE_DIR, cache: Path | None = None) 
     Raises
     ------
     FileNotFoundError : the firmware folder is missing.
-    RuntimeError : the build failed, or make is missing (its output is in the message).
+    CoreBuildError : the build failed, or make is missing (its output is in the message).
     """
     if not (firmware_dir / "Makefile").is_file():
         raise FileNotFoundError(f"{firmware_dir / 'Makefile'}: no firmware to build the core from")
@@ -92,7 +112,10 @@ def build_core(*, firmware_dir: Path = FIRMWARE_DIR, cache: Path | None = None) 
     lib = folder / f"libpolarcore-{source_digest(firmware_dir)}.so"
     if lib.is_file():
         return lib
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = _usable(folder)
+    lib = folder / lib.name
+    if lib.is_file():
+        return lib
     with _locked(folder):
         _sweep_leftovers(folder)
         if lib.is_file():
@@ -103,12 +126,12 @@ def build_core(*, firmware_dir: Path = FIRMWARE_DIR, cache: Path | None = None) 
             try:
                 out = subprocess.run(cmd, capture_output=True, text=True)
             except FileNotFoundError as exc:
-                raise RuntimeError(
+                raise CoreBuildError(
                     "make not found: the simulated controller builds the firmware core with make "
                     "and a C compiler (apt-get install make gcc)") from exc
             built = Path(tmp) / "host" / "libpolarcore.so"
             if out.returncode != 0 or not built.is_file():
-                raise RuntimeError(f"{' '.join(cmd)} failed:\n{out.stdout}{out.stderr}")
+                raise CoreBuildError(f"{' '.join(cmd)} failed:\n{out.stdout}{out.stderr}")
             os.replace(built, lib)
     return lib
 
@@ -119,8 +142,7 @@ def _load_private(src: Path) -> ctypes.CDLL:
     The copy's random name keeps the dynamic loader from handing back an earlier copy, and the
     mapping keeps its inode alive, so no later file can be taken for it.
     """
-    folder = cache_dir()
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = _usable(cache_dir())
     fd, name = tempfile.mkstemp(prefix=".run-", suffix=".so", dir=folder)
     try:
         with os.fdopen(fd, "wb") as f, open(src, "rb") as s:

@@ -17,7 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from sim.core import FIRMWARE_DIR, FirmwareCore, build_core, source_digest
+from drivers.errors import DriverError
+from sim.core import FIRMWARE_DIR, CoreBuildError, FirmwareCore, build_core, source_digest
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -71,8 +72,9 @@ def test_a_failed_build_names_the_command_and_leaves_nothing(firmware: Path, tmp
     broken = firmware / "core" / "pf_ring.c"
     broken.write_text(broken.read_text() + "\nthis is not C;\n")
     cache = tmp_path / "cache"
-    with pytest.raises(RuntimeError, match=r"make -s -C .* host failed:\n.*pf_ring\.c"):
+    with pytest.raises(CoreBuildError, match=r"make -s -C .* host failed:\n.*pf_ring\.c") as err:
         build_core(firmware_dir=firmware, cache=cache)
+    assert isinstance(err.value, DriverError)  # the command line: one line, exit 3
     assert [p.name for p in cache.iterdir()] == [".lock"]
 
 
@@ -117,3 +119,12 @@ def test_two_processes_build_at_once_and_a_kill_leaves_nothing(firmware: Path, t
     assert sorted(p.name for p in cache.iterdir()) == [".lock", Path(libs.pop()).name]
     assert list(tmp.iterdir()) == []  # no /tmp/polarcore-*/libpolarcore.so after a kill -9
     assert list((tmp_path / "xdg" / "polarfuse").iterdir()) == []  # the private copies: unlinked
+
+
+@pytest.mark.slow
+def test_an_unusable_cache_falls_back_to_a_per_user_folder_in_tmp(firmware, tmp_path, monkeypatch):
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("")
+    monkeypatch.setattr("tempfile.tempdir", str(tmp_path))
+    lib = build_core(firmware_dir=firmware, cache=blocker / "polarfuse")
+    assert lib.parent == tmp_path / f"polarfuse-{os.getuid()}" and lib.is_file()

@@ -83,7 +83,8 @@ def test_sim_controller_and_identify_from_a_plain_install(installed: Path, tmp_p
     try:
         assert server.stdout is not None
         line = server.stdout.readline()
-        assert json.loads(line) == {"port": str(link)}, server.stderr.read() if server.stderr else ""
+        why = server.stderr.read() if server.stderr and not line else ""
+        assert json.loads(line) == {"port": str(link)}, why
         out = subprocess.run([cli, "polarizer", "--port", str(link), "identify", "--json"],
                              cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
     finally:
