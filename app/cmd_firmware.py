@@ -24,7 +24,7 @@ log = logging.getLogger(__name__)
 EXIT_INCOMPLETE = 4
 MAX_IMAGE_BYTES = 1 << 20  # past any CH32V203's flash: refused before reading further
 USB_BACKEND: Any = None  # pyusb's backend for the bootloader (None: libusb); a seam for tests
-_seconds = number_arg(float, lo=0)
+_seconds = number_arg(float, lo=0, hi=600)
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -110,8 +110,10 @@ class _Bar:
     def __init__(self) -> None:
         self.on = sys.stderr.isatty()
         self.phase = ""
+        self.started = False  # ERASE went out: the chip's flash is no longer what it was
 
     def __call__(self, phase: str, done: int, total: int) -> None:
+        self.started = self.started or phase in ("erase", "program")
         if not self.on:
             return
         if phase != self.phase and self.phase:
@@ -143,8 +145,11 @@ def cmd_flash(args: argparse.Namespace) -> int:
                              wait_s=args.wait, progress=bar)
     except KeyboardInterrupt:
         bar.close()
-        print("polarfuse: interrupted: the chip's flash may be partly written; enter the "
-              "bootloader again (BOOT0 high, reset) and flash again", file=sys.stderr)
+        if bar.started:
+            print("polarfuse: interrupted: the chip's flash may be partly written; enter the "
+                  "bootloader again (BOOT0 high, reset) and flash again", file=sys.stderr)
+        else:
+            print("polarfuse: interrupted before anything was written", file=sys.stderr)
         return 130
     finally:
         bar.close()
@@ -159,7 +164,13 @@ def cmd_flash(args: argparse.Namespace) -> int:
     if args.verify_only:
         emit(args, payload, text=text)
         return 0
-    ident = _wait_for_controller(args.port, args.wait)
+    try:
+        ident = _wait_for_controller(args.port, args.wait)
+    except KeyboardInterrupt:
+        emit(args, payload, text=text)
+        print("polarfuse: interrupted while waiting for the controller (the flash is written "
+              "and verified)", file=sys.stderr)
+        return 130
     payload["controller"] = ident
     if ident is None:
         emit(args, payload, text=text)

@@ -23,7 +23,8 @@ log = logging.getLogger(__name__)
 ERASE_TIMEOUT_S = 5.0
 REENUMERATE_S = 5.0  # the bootloader comes back this soon after its reset (BOOT0 still high)
 
-# progress(phase, done_bytes, total_bytes); phase is "program" or "verify"
+# progress(phase, done_bytes, total_bytes); phase is "erase" (once, before ERASE is sent),
+# "program" or "verify"
 Progress = Callable[[str, int, int], None]
 
 
@@ -236,6 +237,8 @@ def flash_image(
         sectors = 0
         if not verify_only:
             fl.key(chip)
+            if progress is not None:
+                progress("erase", 0, len(padded))
             sectors = fl.erase(len(padded))
             fl.program(padded, progress)
         fl.key(chip)

@@ -114,3 +114,32 @@ def test_device_failures_exit_3(monkeypatch, firmware_bin, tmp_path, capsys):
     monkeypatch.setattr("app.cmd_firmware.USB_BACKEND", FakeBackend(protected))
     assert main(["firmware", "flash", str(image)]) == 3
     assert "--unprotect" in capsys.readouterr().err and p.ERASE not in protected.log
+
+
+class _CtrlCChip(SimChip):
+    """The user presses Ctrl-C when the chip receives command ``at``."""
+
+    at = p.PROGRAM
+
+    def handle(self, frame: bytes) -> bytes | None:
+        if frame[0] == self.at and self.log.count(self.at) >= 10:
+            raise KeyboardInterrupt
+        return super().handle(frame)
+
+
+@pytest.mark.parametrize(("at", "says"), [
+    (p.PROGRAM, "the chip's flash may be partly written; enter the bootloader again"),
+    (p.IDENTIFY, "interrupted before anything was written"),
+])
+def test_ctrl_c_says_what_state_the_chip_is_in(at, says, monkeypatch, firmware_bin, tmp_path,
+                                               capsys):
+    chip = _CtrlCChip()
+    chip.at = at
+    if at == p.IDENTIFY:
+        chip.log.extend([p.IDENTIFY] * 10)  # interrupt the very first IDENTIFY
+    monkeypatch.setattr("app.cmd_firmware.USB_BACKEND", FakeBackend(chip))
+    image = tmp_path / "polarctl.bin"
+    image.write_bytes(firmware_bin)
+    assert main(["firmware", "flash", str(image)]) == 130
+    err = capsys.readouterr().err
+    assert says in err and "Traceback" not in err

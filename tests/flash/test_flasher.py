@@ -54,6 +54,7 @@ def test_progress_counts_every_byte_of_both_passes(firmware_bin: bytes):
     seen: list[tuple[str, int, int]] = []
     _flash(SimChip(), firmware_bin, progress=lambda *a: seen.append(a))
     total = len(p.pad(firmware_bin))
+    assert seen[0] == ("erase", 0, total)  # said before ERASE goes out
     for phase in ("program", "verify"):
         done = [d for ph, d, t in seen if ph == phase and t == total]
         assert done == sorted(done) and done[-1] == total and done[0] == p.CHUNK
