@@ -31,6 +31,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	@sh .ci/system-deps $(APT_GUI)
+	@sh .ci/system-deps tshark  # the Wireshark dissector's tests (drivers/wireshark/)
 	$(MAKE) -C firmware test
 	$(PY) -m pytest
 
