@@ -1,29 +1,40 @@
-"""``polarfuse sim serve`` and ``polarfuse sim render``: the simulated bench from the command line.
+"""``polarfuse sim serve|render``: the simulated bench from the command line.
 
-serve  runs the controller (pty), the LiDAR (UDP to a loopback port, the device's pacing) and the
-       camera (local TCP frame stream) in real time, prints one JSON line
-       ``{"polarizer": PTY, "lidar": {"host", "port"}, "camera": URL}`` and runs until interrupted
-       (or for ``--duration`` seconds).
-render writes a session folder directly, in virtual time: streams, per-angle images, the cloud,
-       truth.json and truth.npz.
+serve      runs the controller (pty), the LiDAR (UDP to a loopback port, the device's pacing, its
+           angle table on TCP) and the camera (local TCP frame stream) in real time, prints one
+           JSON line ``{"polarizer": PTY, "lidar": {"host", "port", "tcp_port"}, "camera": URL}``
+           and runs until interrupted (or for ``--duration`` seconds). Each device can be
+           unplugged and plugged back by a JSON line on stdin (``sim.serve``).
+render     writes a session folder directly, in virtual time: streams, per-angle images, the
+           cloud, truth.json and truth.npz.
+
+One ``register_*`` and one ``cmd_*`` function per verb.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import signal
 import socket
 import sys
 import threading
+from collections.abc import Callable
 from typing import Any
 
-from app.common import emit, group, number_arg
+from app.common import emit, group, number_arg, to_json
 
 log = logging.getLogger(__name__)
 
 SCENES_HELP = "glass-cart (default), glass-cart-oblique, open-room, calib-board, or a .json file"
+CONTROL_HELP = """\
+control: one JSON line per request on stdin, one JSON line per answer on stdout:
+  {"cmd": "stop", "device": "camera"}     unplug camera, lidar or polarizer
+  {"cmd": "start", "device": "camera"}    plug it back in (same port, link or URL)
+  {"cmd": "reset", "device": "polarizer"} restart the MCU (its link drops for 0.2 s)
+  {"cmd": "status"}                       the devices' states and endpoints"""
 
 
 def _scene_arg(value: str) -> str:
@@ -39,11 +50,18 @@ SEED_MAX = 2**32 - 1
 _positive_float = number_arg(float, lo=0, lo_open=True)
 _seed = number_arg(int, lo=0, hi=SEED_MAX)
 _positive_int = number_arg(int, lo=1)
+_port = number_arg(int, lo=0, hi=65535)
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     verbs = group(sub, "sim", help="the simulated bench: devices on their wires, sessions",
                   common=common)
+    register_render(verbs, common)
+    register_serve(verbs, common)
+
+
+# -- sim render ---------------------------------------------------------------------------------
+def register_render(verbs: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = verbs.add_parser("render", parents=[common], help="write a simulated session folder",
                          description="Write a simulated session folder (virtual time).")
     p.add_argument("--scene", type=_scene_arg, default="glass-cart", help=SCENES_HELP)
@@ -57,21 +75,6 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--cal", default=None, help="ML30S .cal table (default: the shared A1 table)")
     p.add_argument("--overwrite", action="store_true", help="write into an existing session")
     p.set_defaults(func=cmd_render)
-
-    s = verbs.add_parser("serve", parents=[common], help="run the devices on their wires",
-                         description="Run the simulated devices in real time on their wires.")
-    s.add_argument("--scene", type=_scene_arg, default="glass-cart", help=SCENES_HELP)
-    s.add_argument("--seed", type=_seed, default=0, help="seed of the scene and every device")
-    s.add_argument("--lux", type=_positive_float, default=None, help="scene illuminance, lx")
-    s.add_argument("--lidar-port", type=int, default=0,
-                   help="UDP port on 127.0.0.1 the LiDAR sends to (default: a free one)")
-    s.add_argument("--camera-port", type=int, default=0,
-                   help="TCP port of the camera frame stream (default: a free one)")
-    s.add_argument("--link", default=None, help="stable symlink for the controller's pty")
-    s.add_argument("--duration", type=_positive_float, default=None,
-                   help="stop after this many seconds (default: run until interrupted)")
-    s.add_argument("--cal", default=None, help="ML30S .cal table (default: the shared A1 table)")
-    s.set_defaults(func=cmd_serve)
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -89,37 +92,91 @@ def cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- sim serve ----------------------------------------------------------------------------------
+def register_serve(verbs: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    s = verbs.add_parser("serve", parents=[common], help="run the devices on their wires",
+                         description="Run the simulated devices in real time on their wires.",
+                         epilog=CONTROL_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    s.add_argument("--scene", type=_scene_arg, default="glass-cart", help=SCENES_HELP)
+    s.add_argument("--seed", type=_seed, default=0, help="seed of the scene and every device")
+    s.add_argument("--lux", type=_positive_float, default=None, help="scene illuminance, lx")
+    s.add_argument("--lidar-port", type=_port, default=0,
+                   help="UDP port on 127.0.0.1 the LiDAR sends to (default: a free one)")
+    s.add_argument("--camera-port", type=_port, default=0,
+                   help="TCP port of the camera frame stream (default: a free one)")
+    s.add_argument("--cal-port", type=_port, default=3000,
+                   help="TCP port on 127.0.0.1 serving the LiDAR's angle table, as the device's "
+                   "control port does (default 3000; 0: a free one)")
+    s.add_argument("--link", default=None, help="stable symlink for the controller's pty")
+    s.add_argument("--duration", type=_positive_float, default=None,
+                   help="stop after this many seconds (default: run until interrupted)")
+    s.add_argument("--cal", default=None, help="ML30S .cal table (default: the shared A1 table)")
+    s.set_defaults(func=cmd_serve)
+
+
 def _free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 
 
+def _stop_on_signals() -> threading.Event:
+    """An event SIGTERM and SIGINT set (when called from the main thread)."""
+    stop = threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda _s, _f: stop.set())
+    return stop
+
+
+def _write_line(payload: dict[str, Any], lock: threading.Lock) -> None:
+    with lock:
+        sys.stdout.write(to_json(payload, indent=None) + "\n")
+        sys.stdout.flush()
+
+
+def _serve_control(handle: Callable[[dict[str, Any]], dict[str, Any]],
+                   lock: threading.Lock) -> None:
+    """Answer JSON-line requests from stdin until it ends (a daemon thread's body)."""
+    try:
+        for line in sys.stdin:
+            if not line.strip():
+                continue
+            try:
+                request = json.loads(line)
+            except json.JSONDecodeError as exc:
+                _write_line({"ok": False, "error": f"control line: not JSON ({exc.msg})"}, lock)
+                continue
+            _write_line(handle(request), lock)
+    except (OSError, ValueError) as exc:
+        log.debug("control channel closed: %s", exc)
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
+    from sim.wires import check_wires
+
+    check_wires(camera_port=args.camera_port, cal_port=args.cal_port, pty_link=args.link)
     from sim.bench import Devices
     from sim.serve import Bench
 
-    if not 0 <= args.lidar_port <= 65535:
-        raise ValueError(f"--lidar-port: {args.lidar_port} is not a port number")
     dev = Devices.build(args.scene, seed=args.seed, lux=args.lux, cal=args.cal)
     port = args.lidar_port or _free_udp_port()
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: Any) -> None:
-        stop.set()
-
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, on_signal)
-        signal.signal(signal.SIGINT, on_signal)
+    stop = _stop_on_signals()
+    # Run in the background of a terminal, reading stdin would stop the whole process (SIGTTIN);
+    # ignored, the read fails instead and only the control channel ends.
+    with contextlib.suppress(ValueError):  # settable from the main thread only
+        signal.signal(signal.SIGTTIN, signal.SIG_IGN)
+    out_lock = threading.Lock()
     with Bench(dev, lidar_dest=("127.0.0.1", port), camera_port=args.camera_port,
-               pty_link=args.link) as bench:
-        line = bench.start()
+               pty_link=args.link, cal_port=args.cal_port, cal=args.cal) as bench:
         # The app reads this one line to connect, whatever --json says.
-        sys.stdout.write(json.dumps(line) + "\n")
-        sys.stdout.flush()
+        _write_line(bench.start(), out_lock)
+        threading.Thread(target=_serve_control, args=(bench.control, out_lock),
+                         name="sim control", daemon=True).start()
         stop.wait(args.duration)
         stats = bench.stats()
     log.info("sim serve stopped: %s", stats)
     if args.json:
-        sys.stdout.write(json.dumps({"stopped": stats}) + "\n")
+        _write_line({"stopped": stats}, out_lock)
     return 0
+

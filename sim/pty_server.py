@@ -9,11 +9,17 @@ the current pty, the way ``/dev/serial/by-id/…`` points at ``/dev/ttyACM0``:
   PROTOCOL.md §6). ``replug()``, or the ``replug_after_s`` given to ``unplug``, makes a new pty
   and points the symlink at it.
 - ``reset()`` restarts the MCU; as on USB, the device re-enumerates, so the link drops too.
+
+A link is served by one process at a time: the server holds an ``flock`` on ``LINK.lock`` from
+construction to ``stop()`` (the kernel lets go of it when the process dies, even by ``kill -9``),
+and a second server for the same link raises ``sim.wires.Busy`` without touching the link.
 """
 
 from __future__ import annotations
 
+import contextlib
 import errno
+import fcntl
 import logging
 import os
 import select
@@ -22,6 +28,8 @@ import time
 import tty
 from pathlib import Path
 from typing import TYPE_CHECKING
+
+from sim.wires import Busy
 
 if TYPE_CHECKING:
     from sim.controller import VirtualController
@@ -36,7 +44,8 @@ class PtyController:
     ----------
     controller : the simulated MCU and shaft; its bench clock is driven from here.
     link : a symlink kept pointing at the current pty; None: the pty's own name is the port.
-        ``ValueError`` when it names something other than a symlink, or a missing folder.
+        ``ValueError`` when it names something other than a symlink, or a missing folder;
+        ``sim.wires.Busy`` when another live server holds it.
     tick_s : longest the server sleeps between bench-clock updates, seconds.
 
     The serving thread drives ``controller``; hold ``lock`` to read it from another thread
@@ -56,9 +65,9 @@ class PtyController:
                 raise ValueError(f"{self.link}: exists and is not a symlink; not replacing it")
             if not self.link.parent.is_dir():
                 raise ValueError(f"{self.link}: no such directory {self.link.parent}")
+        self._lock_fd = self._claim(self.link) if self.link is not None else None
         self.tick_s = tick_s
         self.lock = threading.Lock()
-        self._lock = self.lock  # the name the bench (sim.bench) already holds it by
         self._master: int | None = None
         self._slave: int | None = None
         self._tty_name = ""
@@ -66,6 +75,39 @@ class PtyController:
         self._thread: threading.Thread | None = None
         self._running = False
         self.unplugs = 0
+
+    @staticmethod
+    def _claim(link: Path) -> int:
+        """Hold ``LINK.lock`` for this process; ``Busy`` naming the holder if another has it."""
+        lock_path = link.with_name(link.name + ".lock")
+        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 32).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise Busy(f"{link}: already served by another live process (pid {holder}); "
+                       "stop it first or give another --link") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        return fd
+
+    @classmethod
+    def check_link(cls, link: str | Path) -> None:
+        """``Busy`` now if another live server holds ``link`` (before a slow start-up)."""
+        fd = cls._claim(Path(link))
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+
+    def _release(self) -> None:
+        if self._lock_fd is None or self.link is None:
+            return
+        # Unlinked while still held: a server that opens the name after this makes a new file.
+        with contextlib.suppress(OSError):
+            self.link.with_name(self.link.name + ".lock").unlink()
+        fcntl.flock(self._lock_fd, fcntl.LOCK_UN)  # a forked child may share the descriptor
+        os.close(self._lock_fd)
+        self._lock_fd = None
 
     @property
     def path(self) -> str:
@@ -88,12 +130,13 @@ class PtyController:
         return self.path
 
     def stop(self) -> None:
-        """Stop serving, close the pty and remove the symlink."""
+        """Stop serving, close the pty, remove the symlink and let go of the link."""
         self._running = False
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
         self._unplug_now()
+        self._release()
 
     def unplug(self, *, replug_after_s: float | None = 0.2) -> None:
         """Pull the cable: the pty closes now; a new one appears after ``replug_after_s``

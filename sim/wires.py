@@ -8,8 +8,11 @@ apart, 100 ms per frame, ``ml30s.md`` §9), from a socket bound on loopback.
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import logging
+import os
 import queue
 import socket
 import struct
@@ -19,9 +22,27 @@ from collections.abc import Callable
 
 import numpy as np
 
+from drivers.errors import DriverError
 from drivers.types import Frame
 
 log = logging.getLogger(__name__)
+
+
+class Busy(DriverError):
+    """Raised when a wire the bench would serve on is held by another process: a TCP or UDP port
+    in use, a pty link another live server holds. The command line exits 3 with the message."""
+
+
+def listen_tcp(host: str, port: int, *, what: str) -> socket.socket:
+    """A listening TCP socket on ``host:port`` (0: a free port); ``Busy`` naming ``what`` and the
+    port when another process has it."""
+    try:
+        return socket.create_server((host, port))
+    except OSError as exc:
+        if exc.errno in (errno.EADDRINUSE, errno.EACCES):
+            raise Busy(f"{what} {host}:{port}: {os.strerror(exc.errno)} (another process has it; "
+                       f"give another port, or 0 for a free one)") from exc
+        raise
 
 _FRAME_HEADER = struct.Struct(">4sBBHHIqI")
 
@@ -33,6 +54,19 @@ def encode_frame_record(frame: Frame) -> bytes:
     meta = json.dumps(frame.meta, allow_nan=False).encode()
     head = _FRAME_HEADER.pack(b"PFFR", 1, 0, w, h, frame.seq & 0xFFFFFFFF, frame.t_ns, len(meta))
     return head + meta + img.tobytes()
+
+
+def check_wires(*, camera_port: int = 0, cal_port: int | None = None,
+                pty_link: str | None = None) -> None:
+    """``Busy`` at once for a port or link another process holds, before a bench renders its
+    scene (the bench finds the same when it binds, seconds later)."""
+    from sim.pty_server import PtyController  # it builds on this module
+
+    for port, what in ((camera_port, "camera port"), (cal_port, "LiDAR table port")):
+        if port:
+            listen_tcp("127.0.0.1", port, what=what).close()
+    if pty_link is not None:
+        PtyController.check_link(pty_link)
 
 
 class FrameServer:
@@ -49,6 +83,7 @@ class FrameServer:
         self.url = f"tcp://{self.host}:{self.port}"
         self._backlog = backlog
         self._clients: list[queue.Queue[bytes | None]] = []
+        self._conns: list[socket.socket] = []
         self._lock = threading.Lock()
         self._running = True
         self.dropped = 0
@@ -64,9 +99,13 @@ class FrameServer:
                 continue
             except OSError:
                 break
+            if not self._running:
+                conn.close()
+                break
             q: queue.Queue[bytes | None] = queue.Queue(self._backlog)
             with self._lock:
                 self._clients.append(q)
+                self._conns.append(conn)
             threading.Thread(target=self._send_loop, args=(conn, q), daemon=True,
                              name="frame client").start()
 
@@ -83,6 +122,8 @@ class FrameServer:
             with self._lock:
                 if q in self._clients:
                     self._clients.remove(q)
+                if conn in self._conns:
+                    self._conns.remove(conn)
             conn.close()
 
     @property
@@ -107,15 +148,26 @@ class FrameServer:
                         pass
 
     def close(self) -> None:
+        """Stop serving at once, as a pulled cable does: frames not yet sent are dropped and
+        every client's connection is shut (its next read past what it holds fails)."""
         self._running = False
         with self._lock:
-            for q in self._clients:
-                try:
-                    q.put_nowait(None)
-                except queue.Full:
+            clients = list(self._clients)
+            conns = list(self._conns)
+        for q in clients:
+            with contextlib.suppress(queue.Empty):
+                while True:
                     q.get_nowait()
-                    q.put_nowait(None)
+            with contextlib.suppress(queue.Full):
+                q.put_nowait(None)
+        for conn in conns:
+            with contextlib.suppress(OSError):
+                conn.shutdown(socket.SHUT_RDWR)  # wakes a sender blocked on a slow client
+        with contextlib.suppress(OSError):
+            # Stops listening now (a close alone waits for the accept in progress to time out).
+            self._srv.shutdown(socket.SHUT_RDWR)
         self._srv.close()
+        self._accept.join(timeout=1.0)
 
 
 class UdpPacer:
@@ -134,8 +186,12 @@ class UdpPacer:
         self.late = 0
 
     def send_at(self, packets: np.ndarray, t_s: np.ndarray, now: Callable[[], float],
-                *, late_s: float = 0.005) -> None:
+                *, late_s: float = 0.005, keep_going: Callable[[], bool] | None = None) -> None:
+        """Send ``packets`` at times ``t_s``; stop early once ``keep_going()`` is False (the
+        device was unplugged mid-frame)."""
         for pkt, t in zip(packets, t_s, strict=True):
+            if keep_going is not None and not keep_going():
+                return
             wait = float(t) - now()
             if wait > 0:
                 time.sleep(wait)

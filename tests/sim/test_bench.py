@@ -236,14 +236,14 @@ def test_served_lidar_frames_decode_live_and_complete(shared_data):
 
 def test_sim_serve_command_prints_its_connection_line():
     proc = subprocess.run(
-        [sys.executable, "-m", "app.cli", "sim", "serve", "--duration", "1.5"],
+        [sys.executable, "-m", "app.cli", "sim", "serve", "--duration", "1.5", "--cal-port", "0"],
         cwd=REPO, capture_output=True, text=True, timeout=60,
     )
     assert proc.returncode == 0, proc.stderr
     line = json.loads(proc.stdout.splitlines()[0])
     assert set(line) == {"polarizer", "lidar", "camera"}
     assert line["camera"].startswith("tcp://127.0.0.1:")
-    assert set(line["lidar"]) == {"host", "port"}
+    assert set(line["lidar"]) == {"host", "port", "tcp_port"}
 
 
 def test_sim_never_imports_fusion_or_app():
