@@ -1,6 +1,6 @@
-"""``polarfuse polarizer identify|home|status|move DEG`` and ``polarfuse sim controller``.
+"""``polarfuse polarizer identify|home|status|move DEG``.
 
-Thin over ``drivers.polarizer`` and ``sim.controller``. Without ``--port`` the controller is found
+Thin over ``drivers.polarizer``. Without ``--port`` the controller is found
 by its USB VID:PID (``firmware/PROTOCOL.md`` §6). When no device answers, the dispatcher turns the
 driver's error into exit code 3 with one line.
 """
@@ -9,12 +9,9 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
-import sys
-import threading
 from typing import Any
 
-from app.common import emit, group, number_arg, to_json
+from app.common import emit, group, number_arg
 
 log = logging.getLogger(__name__)
 
@@ -43,22 +40,6 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p = verbs.add_parser("move", help="move to an absolute angle and wait", parents=parents)
     p.add_argument("deg", type=_angle, metavar="DEG", help="target angle, degrees in [0, 360)")
     p.set_defaults(func=_move)
-
-    sim_verbs = group(sub, "sim", help="the simulated bench", common=common)
-    p = sim_verbs.add_parser(
-        "controller", help="serve a simulated polarizer controller on a pty", parents=[common]
-    )
-    p.add_argument("--zero-offset", type=float, default=0.0, metavar="DEG",
-                   help="film axis relative to the home index, degrees (default 0)")
-    p.add_argument("--handedness", type=int, choices=[1, -1], default=1,
-                   help="which way the film turns for a positive step (default +1)")
-    p.add_argument("--link", default=None, metavar="PATH",
-                   help="a stable symlink to the pty, surviving unplug and reset")
-    p.add_argument("--seed", type=int, default=0, help="chip UID and rest position (default 0)")
-    p.add_argument("--rest-deg", type=float, default=None, metavar="DEG",
-                   help="where the shaft rests at power-on, degrees from the index "
-                   "(default: drawn from --seed)")
-    p.set_defaults(func=_serve)
 
 
 def _open(args: argparse.Namespace) -> Any:
@@ -96,46 +77,3 @@ def _move(args: argparse.Namespace) -> int:
     emit(args, payload, f"reached {result.reached_deg:.3f} deg in {result.elapsed_s:.3f} s")
     return 0
 
-
-def _serve(args: argparse.Namespace) -> int:
-    """Serve until SIGTERM or SIGINT; SIGUSR1 unplugs (0.2 s), SIGUSR2 resets the MCU."""
-    from sim.controller import PtyController, VirtualController
-    from sim.shaft import DEG_PER_USTEP
-
-    rest = None if args.rest_deg is None else round(args.rest_deg / DEG_PER_USTEP)
-    vc = VirtualController(
-        zero_offset_deg=args.zero_offset, handedness=args.handedness, seed=args.seed,
-        rest_usteps=rest,
-    )
-    server = PtyController(vc, args.link)
-    done = threading.Event()
-    actions = {
-        signal.SIGTERM: done.set,
-        signal.SIGINT: done.set,
-        signal.SIGUSR1: server.unplug,
-        signal.SIGUSR2: server.reset,
-    }
-    pending: list[signal.Signals] = []
-
-    def on_signal(signum: int, _frame: object) -> None:
-        pending.append(signal.Signals(signum))
-        done.set()
-
-    for sig in actions:
-        signal.signal(sig, on_signal)
-    path = server.start()
-    # The contract is one JSON line whatever --json says: scripts read the port from it.
-    sys.stdout.write(to_json({"port": path}, indent=None) + "\n")
-    sys.stdout.flush()
-    try:
-        while True:
-            done.wait()
-            done.clear()
-            while pending:
-                sig = pending.pop(0)
-                if sig in (signal.SIGTERM, signal.SIGINT):
-                    return 0
-                actions[sig]()
-    finally:
-        server.stop()
-        vc.close()

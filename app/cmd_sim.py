@@ -1,10 +1,11 @@
-"""``polarfuse sim serve|render``: the simulated bench from the command line.
+"""``polarfuse sim serve|controller|render``: the simulated bench from the command line.
 
 serve      runs the controller (pty), the LiDAR (UDP to a loopback port, the device's pacing, its
            angle table on TCP) and the camera (local TCP frame stream) in real time, prints one
            JSON line ``{"polarizer": PTY, "lidar": {"host", "port", "tcp_port"}, "camera": URL}``
            and runs until interrupted (or for ``--duration`` seconds). Each device can be
            unplugged and plugged back by a JSON line on stdin (``sim.serve``).
+controller serves the simulated polarizer controller alone on a pty.
 render     writes a session folder directly, in virtual time: streams, per-angle images, the
            cloud, truth.json and truth.npz.
 
@@ -58,6 +59,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                   common=common)
     register_render(verbs, common)
     register_serve(verbs, common)
+    register_controller(verbs, common)
 
 
 # -- sim render ---------------------------------------------------------------------------------
@@ -179,4 +181,67 @@ def cmd_serve(args: argparse.Namespace) -> int:
     if args.json:
         _write_line({"stopped": stats}, out_lock)
     return 0
+
+
+# -- sim controller -----------------------------------------------------------------------------
+def register_controller(verbs: argparse._SubParsersAction,
+                        common: argparse.ArgumentParser) -> None:
+    p = verbs.add_parser(
+        "controller", help="serve a simulated polarizer controller on a pty", parents=[common],
+        description="Serve the simulated polarizer controller alone on a pty. SIGUSR1 unplugs "
+        "it for 0.2 s, SIGUSR2 resets the MCU; SIGTERM or SIGINT stops it.")
+    p.add_argument("--zero-offset", type=float, default=0.0, metavar="DEG",
+                   help="film axis relative to the home index, degrees (default 0)")
+    p.add_argument("--handedness", type=int, choices=[1, -1], default=1,
+                   help="which way the film turns for a positive step (default +1)")
+    p.add_argument("--link", default=None, metavar="PATH",
+                   help="a stable symlink to the pty, surviving unplug and reset")
+    p.add_argument("--seed", type=int, default=0, help="chip UID and rest position (default 0)")
+    p.add_argument("--rest-deg", type=float, default=None, metavar="DEG",
+                   help="where the shaft rests at power-on, degrees from the index "
+                   "(default: drawn from --seed)")
+    p.set_defaults(func=cmd_controller)
+
+
+def cmd_controller(args: argparse.Namespace) -> int:
+    """Serve until SIGTERM or SIGINT; SIGUSR1 unplugs (0.2 s), SIGUSR2 resets the MCU."""
+    from sim.controller import PtyController, VirtualController
+    from sim.shaft import DEG_PER_USTEP
+
+    rest = None if args.rest_deg is None else round(args.rest_deg / DEG_PER_USTEP)
+    vc = VirtualController(
+        zero_offset_deg=args.zero_offset, handedness=args.handedness, seed=args.seed,
+        rest_usteps=rest,
+    )
+    server = PtyController(vc, args.link)
+    done = threading.Event()
+    actions = {
+        signal.SIGTERM: done.set,
+        signal.SIGINT: done.set,
+        signal.SIGUSR1: server.unplug,
+        signal.SIGUSR2: server.reset,
+    }
+    pending: list[signal.Signals] = []
+
+    def on_signal(signum: int, _frame: object) -> None:
+        pending.append(signal.Signals(signum))
+        done.set()
+
+    for sig in actions:
+        signal.signal(sig, on_signal)
+    try:
+        path = server.start()
+        # The contract is one JSON line whatever --json says: scripts read the port from it.
+        sys.stdout.write(to_json({"port": path}, indent=None) + "\n")
+        sys.stdout.flush()
+        while True:
+            done.wait()
+            done.clear()
+            while pending:
+                sig = pending.pop(0)
+                if sig in (signal.SIGTERM, signal.SIGINT):
+                    return 0
+                actions[sig]()
+    finally:
+        server.stop()
 
