@@ -25,7 +25,7 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from app.common import emit, group, number_arg, to_json
+from app.common import group, number_arg, to_json
 
 log = logging.getLogger(__name__)
 
@@ -80,18 +80,9 @@ def register_render(verbs: argparse._SubParsersAction, common: argparse.Argument
 
 
 def cmd_render(args: argparse.Namespace) -> int:
-    from sim.bench import render_session
+    from app.simrender import cmd_render as render
 
-    summary = render_session(
-        args.out, scene=args.scene, seed=args.seed, lux=args.lux,
-        frames_per_angle=args.frames_per_angle, pose=args.pose, cal=args.cal,
-        overwrite=args.overwrite,
-    )
-    emit(args, summary, text=(
-        f"{summary['session']}: {summary['scene']} at {summary['lux']:g} lx, "
-        f"{summary['camera_frames']} camera frames, {summary['lidar_frames']} LiDAR frames, "
-        f"{summary['wall_s']:.1f} s"))
-    return 0
+    return render(args)
 
 
 # -- sim serve ----------------------------------------------------------------------------------
@@ -205,8 +196,8 @@ def register_controller(verbs: argparse._SubParsersAction,
 
 def cmd_controller(args: argparse.Namespace) -> int:
     """Serve until SIGTERM or SIGINT; SIGUSR1 unplugs (0.2 s), SIGUSR2 resets the MCU."""
+    from drivers.polarizer_protocol import DEG_PER_USTEP
     from sim.controller import PtyController, VirtualController
-    from sim.shaft import DEG_PER_USTEP
 
     rest = None if args.rest_deg is None else round(args.rest_deg / DEG_PER_USTEP)
     vc = VirtualController(
@@ -244,4 +235,5 @@ def cmd_controller(args: argparse.Namespace) -> int:
                 actions[sig]()
     finally:
         server.stop()
+        vc.close()
 
