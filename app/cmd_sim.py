@@ -97,9 +97,10 @@ def register_serve(verbs: argparse._SubParsersAction, common: argparse.ArgumentP
                    help="UDP port on 127.0.0.1 the LiDAR sends to (default: a free one)")
     s.add_argument("--camera-port", type=_port, default=0,
                    help="TCP port of the camera frame stream (default: a free one)")
-    s.add_argument("--cal-port", type=_port, default=3000,
-                   help="TCP port on 127.0.0.1 serving the LiDAR's angle table, as the device's "
-                   "control port does (default 3000; 0: a free one)")
+    s.add_argument("--cal-port", type=_port, default=0,
+                   help="TCP port on 127.0.0.1 serving the LiDAR's angle table as the device's "
+                   "control port does; 3000 is the device's (default: a free one, printed as "
+                   "lidar.tcp_port, so benches side by side never collide)")
     s.add_argument("--link", default=None, help="stable symlink for the controller's pty")
     s.add_argument("--duration", type=_positive_float, default=None,
                    help="stop after this many seconds (default: run until interrupted)")

@@ -191,12 +191,14 @@ def test_serve_puts_the_devices_on_their_wires(shared_data):
                 pol.close()
             assert reached == pytest.approx(45.0, abs=0.05)
             # The camera integrates the shaft's true angle: θ0 + 45° once the move is done.
-            # Frames still queued from before the move are skipped by their host time.
+            # Frames still queued from before the move are skipped by their host time, for as
+            # long as a loaded machine takes to deliver a newer one.
             t_done = time.time_ns() + 100_000_000
-            for _ in range(60):
+            deadline = time.monotonic() + 20.0
+            f = cam.read()
+            while f.t_ns <= t_done and time.monotonic() < deadline:
                 f = cam.read()
-                if f.t_ns > t_done:
-                    break
+            assert f.t_ns > t_done, "no frame exposed after the move within 20 s"
             assert not f.meta["moving"]
             want = dev.zero_offset_deg + 45.0
             assert f.meta["angle_start_deg"] % 360 == pytest.approx(want % 360, abs=0.2)
