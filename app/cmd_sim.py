@@ -1,4 +1,4 @@
-"""``polarfuse sim serve|controller|render``: the simulated bench from the command line.
+"""``polarfuse sim serve|controller|render|replay``: the simulated bench from the command line.
 
 serve      runs the controller (pty), the LiDAR (UDP to a loopback port, the device's pacing, its
            angle table on TCP) and the camera (local TCP frame stream) in real time, prints one
@@ -8,6 +8,7 @@ serve      runs the controller (pty), the LiDAR (UDP to a loopback port, the dev
 controller serves the simulated polarizer controller alone on a pty.
 render     writes a session folder directly, in virtual time: streams, per-angle images, the
            cloud, truth.json and truth.npz.
+replay     puts a recorded session's streams back on their wires, as serve does (``sim.replay``).
 
 One ``register_*`` and one ``cmd_*`` function per verb.
 """
@@ -60,6 +61,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     register_render(verbs, common)
     register_serve(verbs, common)
     register_controller(verbs, common)
+    register_replay(verbs, common)
 
 
 # -- sim render ---------------------------------------------------------------------------------
@@ -238,3 +240,43 @@ def cmd_controller(args: argparse.Namespace) -> int:
         server.stop()
         vc.close()
 
+
+# -- sim replay ---------------------------------------------------------------------------------
+def register_replay(verbs: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    p = verbs.add_parser(
+        "replay", parents=[common], help="serve a recorded session's streams on their wires",
+        description="Put a recorded session back on its wires as `sim serve` does: the pcap "
+        "to UDP with its pacing, the camera frames on the frame stream, the polarizer on a pty "
+        "answering from the recorded byte log. Prints the same connection line as serve, runs "
+        "until the recording ends (or is interrupted).")
+    p.add_argument("session", metavar="SESSION", help="the session folder to replay")
+    p.add_argument("--speed", type=_positive_float, default=1.0,
+                   help="playback speed, × real time (default 1)")
+    p.add_argument("--lidar-port", type=_port, default=0,
+                   help="UDP port on 127.0.0.1 the packets go to (default: a free one)")
+    p.add_argument("--camera-port", type=_port, default=0,
+                   help="TCP port of the camera frame stream (default: a free one)")
+    p.add_argument("--link", default=None, help="stable symlink for the polarizer's pty")
+    p.add_argument("--start-delay", type=number_arg(float, lo=0), default=1.0, metavar="S",
+                   help="seconds between the connection line and the recording's first event, "
+                   "for clients to connect (default 1)")
+    p.set_defaults(func=cmd_replay)
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from sim.replay import Replay
+
+    stop = _stop_on_signals()
+    port = args.lidar_port or _free_udp_port()
+    out_lock = threading.Lock()
+    with Replay(args.session, speed=args.speed, lidar_dest=("127.0.0.1", port),
+                camera_port=args.camera_port, pty_link=args.link,
+                start_delay_s=args.start_delay) as rep:
+        _write_line(rep.start(), out_lock)
+        while not stop.wait(0.1) and not rep.wait(0):
+            pass
+        stats = rep.stats()
+    log.info("sim replay stopped: %s", stats)
+    if args.json:
+        _write_line({"stopped": stats}, out_lock)
+    return 0

@@ -27,12 +27,26 @@ import threading
 import time
 import tty
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 from sim.wires import Busy
 
-if TYPE_CHECKING:
-    from sim.controller import VirtualController
+
+class SerialDevice(Protocol):
+    """What the server drives: ``sim.controller.VirtualController``, or a replayed device."""
+
+    @property
+    def now_s(self) -> float: ...
+
+    def advance(self, t_s: float) -> None: ...
+
+    def write(self, data: bytes) -> None: ...
+
+    def read(self) -> bytes: ...
+
+    def reset(self) -> None: ...
+
+    def true_angle_deg(self, t_s: float) -> float: ...
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +67,7 @@ class PtyController:
     """
 
     def __init__(
-        self, controller: VirtualController, link: str | Path | None = None, *,
+        self, controller: SerialDevice, link: str | Path | None = None, *,
         tick_s: float = 1e-3,
     ) -> None:
         self.controller = controller
