@@ -1,9 +1,12 @@
 """Figures of the simulated bench: ``sim serve`` at real rate, and ``sim render`` wall time.
 
 ``sim serve`` runs as its own process (``python -m app.cli sim serve``) allowed both cores, as it
-runs beside the app; this process listens on its wires like the app would and counts what
-arrives: LiDAR frames per second (datagrams / 160), camera frames per second, and the serve
-process's CPU time over its wall time (1.0 = one core busy).
+runs beside the app, for 60 s (``POLARFUSE_BENCH_SIM_S`` for a shorter run; the table's figure is
+the 60 s one); this process listens on its wires like the app would and counts what arrives:
+LiDAR frames per second (datagrams / 160), camera frames per second, and the serve process's CPU
+time over its wall time (1.0 = one core busy). The camera process reports its own frame times
+(wall and CPU per rendered frame) in the line ``sim serve --json`` prints when it stops. One
+frame's render on one pinned core, in this process, is the figure without the serve's threads.
 """
 
 from __future__ import annotations
@@ -19,10 +22,10 @@ import threading
 import time
 from pathlib import Path
 
-from tests.bench.run import Case, Measurement
+from tests.bench.run import Case, Measurement, time_ms
 
 REPO = Path(__file__).resolve().parents[2]
-SERVE_S = 8.0
+SERVE_S = float(os.environ.get("POLARFUSE_BENCH_SIM_S", "60"))
 WARM_S = 2.0  # scene rendering and start-up, not counted
 
 
@@ -41,8 +44,8 @@ def _serve_figures() -> dict[str, float]:
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     proc = subprocess.Popen(
         [sys.executable, "-m", "app.cli", "sim", "serve", "--lidar-port", str(port),
-         "--duration", str(SERVE_S)],
-        cwd=REPO, stdout=subprocess.PIPE, text=True, preexec_fn=unpin,
+         "--duration", str(SERVE_S), "--cal-port", "0", "--json"],
+        cwd=REPO, stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True, preexec_fn=unpin,
     )
     assert proc.stdout is not None
     t_start = time.monotonic()
@@ -73,8 +76,10 @@ def _serve_figures() -> dict[str, float]:
     threads = [threading.Thread(target=f, daemon=True) for f in (lidar, camera)]
     for t in threads:
         t.start()
+    rest = proc.stdout.read()  # the stop line, once the bench has stopped
     proc.wait(timeout=SERVE_S + 60)
     wall = time.monotonic() - t_start
+    stopped = json.loads(rest.strip().splitlines()[-1])["stopped"]
     stop.set()
     for t in threads:
         t.join(timeout=2)
@@ -93,7 +98,32 @@ def _serve_figures() -> dict[str, float]:
         return statistics.median(counts) if counts else 0.0
 
     return {"lidar_fps": rate(packets, 160.0), "camera_fps": rate(frames, 1.0),
-            "cpu_share": cpu / wall}
+            "cpu_share": cpu / wall, "render_ms": stopped.get("render_ms_mean", float("nan")),
+            "render_p95_ms": stopped.get("render_ms_p95", float("nan")),
+            "render_cpu_ms": stopped.get("render_cpu_ms_mean", float("nan")),
+            "camera_delivered": len(frames) / max(1.0, stopped.get("camera_frames", 0))}
+
+
+_frame: dict[str, float] = {}
+
+
+def _frame_ms(key: str) -> float:
+    """One frame's ``frame_dn`` on glass-cart: median wall ms, and median CPU ms (the figure a
+    machine shared with other work still gives)."""
+    if not _frame:
+        from sim.bench import Devices
+        from sim.camera import field_angles
+
+        cam = Devices.build("glass-cart", seed=0).camera
+        fields = [field_angles(lambda _t: 10.0, 0.0), field_angles(lambda _t: 10.0, 0.02)]
+        _frame["wall"] = time_ms(lambda: cam.frame_dn(fields), repeat=60)
+        cpu = []
+        for _ in range(60):
+            c0 = time.process_time_ns()
+            cam.frame_dn(fields)
+            cpu.append((time.process_time_ns() - c0) / 1e6)
+        _frame["cpu"] = statistics.median(cpu)
+    return _frame[key]
 
 
 _cache: dict[str, float] = {}
@@ -117,8 +147,21 @@ def _render_s() -> float:
 
 
 def cases() -> list[Case]:
-    on2 = "sim serve process on 2 cores, 720x576 at 25 Hz + 51,200 slots at 10 Hz"
+    on2 = (f"sim serve process on 2 cores, {SERVE_S:g} s, 720x576 at 25 Hz + 51,200 slots "
+           "at 10 Hz")
     return [
+        Case("sim camera: one frame (wall)", lambda: Measurement(
+            _frame_ms("wall"), "ms", "1 core (pinned), glass-cart 1e-3 lx")),
+        Case("sim camera: one frame (CPU)", lambda: Measurement(
+            _frame_ms("cpu"), "ms", "1 core (pinned), glass-cart 1e-3 lx")),
+        Case("sim serve: camera frame time (wall, mean)",
+             lambda: Measurement(_figure("render_ms"), "ms", on2)),
+        Case("sim serve: camera frame time (wall, p95)",
+             lambda: Measurement(_figure("render_p95_ms"), "ms", on2)),
+        Case("sim serve: camera frame time (CPU, mean)",
+             lambda: Measurement(_figure("render_cpu_ms"), "ms", on2)),
+        Case("sim serve: camera frames delivered / planned",
+             lambda: Measurement(_figure("camera_delivered"), "", on2)),
         Case("sim serve: LiDAR frames/s", lambda: Measurement(_figure("lidar_fps"), "1/s", on2)),
         Case("sim serve: camera frames/s",
              lambda: Measurement(_figure("camera_fps"), "1/s", on2)),
