@@ -34,6 +34,7 @@ Model (pymeasure style, STYLE.md): settings in :class:`CaptureSettings`, ``run()
 from __future__ import annotations
 
 import enum
+import hashlib
 import logging
 import shutil
 import threading
@@ -47,6 +48,7 @@ import numpy as np
 
 from drivers.clock import Clock
 from drivers.errors import DeviceError, DeviceTimeout, DriverError, LinkLost
+from drivers.fileio import atomic_write_bytes
 from drivers.ml30s.calibration import Calibration, load_calibration
 from drivers.polarizer import MoveHandle, MoveResult, MoveStopped, Polarizer
 from drivers.polarizer_link import ByteLog, PolarizerLink
@@ -62,6 +64,8 @@ MAX_FRAMES_PER_ANGLE = 500  # 500 × 720 × 576 B = 207 MB of kept frames held f
 INDEX = "streams/camera/index.csv"
 INDEX_HEADER = "seq,t_ns,angle_start_deg,angle_end_deg,moving,verdict,file"
 _NOT_HOMED = 9  # firmware/errors.csv: "not homed"
+_PNG_LEVEL = 0  # stored PNG: 19 ms a frame here against 80-100 ms at level 1, for 34 % more bytes
+_LIST_EVERY_S = 0.5  # longest a written frame waits to be listed in the manifest
 
 
 class CaptureError(DriverError):
@@ -351,6 +355,7 @@ class CaptureController:
         self._disk: ThreadPoolExecutor | None = None
         self._pending: list[Future[Any]] = []
         self._done_frames = 0
+        self._listed_ns = 0
 
     # ------------------------------------------------------------------ model interface
     def stop(self) -> None:
@@ -423,6 +428,31 @@ class CaptureController:
                 raise f.exception()  # type: ignore[misc]
         self._pending = still
         self._pending.append(self._disk.submit(fn, *args))
+
+    def _store_frame(self, rel: str, image: np.ndarray, index_line: str) -> None:
+        """On the writer thread: one delivered frame as PNG, then its index line.
+
+        The frame is written atomically at once, but listed in the manifest in batches (at
+        most ``_LIST_EVERY_S`` late): rewriting a manifest of a thousand entries for every frame
+        made the writer, not the camera, set the pace. A crash leaves the last frames on disk and
+        in the index, whole, if not yet listed.
+        """
+        import cv2
+
+        assert self.writer is not None
+        w = self.writer
+        ok, enc = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, _PNG_LEVEL])
+        if not ok:
+            raise ValueError(f"{rel}: could not encode the frame")
+        data = enc.tobytes()
+        atomic_write_bytes(w.path(rel), data)
+        w.manifest["files"][rel] = {"sha256": hashlib.sha256(data).hexdigest(),
+                                    "bytes": len(data)}
+        w.append_line(INDEX, index_line)
+        now_ns = self.clock.monotonic_ns()
+        if now_ns - self._listed_ns > _LIST_EVERY_S * 1e9:
+            self._listed_ns = now_ns
+            w.flush()
 
     # ------------------------------------------------------------------ execute
     def _execute(self) -> None:
@@ -561,7 +591,8 @@ class CaptureController:
                 frame = self.camera.read(timeout_s=0.0)
             except DeviceTimeout:
                 break
-            self._record(frame, mv, kept_so_far=0)
+            # While the move runs no frame can be still; should one be, it is not counted.
+            self._record(frame, mv, kept_so_far=self.settings.frames_per_angle)
         self._drain_lidar()
 
     def _read_frame(self) -> Frame:
@@ -619,8 +650,7 @@ class CaptureController:
         a_text = "nan" if angle is None else f"{angle:.4f}"
         name = f"{frame.seq:06d}.png"
         assert self.writer is not None
-        self._write(self.writer.write_image, f"streams/camera/{name}", frame.image)
-        self._write(self.writer.append_line, INDEX,
+        self._write(self._store_frame, f"streams/camera/{name}", frame.image,
                     f"{frame.seq},{frame.t_ns},{a_text},{a_text},"
                     f"{int(verdict == 'moving')},{verdict},{name}")
         self._emit("frame", seq=frame.seq, verdict=verdict,
