@@ -14,6 +14,7 @@ from pathlib import Path
 from PySide6 import QtCore, QtWidgets
 
 from app.gui.bridge import BridgeLogHandler, EventBridge, attach_log_handler, detach_log_handler
+from app.gui.capture_page import CapturePage
 from app.gui.controllers import DeviceSet
 from app.gui.devices_page import DevicesPage
 from app.gui.sessions_page import SessionsPage
@@ -48,6 +49,8 @@ def build(endpoints: Endpoints, *, cal: str | None = None, sessions_dir: Path | 
     devices = DeviceSet(endpoints, emit=bridge.post, cal=cal)
     window = MainWindow(bridge)
     window.add_page(DevicesPage(devices, bridge), "Devices")
+    window.add_page(CapturePage(window, devices, folder=sessions_dir or Path.cwd(), cal=cal),
+                    "Capture")
     window.add_page(SessionsPage(window, folder=sessions_dir), "Sessions")
     gui = Gui(window, bridge, devices, handler)
     if session is not None:

@@ -50,6 +50,9 @@ def summarize(path: str | os.PathLike[str]) -> SessionInfo:
     reached = m.get("angles_reached_deg") or {}
     lacks = [rel for rel in CAPTURE_PRODUCTS if rel not in files]
     lacks += [f"angle {a}°" for a in ANGLES if a not in reached]
+    if m.get("complete") is False:  # the capture said so itself (cancelled, failed)
+        why = (m.get("interrupted") or {}).get("why", "marked incomplete")
+        lacks = [str(why), *lacks]
     return SessionInfo(
         root, created=str(m.get("created", "")),
         scene=str((m.get("settings") or {}).get("scene", "")),

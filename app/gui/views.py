@@ -19,7 +19,7 @@ from PySide6 import QtCore, QtGui, QtWidgets
 pg.setConfigOptions(imageAxisOrder="row-major", antialias=False)
 
 MOVING_POINTS = 60_000  # drawn while the view turns (≥ 50 k at ≥ 30 fps on llvmpipe, bench_gui)
-STILL_POINTS = 2_000_000  # drawn once still
+STILL_POINTS = 500_000  # drawn once still: one llvmpipe paint ~0.2–0.3 s (host-stack.md §5.2)
 STILL_AFTER_MS = 250
 
 

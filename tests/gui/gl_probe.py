@@ -5,6 +5,8 @@ page, and the 3D view's framebuffer checked; prints one JSON line.
 ``orbit N_POINTS SECONDS`` — the cloud view alone with N random points, rotated continuously:
 frames per second, points drawn while turning and once still, the longest paint, the GUI
 thread's event-loop latency; prints one JSON line (``bench_gui``).
+``live SECONDS`` — the whole app on the sim bench with the 3D view turning all the time: the GUI
+thread's event-loop latency, camera frames dropped by the capture, LiDAR packets lost.
 """
 
 from __future__ import annotations
@@ -56,6 +58,76 @@ def screens(out: Path) -> dict[str, object]:
     return result
 
 
+class LoopLatency:
+    """A 10 ms timer on the GUI thread: how late each tick fires is how long the loop was held."""
+
+    TICK_S = 0.01
+
+    def __init__(self) -> None:
+        self.lateness: list[float] = []
+        self._last = time.perf_counter()
+        self.timer = QtCore.QTimer()
+        self.timer.setTimerType(QtCore.Qt.TimerType.PreciseTimer)
+        self.timer.setInterval(round(self.TICK_S * 1000))
+        self.timer.timeout.connect(self._tick)
+        self.timer.start()
+
+    def _tick(self) -> None:
+        now = time.perf_counter()
+        self.lateness.append(now - self._last - self.TICK_S)
+        self._last = now
+
+    def worst_ms(self) -> float:
+        return 1000 * max(self.lateness, default=0.0)
+
+    def p99_ms(self) -> float:
+        return 1000 * float(np.percentile(self.lateness, 99)) if self.lateness else 0.0
+
+
+def live(seconds: float) -> dict[str, object]:
+    from app.gui.app import build
+    from app.gui.simbench import SimBench
+    from app.gui.views import CloudView
+    from sim.bench import default_cal_path
+
+    app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
+    with SimBench() as bench:
+        g = build(bench.start(), cal=str(default_cal_path()))
+        g.window.show()
+        page = g.window.page("Devices")
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and page.lidar.last_panorama is None:
+            _pump(app, 0.1)
+        _pump(app, 2.0)
+        cam, lidar = g.devices.camera, g.devices.lidar
+        assert cam is not None and lidar is not None
+        drop0, frames0 = cam.dropped, cam.frames
+        lost0 = lidar.counters()["packets"]["missing"]
+        rx0 = lidar.counters()["packets"]["received"]
+        view = page.lidar.cloud
+        spin = QtCore.QTimer()
+        spin.setInterval(20)
+        if isinstance(view, CloudView):
+            spin.timeout.connect(lambda: view.orbit(1.0, 0.0))
+        spin.start()
+        latency = LoopLatency()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            app.processEvents(QtCore.QEventLoop.ProcessEventsFlag.AllEvents, 50)
+            time.sleep(0.001)
+        spin.stop()
+        latency.timer.stop()
+        c = lidar.counters()["packets"]
+        result = {"seconds": seconds, "loop_latency_max_ms": latency.worst_ms(),
+                  "loop_latency_p99_ms": latency.p99_ms(),
+                  "camera_frames": cam.frames - frames0, "camera_dropped": cam.dropped - drop0,
+                  "camera_shown": g.bridge.counts["camera_out"],
+                  "lidar_packets": c["received"] - rx0, "lidar_lost": c["missing"] - lost0,
+                  "platform": app.platformName()}
+        g.close()
+    return result
+
+
 def orbit(n_points: int, seconds: float) -> dict[str, object]:
     from app.gui.views import CloudView, colours_by
 
@@ -67,19 +139,7 @@ def orbit(n_points: int, seconds: float) -> dict[str, object]:
     xyz = (rng.normal(size=(n_points, 3)) * [4.0, 3.0, 1.0] + [0.0, 6.0, 0.0]).astype(np.float32)
     view.set_cloud(xyz, colours_by(xyz[:, 2]))
     _pump(app, 0.5)
-    lateness: list[float] = []
-    tick_s = 0.01
-    last = [time.perf_counter()]
-
-    def tick() -> None:  # a 10 ms timer: how late it fires is how long the loop was held
-        now = time.perf_counter()
-        lateness.append(now - last[0] - tick_s)
-        last[0] = now
-
-    timer = QtCore.QTimer()
-    timer.setInterval(round(tick_s * 1000))
-    timer.timeout.connect(tick)
-    timer.start()
+    latency = LoopLatency()
     frames = 0
     paints: list[float] = []
     drawn_moving = []
@@ -93,7 +153,7 @@ def orbit(n_points: int, seconds: float) -> dict[str, object]:
         app.processEvents()
         frames += 1
     fps = frames / (time.perf_counter() - t0)
-    timer.stop()
+    latency.timer.stop()
     _pump(app, 0.6)  # still: the whole cloud comes back
     p0 = time.perf_counter()
     view.gl.repaint()
@@ -101,13 +161,15 @@ def orbit(n_points: int, seconds: float) -> dict[str, object]:
     return {"fps": fps, "points": n_points, "drawn_moving": int(np.median(drawn_moving)),
             "drawn_still": view.drawn_points, "max_paint_ms": 1000 * max(paints),
             "still_paint_ms": 1000 * still_paint_s,
-            "max_loop_latency_ms": 1000 * max(lateness, default=0.0),
+            "max_loop_latency_ms": latency.worst_ms(),
             "platform": app.platformName()}
 
 
 def main(argv: list[str]) -> int:
     if argv[:1] == ["screens"]:
         result = screens(Path(argv[1]))
+    elif argv[:1] == ["live"]:
+        result = live(float(argv[1]))
     elif argv[:1] == ["orbit"]:
         result = orbit(int(argv[1]), float(argv[2]))
     else:

@@ -122,12 +122,12 @@ def test_fps_of_frame_times():
 
 
 def test_serve_line_round_trip():
-    line = json.dumps({"polarizer": "/dev/pts/3", "lidar": {"host": "127.0.0.1", "port": 5000},
-                       "camera": "tcp://127.0.0.1:6000"})
+    line = json.loads(json.dumps({"polarizer": "/dev/pts/3", "camera": "tcp://127.0.0.1:6000",
+                                  "lidar": {"host": "127.0.0.1", "port": 5000}}))
     assert Endpoints.from_serve_line(line) == Endpoints("/dev/pts/3", "tcp://127.0.0.1:6000",
                                                         "udp://127.0.0.1:5000")
     with pytest.raises(ValueError, match="unexpected first line"):
-        Endpoints.from_serve_line('{"polarizer": 1}')
+        Endpoints.from_serve_line({"polarizer": 1})
 
 
 def test_has_display():

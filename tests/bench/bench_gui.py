@@ -1,0 +1,76 @@
+"""Figures of the desktop app: the 3D view on this machine's software renderer, and the GUI
+thread's event-loop latency with the live sim bench and the 3D view turning.
+
+Each runs in a child interpreter on a private Xvfb (xcb + Mesa llvmpipe; ``tests.gui.gl_probe``),
+allowed every core as the app would be (llvmpipe rasterises on threads). The cloud is 1.3 M
+points, about a 25-frame session's raw accumulated cloud; while the view turns it draws a
+decimated 60 k of them and the whole cloud once still.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import subprocess
+import sys
+
+from tests.bench.run import Case, Measurement
+from tests.gui.xvfb import REPO, gl_env, xvfb, xvfb_path
+
+CLOUD_POINTS = 1_300_000
+ORBIT_S = 8.0
+LIVE_S = 60.0
+ON = "Xvfb + llvmpipe, 800×600, all cores"
+
+
+def _unpin() -> None:
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
+
+
+@functools.cache
+def _probe(*args: str) -> dict[str, float]:
+    with xvfb() as display:
+        r = subprocess.run([sys.executable, "-m", "tests.gui.gl_probe", *args],
+                           env=gl_env(display), cwd=REPO, capture_output=True, text=True,
+                           timeout=LIVE_S + 120, preexec_fn=_unpin)
+    if r.returncode != 0:
+        raise RuntimeError(f"gl_probe {' '.join(args)} failed: {r.stderr[-1500:]}")
+    out: dict[str, float] = json.loads(r.stdout.strip().splitlines()[-1])
+    return out
+
+
+def _orbit() -> dict[str, float]:
+    return _probe("orbit", str(CLOUD_POINTS), str(ORBIT_S))
+
+
+def _live() -> dict[str, float]:
+    return _probe("live", str(LIVE_S))
+
+
+def cases() -> list[Case]:
+    if xvfb_path() is None:
+        return []
+    return [
+        Case("gui 3D view turning, 1.3 M-point cloud, fps",
+             lambda: Measurement(_orbit()["fps"], "fps", ON)),
+        Case("gui 3D view turning, points drawn",
+             lambda: Measurement(_orbit()["drawn_moving"], "points", ON)),
+        Case("gui 3D view still, points drawn",
+             lambda: Measurement(_orbit()["drawn_still"], "points", ON)),
+        Case("gui 3D view still, one paint of the still cloud",
+             lambda: Measurement(_orbit()["still_paint_ms"], "ms", ON)),
+        Case("gui 3D view turning, longest paint",
+             lambda: Measurement(_orbit()["max_paint_ms"], "ms", ON)),
+        Case(f"gui live bench {LIVE_S:g} s + 3D turning, longest event-loop stall",
+             lambda: Measurement(_live()["loop_latency_max_ms"], "ms", ON)),
+        Case(f"gui live bench {LIVE_S:g} s + 3D turning, event-loop stall p99",
+             lambda: Measurement(_live()["loop_latency_p99_ms"], "ms", ON)),
+        Case(f"gui live bench {LIVE_S:g} s, camera frames dropped by the capture",
+             lambda: Measurement(_live()["camera_dropped"], "frames", ON)),
+        Case(f"gui live bench {LIVE_S:g} s, camera frames captured",
+             lambda: Measurement(_live()["camera_frames"], "frames", ON)),
+        Case(f"gui live bench {LIVE_S:g} s + 3D turning, LiDAR packets lost",
+             lambda: Measurement(_live()["lidar_lost"], "packets", ON)),
+    ]
