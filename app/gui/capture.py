@@ -22,7 +22,13 @@ from typing import Any
 
 import numpy as np
 
-from app.acquire import CaptureController, CaptureEvent, CaptureSettings, Stopped
+from app.acquire import (
+    NOMINAL_ANGLES_DEG,
+    CaptureController,
+    CaptureEvent,
+    CaptureSettings,
+    Stopped,
+)
 from app.cmd_capture import wire_bench
 from app.gui.controllers import DeviceSet
 from drivers.session import open_session
@@ -67,6 +73,19 @@ def polar_images(session_dir: Path, angles_deg: tuple[float, ...]) -> PolarImage
     st = polarization.stokes(stack, at)
     dop, aop = polarization.dop_aop(st, s0_floor=1.0)
     return PolarImages(st[0], dop, aop)
+
+
+def load_session_images(session_dir: Path, emit: Emit,
+                        angles_deg: tuple[float, ...] = NOMINAL_ANGLES_DEG) -> int:
+    """Emit the ExposureMean of each angle a session holds and, with all four, its PolarImages
+    (what the Capture page shows of a session opened afterwards); returns the means found."""
+    s = open_session(session_dir)
+    found = [a for a in angles_deg if image_rel(a) in s.files]
+    for a in found:
+        emit(ExposureMean(a, s.read_image(image_rel(a)).astype(np.float32)))
+    if len(found) == len(angles_deg):
+        emit(polar_images(session_dir, angles_deg))
+    return len(found)
 
 
 class CaptureRun:

@@ -10,7 +10,7 @@ import numpy as np
 from PySide6 import QtCore, QtWidgets
 
 from app.acquire import NOMINAL_ANGLES_DEG, CaptureEvent, CaptureSettings
-from app.gui.capture import CaptureRun, ExposureMean, PolarImages
+from app.gui.capture import CaptureRun, ExposureMean, PolarImages, load_session_images
 from app.gui.controllers import DeviceSet
 from app.gui.imaging import colour_levels, stretch_u8
 from app.gui.jobs import Job, JobDone
@@ -62,6 +62,7 @@ class CapturePage(QtWidgets.QWidget):
         buttons.addStretch(1)
         self.overall = QtWidgets.QProgressBar()
         self.overall.setObjectName("capture_overall")
+        self.overall.setValue(0)
         self.per_angle: dict[float, QtWidgets.QProgressBar] = {}
         self.means: dict[float, ImagePanel] = {}
         grid = QtWidgets.QGridLayout()
@@ -69,6 +70,8 @@ class CapturePage(QtWidgets.QWidget):
             bar = QtWidgets.QProgressBar()
             bar.setObjectName(f"capture_angle_{a:g}")
             bar.setFormat(f"{a:g}°: %v / %m")
+            bar.setRange(0, self.frames.value())
+            bar.setValue(0)
             self.per_angle[a] = bar
             panel = ImagePanel()
             panel.setObjectName(f"capture_mean_{a:g}")
@@ -99,6 +102,16 @@ class CapturePage(QtWidgets.QWidget):
         self.start_btn.clicked.connect(self.start)
         self.cancel_btn.clicked.connect(self.cancel)
         window.bridge.other.connect(self._event)
+        window.session_changed.connect(self.show_session)
+
+    @QtCore.Slot(object)
+    def show_session(self, path: Path | None) -> None:
+        """A session opened elsewhere (Sessions page): show its means and S0/DoP/AoP."""
+        if path is None or (self.run is not None and self.result is None):
+            return  # nothing to show, or our own capture is running into it
+        self.polar = None
+        Job(f"load {path}", load_session_images, path, self.window_.bridge.post,
+            emit=self.window_.bridge.post).start()
 
     def settings(self) -> CaptureSettings:
         return CaptureSettings(frames_per_angle=self.frames.value(),

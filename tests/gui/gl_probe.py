@@ -29,7 +29,7 @@ def _pump(app: QtWidgets.QApplication, seconds: float) -> None:
         time.sleep(0.005)
 
 
-def screens(out: Path) -> dict[str, object]:
+def screens(out: Path, sessions_dir: Path | None = None) -> dict[str, object]:
     from app.gui.app import build
     from app.gui.simbench import SimBench
     from app.gui.views import CloudView
@@ -38,7 +38,7 @@ def screens(out: Path) -> dict[str, object]:
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
     result: dict[str, object] = {"platform": app.platformName()}
     with SimBench() as bench:
-        g = build(bench.start(), cal=str(default_cal_path()), sessions_dir=out)
+        g = build(bench.start(), cal=str(default_cal_path()), sessions_dir=sessions_dir or out)
         g.window.show()
         page = g.window.page("Devices")
         deadline = time.monotonic() + 30
@@ -54,6 +54,19 @@ def screens(out: Path) -> dict[str, object]:
             result["cloud_points"] = view.drawn_points
         pixels = shots.save(g.window, out / "devices_gl.png")
         result["window_colours"] = shots.distinct_colours(pixels)
+        g.window.tabs.setCurrentWidget(g.window.page("Sessions"))
+        _pump(app, 0.5)
+        shots.save(g.window, out / "sessions_gl.png")
+        complete = [r for r in g.window.page("Sessions").rows if r.complete]
+        capture = g.window.page("Capture")
+        if complete:  # a finished session opened: its means and S0/DoP/AoP
+            g.window.set_session(complete[0].path)
+            end = time.monotonic() + 30
+            while time.monotonic() < end and capture.polar is None:
+                _pump(app, 0.1)
+        g.window.tabs.setCurrentWidget(capture)
+        _pump(app, 0.5)
+        shots.save(g.window, out / "capture_gl.png")
         g.close()
     return result
 
@@ -167,7 +180,7 @@ def orbit(n_points: int, seconds: float) -> dict[str, object]:
 
 def main(argv: list[str]) -> int:
     if argv[:1] == ["screens"]:
-        result = screens(Path(argv[1]))
+        result = screens(Path(argv[1]), Path(argv[2]) if len(argv) > 2 else None)
     elif argv[:1] == ["live"]:
         result = live(float(argv[1]))
     elif argv[:1] == ["orbit"]:

@@ -66,3 +66,24 @@ def test_cancel_midway_leaves_a_readable_session(gui, qtbot, tmp_path):
     info = sessions.summarize(out)
     assert not info.complete and info.lacks
     assert "cancelled" in page.status.text()
+
+
+@pytest.mark.slow
+def test_opened_session_shows_its_means_and_polarization(gui, qtbot, tmp_path, screenshots):
+    # A session whose four means are a known linear polarization: DoP 0.5, AoP 30° on S0 = 100.
+    from drivers.session import SessionWriter
+
+    s0, dop, aop = 100.0, 0.5, 30.0
+    with SessionWriter(tmp_path / "known") as w:
+        for a in (0, 45, 90, 135):
+            i = 0.5 * s0 * (1 + dop * np.cos(np.radians(2 * (a - aop))))
+            w.write_image(f"capture/I{a:03d}.tiff", np.full((48, 64), i, np.float32))
+        w.update(angles_reached_deg={"0": 0.0, "45": 45.0, "90": 90.0, "135": 135.0},
+                 black_level_dn=0.0)
+    page = gui.window.page("Capture")
+    gui.window.set_session(tmp_path / "known")
+    qtbot.waitUntil(lambda: page.polar is not None, timeout=15_000)
+    assert np.nanmedian(page.polar.dop) == pytest.approx(dop, abs=1e-3)
+    assert np.nanmedian(page.polar.aop_deg) == pytest.approx(aop, abs=0.05)
+    assert np.nanmedian(page.polar.s0) == pytest.approx(s0, rel=1e-3)
+    assert all(p.shown == 1 for p in page.means.values())
