@@ -9,7 +9,6 @@ never read here.
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,43 +58,22 @@ class FuseInputs:
 
 
 def read_calib(path: str | Path) -> CameraCalib:
-    """Read ``{K, dist, R, t, size}`` (also accepts the keys nested under ``calibration``)."""
+    """Read CALIB.json ``{K, dist, R, t, size}`` through the project's one reader
+    (:func:`app.io_calib.load_calibration`); its size must be known."""
+    from app.io_calib import load_calibration
+
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{p}: no calibration file (give --calib CALIB.json)")
     try:
-        d = json.loads(p.read_text())
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{p}: line {exc.lineno}: not JSON ({exc.msg})") from exc
-    if isinstance(d, dict) and "calibration" in d and isinstance(d["calibration"], dict):
-        d = d["calibration"]
-    if not isinstance(d, dict):
-        raise InputError(f"{p}: a calibration is a JSON object with K, dist, R, t, size")
-    shapes = {"K": (3, 3), "R": (3, 3), "t": (3,), "size": (2,)}
-    arr = {}
-    for key, shape in shapes.items():
-        try:
-            a = np.asarray(d[key], float)
-        except KeyError:
-            raise InputError(f"{p}: missing {key!r}") from None
-        except (TypeError, ValueError):
-            raise InputError(f"{p}: {key!r} is not numeric") from None
-        if a.shape != shape or not np.all(np.isfinite(a)):
-            raise InputError(f"{p}: {key!r} must be {shape} finite numbers")
-        arr[key] = a
-    dist = np.zeros(5)
-    if "dist" in d:
-        try:
-            dv = np.asarray(d["dist"], float).ravel()
-        except (TypeError, ValueError):
-            raise InputError(f"{p}: 'dist' is not numeric") from None
-        if dv.size > 5 or not np.all(np.isfinite(dv)):
-            raise InputError(f"{p}: 'dist' must be up to 5 finite numbers (k1, k2, p1, p2, k3)")
-        dist[: dv.size] = dv
-    w, h = (int(v) for v in arr["size"])
-    if w <= 0 or h <= 0:
-        raise InputError(f"{p}: 'size' must be positive [width, height]")
-    return CameraCalib(arr["K"], dist, arr["R"], arr["t"], (w, h))
+        cal = load_calibration(p)
+    except (OSError, ValueError) as exc:
+        raise InputError(str(exc)) from exc
+    if cal.size is None:
+        raise InputError(f"{p}: missing 'size' (the image size it was made for)")
+    w, h = (int(v) for v in cal.size)
+    return CameraCalib(np.asarray(cal.K, float), np.asarray(cal.dist, float).ravel(),
+                       np.asarray(cal.R, float), np.asarray(cal.t, float).ravel(), (w, h))
 
 
 def read_session(path: str | Path, *, max_frames: int | None = None) -> FuseInputs:
@@ -152,7 +130,8 @@ def _lidar(pcap: Path, cal: Path, max_frames: int | None
             if max_frames is not None and len(ranges) >= max_frames:
                 break
     except (OSError, ValueError) as exc:
-        raise InputError(f"{pcap}: {exc}") from exc
+        msg = str(exc)
+        raise InputError(msg if str(pcap) in msg else f"{pcap}: {msg}") from exc
     if not ranges or layout is None:
         raise InputError(f"{pcap}: no complete LiDAR frame in the stream")
     dirs = np.asarray(table.directions(layout), np.float64)

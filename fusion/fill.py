@@ -1,0 +1,174 @@
+"""What the camera sees behind the glass: the target segmented inside the pane's image footprint.
+
+The pane's visible corners (LiDAR frame) projected into the image bound its footprint; shrunk by
+``margin_px`` it keeps clear of the frame, which the two sensors see from slightly different
+places. Inside it, S0 (hot pixels removed by a 3 × 3 median, then a Gaussian of ``sigma_px``)
+is compared with the background of its own row: behind a pane stand a far wall and a floor, each
+level across a row, and the target covers less than half of the footprint's width, so the row's
+median is the background. A pixel belongs to the target where it departs from its row by more
+than ``k_sigma`` times the residual's robust σ; the largest connected blob (after an opening
+and a closing) is the target.
+
+Its lowest edge is found per column to a fraction of a pixel: the crossing, on the smoothed
+column profile, of the level halfway between the target just above the blob's lowest pixel and
+what lies just below it (a symmetric blur moves neither side of that level). A straight line is
+fitted to the central 80 % of the columns (the blob's rounded corners left out).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TargetBlob:
+    """The target as the camera sees it behind the pane.
+
+    mask : (H, W) bool, the target's pixels.
+    footprint : (H, W) bool, the pane's image footprint (shrunk by the margin).
+    bottom_line : (2,) [a, b]: the lowest edge v = a·u + b, pixels.
+    u_range : (u0, u1) columns of the edge's fit.
+    bottom_rms_px : RMS of the edge samples about the line, pixels.
+    bottom_n : columns that gave an edge sample.
+    touches_bottom : the blob reaches the footprint's bottom (its floor contact is hidden).
+    top_v : the blob's top row at its central columns (median), pixels.
+    contrast : median |S0 − background| inside the blob over the residual's σ.
+    """
+
+    mask: np.ndarray
+    footprint: np.ndarray
+    bottom_line: np.ndarray
+    u_range: tuple[int, int]
+    bottom_rms_px: float
+    bottom_n: int
+    touches_bottom: bool
+    top_v: float
+    contrast: float
+
+
+def footprint_mask(corners_uv: np.ndarray, size: tuple[int, int], *, margin_px: int = 6
+                   ) -> np.ndarray:
+    """(H, W) bool: inside the polygon ``corners_uv`` (4, 2), shrunk by ``margin_px``."""
+    import cv2
+
+    w, h = size
+    m: np.ndarray = np.zeros((h, w), np.uint8)
+    if not np.all(np.isfinite(corners_uv)):
+        return m.astype(bool)
+    cv2.fillPoly(m, [np.round(corners_uv).astype(np.int32)], 1)
+    if margin_px > 0:
+        m = cv2.erode(m, np.ones((2 * margin_px + 1, 2 * margin_px + 1), np.uint8))
+    return m.astype(bool)
+
+
+def smooth_s0(s0: np.ndarray, *, sigma_px: float) -> np.ndarray:
+    """S0 with hot pixels removed (3 × 3 median) and a Gaussian of ``sigma_px``; float32."""
+    import cv2
+
+    a = cv2.medianBlur(np.nan_to_num(s0).astype(np.float32), 3)
+    k = 2 * int(np.ceil(3 * sigma_px)) + 1
+    return cv2.GaussianBlur(a, (k, k), sigma_px)
+
+
+def segment_target(s0: np.ndarray, footprint: np.ndarray, *, sigma_px: float = 3.0,
+                   k_sigma: float = 4.0, min_area_px: int = 400) -> TargetBlob | None:
+    """The target blob in ``footprint`` of the S0 image (H, W), or None when none stands out."""
+    import cv2
+
+    if s0.shape != footprint.shape:
+        raise ValueError(f"s0 {s0.shape} and footprint {footprint.shape} differ in shape")
+    rows = np.flatnonzero(footprint.any(axis=1))
+    if rows.size < 10:
+        return None
+    sm = smooth_s0(s0, sigma_px=sigma_px).astype(np.float64)
+    bg = np.full(sm.shape, np.nan)
+    for r in rows:
+        bg[r] = np.median(sm[r, footprint[r]])
+    res = np.where(footprint, sm - bg, 0.0)
+    sig = 1.4826 * float(np.median(np.abs(res[footprint])))
+    if not sig > 0:
+        return None
+    # Hysteresis: a blob is seeded where S0 departs by k_sigma·σ and grows through pixels
+    # departing by half that, so a weak part of the target (its foot against the floor) stays.
+    strong = (np.abs(res) > k_sigma * sig) & footprint
+    weak = (np.abs(res) > 0.5 * k_sigma * sig) & footprint
+    n_w, lab_w = cv2.connectedComponents(weak.astype(np.uint8), connectivity=8)
+    seeded = np.zeros(n_w, bool)
+    seeded[np.unique(lab_w[strong])] = True
+    seeded[0] = False
+    cand = seeded[lab_w]
+    ker = np.ones((5, 5), np.uint8)
+    cand8 = cv2.morphologyEx(cand.astype(np.uint8), cv2.MORPH_OPEN, ker)
+    cand8 = cv2.morphologyEx(cand8, cv2.MORPH_CLOSE, ker)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(cand8, connectivity=8)
+    if n <= 1:
+        return None
+    big = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    if stats[big, cv2.CC_STAT_AREA] < min_area_px:
+        return None
+    mask = labels == big
+    contrast = float(np.median(np.abs(res[mask])) / sig)
+    return _edges(sm, mask, footprint, contrast)
+
+
+def _edges(sm: np.ndarray, mask: np.ndarray, footprint: np.ndarray, contrast: float
+           ) -> TargetBlob | None:
+    cols = np.flatnonzero(mask.any(axis=0))
+    c0, c1 = int(cols[0]), int(cols[-1])
+    span = c1 - c0
+    inner = np.arange(c0 + int(0.1 * span), c1 - int(0.1 * span) + 1)
+    h = mask.shape[0]
+    us, vs, touch = [], [], 0
+    for u in inner:
+        rows = np.flatnonzero(mask[:, u])
+        if rows.size == 0:
+            continue
+        vb = int(rows[-1])
+        fp_rows = np.flatnonzero(footprint[:, u])
+        if fp_rows.size and vb >= fp_rows[-1] - 3:
+            touch += 1
+        lo, hi = max(vb - 12, 0), min(vb + 13, h)
+        prof = sm[lo:hi, u]
+        inside = np.median(sm[max(vb - 12, 0):max(vb - 5, 1), u])
+        below = sm[min(vb + 6, h - 1):min(vb + 13, h), u]
+        if below.size == 0:
+            continue
+        mid = 0.5 * (inside + float(np.median(below)))
+        v = _crossing(prof, mid, vb - lo)
+        if v is not None:
+            us.append(u)
+            vs.append(lo + v)
+    if len(us) < 5:
+        return None
+    U, V = np.asarray(us, float), np.asarray(vs, float)
+    line = np.polyfit(U, V, 1)
+    for _ in range(2):
+        r = V - np.polyval(line, U)
+        keep = np.abs(r) <= max(3 * 1.4826 * float(np.median(np.abs(r))), 0.5)
+        line = np.polyfit(U[keep], V[keep], 1)
+    rms = float(np.sqrt(np.mean((V[keep] - np.polyval(line, U[keep])) ** 2)))
+    top = [np.flatnonzero(mask[:, u])[0] for u in inner if mask[:, u].any()]
+    return TargetBlob(mask, footprint, line, (int(inner[0]), int(inner[-1])), rms,
+                      int(keep.sum()), touch > 0.5 * len(inner), float(np.median(top)), contrast)
+
+
+def _crossing(prof: np.ndarray, level: float, near: int) -> float | None:
+    """Sub-pixel index where ``prof`` crosses ``level``, the crossing nearest ``near``."""
+    s = np.sign(prof - level)
+    idx = np.flatnonzero(s[:-1] * s[1:] < 0)
+    if idx.size == 0:
+        return None
+    i = int(idx[np.argmin(np.abs(idx - near))])
+    a, b = prof[i], prof[i + 1]
+    return i + float((level - a) / (b - a))
+
+
+def image_points(blob: TargetBlob, *, step_px: int = 4) -> np.ndarray:
+    """(M, 2) pixel coordinates (u, v) of the blob, every ``step_px`` pixels."""
+    v, u = np.nonzero(blob.mask[::step_px, ::step_px])
+    return np.column_stack([u * step_px, v * step_px]).astype(np.float64)
