@@ -26,6 +26,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "app.cmd_polarizer",
     "app.cmd_lidar",
     "app.cmd_sim",
+    "app.cmd_fuse",
 )
 
 
