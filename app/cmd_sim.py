@@ -17,6 +17,7 @@ import signal
 import socket
 import sys
 import threading
+from pathlib import Path
 from typing import Any
 
 from app.common import emit, group, number_arg
@@ -72,6 +73,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                    help="stop after this many seconds (default: run until interrupted)")
     s.add_argument("--cal", default=None, help="ML30S .cal table (default: the shared A1 table)")
     s.set_defaults(func=cmd_serve)
+    _register_truth_verbs(verbs, common)
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -122,4 +124,75 @@ def cmd_serve(args: argparse.Namespace) -> int:
     log.info("sim serve stopped: %s", stats)
     if args.json:
         sys.stdout.write(json.dumps({"stopped": stats}) + "\n")
+    return 0
+
+
+# -- truth-calib and score: the simulator's truth, for the fusion's tests and the demo ---------
+def _register_truth_verbs(verbs: argparse._SubParsersAction, common: argparse.ArgumentParser
+                          ) -> None:
+    tc = verbs.add_parser("truth-calib", parents=[common],
+                          help="write a rendered session's true calibration as CALIB.json",
+                          description="Write the true {K, dist, R, t, size} of a rendered "
+                                      "session (the simulator's truth, not a measurement).")
+    tc.add_argument("session", help="a rendered session folder (with truth.json)")
+    tc.add_argument("--out", required=True, help="CALIB.json to write")
+    tc.add_argument("--overwrite", action="store_true", help="replace an existing file")
+    tc.set_defaults(func=cmd_truth_calib)
+    sc = verbs.add_parser("score", parents=[common],
+                          help="score a fusion's glass.json/target.json against the truth",
+                          description="Errors of a fusion against the session's truth, into "
+                                      "FUSION_DIR/score.json and the report's truth panel.")
+    sc.add_argument("session", help="a rendered session folder (with truth.json)")
+    sc.add_argument("fusion_dir", nargs="?", default=None,
+                    help="the fusion's folder (default: SESSION/fusion)")
+    sc.set_defaults(func=cmd_score)
+
+
+def _read_doc(path: Path) -> Any:
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file")
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: not JSON ({exc})") from None
+
+
+def cmd_truth_calib(args: argparse.Namespace) -> int:
+    from app.common import to_json
+    from drivers.fileio import atomic_write_text, check_output
+    from sim.score import truth_calibration
+
+    out = check_output(args.out, overwrite=args.overwrite)
+    doc = truth_calibration(_read_doc(Path(args.session) / "truth.json"))
+    atomic_write_text(out, to_json(doc) + "\n")
+    emit(args, {"calibration": str(out), **doc}, text=f"{out}: the true calibration of "
+                                                      f"{args.session} (simulator's truth)")
+    return 0
+
+
+def cmd_score(args: argparse.Namespace) -> int:
+    from app.common import to_json
+    from drivers.fileio import atomic_write_text
+    from sim.score import TRUTH_MARK, score, truth_panel_html
+
+    session = Path(args.session)
+    fdir = Path(args.fusion_dir) if args.fusion_dir else session / "fusion"
+    result = score(_read_doc(session / "truth.json"), _read_doc(fdir / "glass.json"),
+                   _read_doc(fdir / "target.json"))
+    atomic_write_text(fdir / "score.json", to_json(result) + "\n")
+    report = fdir / "report.html"
+    if report.is_file():
+        page = report.read_text(encoding="utf-8")
+        if TRUTH_MARK in page:
+            atomic_write_text(report, page.replace(TRUTH_MARK, truth_panel_html(result)))
+    lines = [f"{fdir / 'score.json'}"]
+    for t in result["targets"]:
+        if "range_error_m" in t:
+            lines.append(f"{t['name']}: range {t['range_m']:.3f} m, truth {t['true_range_m']:.3f}"
+                         f" m, error {100 * t['range_error_m']:+.1f} cm "
+                         f"({t['range_error_pct']:+.2f} %)")
+        else:
+            lines.append(f"{t['name']}: interval holds the truth "
+                         f"({t['true_range_m']:.3f} m): {t['interval_contains_truth']}")
+    emit(args, result, text="\n".join(lines))
     return 0
