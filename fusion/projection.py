@@ -147,15 +147,17 @@ def normalise(img: np.ndarray, *, lo_pct: float = 1.0, hi_pct: float = 99.0) -> 
     return np.clip((np.nan_to_num(a, nan=lo) - lo) / max(hi - lo, 1e-12), 0, 1)
 
 
-def polar_rgb(s0: np.ndarray, dop: np.ndarray, aop_deg: np.ndarray, *, dop_max: float = 0.2
-              ) -> np.ndarray:
+def polar_rgb(s0: np.ndarray | None, dop: np.ndarray | None, aop_deg: np.ndarray, *,
+              dop_max: float = 0.2) -> np.ndarray:
     """(H, W, 3) uint8 RGB: hue = AoP (0–180° around the colour circle), saturation =
-    DoP / ``dop_max`` (clipped), value = S0 between its 1st and 99th percentiles."""
+    DoP / ``dop_max`` (clipped; full where ``dop`` is None), value = S0 between its 1st and 99th
+    percentiles (full where ``s0`` is None)."""
     import cv2
 
     hue = (np.nan_to_num(aop_deg) % 180.0).astype(np.float32)  # OpenCV's 8-bit hue is 0–179
-    sat = np.clip(np.nan_to_num(dop) / dop_max, 0, 1) * 255
-    val = normalise(s0) * 255
+    sat = np.full(hue.shape, 255.0) if dop is None else np.clip(
+        np.nan_to_num(dop) / dop_max, 0, 1) * 255
+    val = np.full(hue.shape, 255.0) if s0 is None else normalise(s0) * 255
     hsv = np.stack([hue, sat, val], axis=-1).astype(np.uint8)
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
 

@@ -51,10 +51,7 @@ def _colour_bar(rgb: np.ndarray, lo: float, hi: float, label: str, *, hue: bool 
     """``rgb`` with a vertical colour bar and its scale to the right."""
     h = rgb.shape[0]
     ramp = np.linspace(hi, lo, h)[:, None].repeat(18, axis=1)
-    if hue:
-        bar = polar_rgb(np.ones_like(ramp), np.ones_like(ramp), ramp, dop_max=1.0)
-    else:
-        bar = colour_map_rgb(ramp, lo=lo, hi=hi)
+    bar = polar_rgb(None, None, ramp) if hue else colour_map_rgb(ramp, lo=lo, hi=hi)
     pad = np.full((h, 70, 3), 255, np.uint8)
     for k in range(5):
         y = round(k * (h - 1) / 4)
@@ -71,14 +68,15 @@ def _projected(res: FuseResult) -> np.ndarray:
     img = _grey(res.stokes[0])
     p = res.projection
     seen = p.visible
-    hidden = p.in_image & ~p.visible
+    pane = np.isin(res.cloud.slot, res.glass.pane_slots)
+    hidden = p.in_image & ~p.visible & ~pane
     depth = p.depth_m[seen]
     cols = colour_map_rgb(depth[None, :], lo=float(np.percentile(depth, 2)) if depth.size else 0,
                           hi=float(np.percentile(depth, 98)) if depth.size else 1)[0]
     for (u, v), c in zip(p.uv_px[seen], cols, strict=True):
         cv2.circle(img, (int(u), int(v)), 1, tuple(int(x) for x in c), -1)
     for u, v in p.uv_px[hidden]:
-        cv2.circle(img, (int(u), int(v)), 1, (230, 30, 30), -1)
+        cv2.circle(img, (int(u), int(v)), 2, (255, 0, 255), -1)
     if np.all(np.isfinite(res.corners_uv)):
         cv2.polylines(img, [np.round(res.corners_uv).astype(np.int32)], True, (0, 120, 255), 2)
     if res.blob is not None:
@@ -202,21 +200,21 @@ def render_html(res: FuseResult, *, exposures: dict[float, np.ndarray], title: s
     s0, dop, aop = res.stokes[0], res.dop, res.aop_deg
     dop_max = float(np.clip(np.nanpercentile(dop, 99), 0.02, 1.0))
     figs: list[tuple[str, str]] = []
-    for a in sorted(exposures):
-        figs.append((f"exposure {a:g}°", _png(_grey(exposures[a]))))
+    for a in sorted(exposures):  # at half size: four noisy night frames weigh megabytes
+        figs.append((f"exposure {a:g}° (half size)", _png(_grey(exposures[a][::2, ::2]))))
     lo, hi = np.nanpercentile(s0, [1, 99])
     figs.append(("S0 (DN)", _png(_colour_bar(colour_map_rgb(s0, lo=lo, hi=hi), lo, hi, "S0"))))
     figs.append(("DoP", _png(_colour_bar(colour_map_rgb(dop, lo=0, hi=dop_max), 0, dop_max,
                                          "DoP"))))
     figs.append(("AoP (degrees, as hue)",
-                 _png(_colour_bar(polar_rgb(np.ones_like(s0), np.ones_like(s0), aop, dop_max=1),
-                                  0, 180, "AoP", hue=True))))
+                 _png(_colour_bar(polar_rgb(None, None, aop), 0, 180, "AoP", hue=True))))
     figs.append(("AoP hue · DoP saturation · S0 value", _png(polar_rgb(s0, dop, aop,
                                                                        dop_max=dop_max))))
     figs.append(("Canny edges of S0, by gradient strength",
                  _png(_colour_bar(colour_map_rgb(res.edge, lo=0, hi=1), 0, 1, "edge"))))
-    figs.append(("LiDAR points on the image (colour: depth; red: hidden from the camera), "
-                 "the pane's outline, the target's lowest edge", _png(_projected(res))))
+    figs.append(("LiDAR points on the image (colour: depth, blue near to red far; magenta: "
+                 "hidden from the camera; the pane's own points left out), the pane's outline, "
+                 "the target's lowest edge", _png(_projected(res))))
     figs.append(("top view: cloud (grey), pane (blue), blind zone, image-derived points "
                  "(orange), target (green)", _png(_top_view(res))))
     for name, v in residuals(res).items():

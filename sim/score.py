@@ -57,7 +57,8 @@ def _target_score(truth_targets: list[dict[str, Any]], found: dict[str, Any]) ->
     true_r = float(best["footprint_range_m"])
     c_t = np.asarray(best["center_lidar"], float)
     sight = c_t[:2] / max(float(np.hypot(*c_t[:2])), 1e-9)
-    lateral = float(abs(np.cross(sight, np.nan_to_num(c_f[:2]) - c_t[:2])))
+    off = np.nan_to_num(c_f[:2]) - c_t[:2]
+    lateral = float(abs(sight[0] * off[1] - sight[1] * off[0]))
     out: dict[str, Any] = {"name": best["name"], "case": found["case"],
                            "true_range_m": round(true_r, 4), "lateral_error_m": round(lateral, 4)}
     near, far = found["range_interval_m"]

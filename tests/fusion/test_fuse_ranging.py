@@ -1,0 +1,87 @@
+"""The hidden target ranged on cached renders, against the simulator's truth.
+
+glass-door (contact in view) at 10⁻² lx, 25 frames per angle: range error ≤ 2 % of range, within
+2σ, σ ≤ 2 %, lateral centre error ≤ 5 cm. glass-cart (the sill hides the contact): the bounds
+interval holds the truth and is no wider than the geometric interval + 10 %.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from app.fuse_inputs import read_calib, read_session
+from fusion.pipeline import Camera, FuseError, fuse
+from fusion.ranging import ray_plane
+from sim.score import score, truth_calibration
+from tests.fusion.fuse_sessions import fuse_session
+
+__all__ = ["fuse_session"]
+
+
+def _fused(session, tmp_path):
+    truth = json.loads((session / "truth.json").read_text())
+    calib = tmp_path / "calib.json"
+    calib.write_text(json.dumps(truth_calibration(truth)))
+    cal = read_calib(calib)
+    inp = read_session(session)
+    res = fuse({float(a): im for a, im in inp.images.items()}, inp.dirs_lidar, inp.range_m,
+               inp.intensity, Camera(cal.K, cal.dist, cal.R, cal.t, cal.size))
+    return res, truth
+
+
+@pytest.mark.slow
+def test_contact_range_behind_a_glass_door(fuse_session, tmp_path):
+    res, truth = _fused(fuse_session("glass-door"), tmp_path)
+    t = res.target
+    assert t is not None and t.case == "contact"
+    (true_t,) = truth["targets"]
+    r_true = true_t["footprint_range_m"]
+    err = t.range_m - r_true
+    assert abs(err) <= 0.02 * r_true
+    assert abs(err) <= 2 * t.range_sigma_m and t.range_sigma_m <= 0.02 * r_true
+    s = score(truth, {"glass": res.glass.as_json()}, {"targets": [t.as_json()]})
+    assert s["targets"][0]["lateral_error_m"] <= 0.05
+    # The image-derived points stand on the cart's front face: at its depth, inside its width.
+    ic = res.image_cloud.xyz_m
+    front_y = true_t["center_lidar"][1] - true_t["size_m"][2] / 2
+    assert ic.shape[0] > 500
+    assert np.median(np.abs(ic[:, 1] - front_y)) < 0.05
+    assert np.all(np.abs(ic[:, 0] - true_t["center_lidar"][0]) < true_t["size_m"][0] / 2 + 0.05)
+
+
+@pytest.mark.slow
+def test_bounds_behind_a_window_hold_the_truth(fuse_session, tmp_path):
+    res, truth = _fused(fuse_session("glass-cart"), tmp_path)
+    t = res.target
+    assert t is not None and t.case == "bounds" and t.range_m is None
+    (true_t,) = truth["targets"]
+    near, far = t.range_interval_m
+    assert near <= true_t["footprint_range_m"] <= far
+    g_near, g_far = true_t["range_interval_geometric_m"]
+    assert far - near <= 1.1 * (g_far - g_near)
+    assert t.as_json()["range_m"] is None
+
+
+def test_ray_meets_the_floor_where_geometry_says():
+    # From 1.32 m above the floor, 45° down: the floor 1.32 m ahead.
+    plane = np.array([0.0, 0.0, 1.0, 1.2])
+    d = np.array([[0.0, np.sqrt(0.5), -np.sqrt(0.5)]])
+    p = ray_plane(np.array([0.0, 0.0, 0.12]), d, plane)
+    assert np.allclose(p, [[0.0, 1.32, -1.2]])
+    assert np.all(np.isnan(ray_plane(np.zeros(3), -d, plane)))
+
+
+def test_fuse_refuses_a_cloud_without_a_pane():
+    dirs = np.array([[0.0, 1.0, 0.0]] * 50)
+    img = np.zeros((4, 6))
+    cam = Camera(np.eye(3), np.zeros(5), np.eye(3), np.zeros(3), (6, 4))
+    with pytest.raises(FuseError, match="no pane"):
+        fuse({a: img for a in (0.0, 45.0, 90.0, 135.0)}, dirs, np.full((3, 50), 5.0),
+             np.full((3, 50), 30.0), cam)
+    with pytest.raises(ValueError, match="the calibration's image 6 × 5"):
+        fuse({a: img for a in (0.0, 45.0, 90.0, 135.0)}, dirs, np.full((3, 50), 5.0),
+             np.full((3, 50), 30.0), Camera(np.eye(3), np.zeros(5), np.eye(3), np.zeros(3),
+                                            (6, 5)))
