@@ -56,7 +56,7 @@ def _colour_bar(rgb: np.ndarray, lo: float, hi: float, label: str, *, hue: bool 
     for k in range(5):
         y = round(k * (h - 1) / 4)
         _text(pad, f"{hi - k * (hi - lo) / 4:.3g}", (4, min(max(y + 5, 12), h - 3)))
-    _text(pad, label, (4, h // 2), scale=0.4, colour=(90, 90, 90))
+    _text(pad, label, (4, 3 * h // 8 + 5), scale=0.4, colour=(90, 90, 90))  # between ticks
     return np.concatenate([rgb, np.full((h, 4, 3), 255, np.uint8), bar, pad], axis=1)
 
 

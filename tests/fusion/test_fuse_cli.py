@@ -99,3 +99,26 @@ def test_a_room_without_glass_is_refused(fuse_session, tmp_path, capsys):
     assert main(["fuse", str(s)]) == 2
     assert "no pane" in capsys.readouterr().err
     assert not (s / "fusion").exists()
+
+
+@pytest.mark.slow
+def test_report_opens_in_headless_chromium_with_its_images(door, tmp_path):
+    import subprocess
+    import tempfile
+
+    import cv2
+
+    shot = tmp_path / "report.png"
+    with tempfile.TemporaryDirectory() as profile:
+        subprocess.run(
+            ["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+             "--disable-background-networking", "--disable-component-update", "--disable-sync",
+             f"--user-data-dir={profile}", "--hide-scrollbars", "--window-size=1280,2400",
+             f"--screenshot={shot}", (door / "fusion" / "report.html").as_uri()],
+            check=True, timeout=120, capture_output=True)
+    img = cv2.imread(str(shot))
+    assert img is not None and img.shape[:2] == (2400, 1280)
+    # Loaded figures fill the page with colour maps; broken images leave it white with icons.
+    hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
+    assert np.mean(img.min(axis=2) < 235) > 0.35
+    assert np.mean(hsv[..., 1] > 120) > 0.08
