@@ -26,6 +26,7 @@ demo: $(STAMP)
 	$(PY) -m app.demo
 
 test: $(STAMP)
+	@sh .ci/system-deps chromium
 	$(MAKE) -C firmware test
 	$(PY) -m pytest
 
