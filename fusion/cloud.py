@@ -223,8 +223,8 @@ def accumulate(dirs_lidar: np.ndarray, range_m: np.ndarray, intensity: np.ndarra
     n_valid = np.sum(np.isfinite(R), axis=0)
     cols = np.flatnonzero(n_valid >= min_returns)
     Rc, Ic = R[:, cols], inten[:, cols]
-    med = np.nanmedian(Rc, axis=0)
-    mad = np.nanmedian(np.abs(Rc - med), axis=0)
+    med = _column_median(Rc, n_valid[cols])
+    mad = _column_median(np.abs(Rc - med), n_valid[cols])
     sig = np.maximum(1.4826 * mad, floor_m)
     keep = np.isfinite(Rc) & (np.abs(Rc - med) <= clip_sigma * sig)
     n = keep.sum(axis=0)
@@ -236,6 +236,15 @@ def accumulate(dirs_lidar: np.ndarray, range_m: np.ndarray, intensity: np.ndarra
     return Cloud(dirs[cols] * mean[:, None], i_mean.astype(np.float32), cols.astype(np.int64),
                  int(dirs.shape[0]), se, n.astype(np.int32),
                  np.full(cols.size, SOURCE_LIDAR, np.uint8))
+
+
+def _column_median(a: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Median of each column of (K, M) ``a`` over its ``n`` finite entries (NaN sorts last):
+    one sort, where ``nanmedian`` takes a slow masked path."""
+    srt = np.sort(a, axis=0)
+    lo = np.take_along_axis(srt, ((n - 1) // 2)[None], axis=0)[0]
+    hi = np.take_along_axis(srt, (n // 2)[None], axis=0)[0]
+    return 0.5 * (lo + hi)
 
 
 def fit_plane_ransac(xyz_m: np.ndarray, *, distance_m: float, iterations: int = 300,
@@ -262,10 +271,12 @@ def fit_plane_ransac(xyz_m: np.ndarray, *, distance_m: float, iterations: int = 
         nrm, d = nrm[good], d[good]
     if nrm.shape[0] == 0:
         return none
-    # Count inliers in blocks so the (planes × points) matrix stays small.
+    # Score the candidates on a fixed random subset (a plane's share of 4000 points ranks it
+    # as well as its share of all of them), in blocks so the matrix stays small.
+    sub = pts if pts.shape[0] <= 4000 else pts[rng.choice(pts.shape[0], 4000, replace=False)]
     counts = np.zeros(nrm.shape[0], np.int64)
-    for s in range(0, pts.shape[0], 20000):
-        counts += (np.abs(pts[s:s + 20000] @ nrm.T + d) <= distance_m).sum(axis=0)
+    for s in range(0, sub.shape[0], 2000):
+        counts += (np.abs(sub[s:s + 2000] @ nrm.T + d) <= distance_m).sum(axis=0)
     best = int(np.argmax(counts))
     plane = np.append(nrm[best], d[best])
     for _ in range(3):  # least-squares refits on the inliers

@@ -86,9 +86,12 @@ def segment_target(s0: np.ndarray, footprint: np.ndarray, *, sigma_px: float = 3
     if rows.size < 10:
         return None
     sm = smooth_s0(s0, sigma_px=sigma_px).astype(np.float64)
-    bg = np.full(sm.shape, np.nan)
-    for r in rows:
-        bg[r] = np.median(sm[r, footprint[r]])
+    # Each row's median inside the footprint: one sort with the outside pushed to the end.
+    n = footprint.sum(axis=1)
+    srt = np.sort(np.where(footprint, sm, np.inf), axis=1)
+    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[:, None], axis=1)[:, 0]
+    hi = np.take_along_axis(srt, (n // 2)[:, None], axis=1)[:, 0]
+    bg = np.where(n > 0, 0.5 * (lo + hi), np.nan)[:, None]
     res = np.where(footprint, sm - bg, 0.0)
     sig = 1.4826 * float(np.median(np.abs(res[footprint])))
     if not sig > 0:

@@ -48,6 +48,7 @@ class Glass:
     pane_slots : (M,) int64, slots of the pane's own points.
     rms_m : RMS distance of the pane's points from the plane, metres.
     beyond_fraction : share of the blind zone's returns that come from beyond the plane.
+    beam_spacing_rad : the LiDAR's typical angle between neighbouring beams.
     """
 
     plane: np.ndarray
@@ -56,6 +57,7 @@ class Glass:
     pane_slots: np.ndarray
     rms_m: float
     beyond_fraction: float
+    beam_spacing_rad: float
 
     @property
     def normal_lidar(self) -> np.ndarray:
@@ -114,16 +116,18 @@ def find_glass(cloud: Cloud, dirs_lidar: np.ndarray, *, min_area_m2: float = 0.3
     plane, _ = _vertical_plane(cloud.xyz_m[cand[weak[cand]]], distance_m, seed, max_tilt_deg)
     if not np.all(np.isfinite(plane)):
         return None
+    tree = cKDTree(dirs)
+    spacing = _spacing_rad(dirs, tree)
     dist = np.abs(cloud.xyz_m[cand] @ plane[:3] + plane[3])
     # The specular spot reads a few cm short (saturation bias): a wider band for it.
     on = cand[(dist <= distance_m) | (sat[cand] & (dist <= 2 * distance_m + 0.03))]
-    patch = _largest_patch(dirs, cloud.slot[on])
+    patch = _largest_patch(dirs, cloud.slot[on], spacing)
     # Pane points brighter than the weak threshold (a byte of 1–4 now and then) are still pane:
     # on the plane, beside the patch. Left out they would read as holes with edges inside.
     dist_all = np.abs(cloud.xyz_m @ plane[:3] + plane[3])
     paneish = (cloud.intensity < PANE_MAX_INTENSITY) | (cloud.intensity >= SATURATED_INTENSITY)
     maybe = np.flatnonzero((dist_all <= distance_m) & paneish)
-    members = _grow(dirs, cloud.slot[on][patch], cloud.slot[maybe])
+    members = _grow(dirs, cloud.slot[on][patch], cloud.slot[maybe], spacing)
     keep = np.isin(cloud.slot, members)
     slots, pts = cloud.slot[keep], cloud.xyz_m[keep]
     u_ax, v_ax = pane_axes(plane[:3])
@@ -132,7 +136,7 @@ def find_glass(cloud: Cloud, dirs_lidar: np.ndarray, *, min_area_m2: float = 0.3
     if area < min_area_m2:
         log.info("weak planar patch of %.2f m² is below %.2f m²: no pane", area, min_area_m2)
         return None
-    corners = _corners(dirs, set(slots.tolist()), slots, plane, u_ax, v_ax, cloud)
+    corners = _corners(dirs, slots, plane, u_ax, v_ax, tree, spacing)
     if corners is None:
         return None
     blind = blind_zone(dirs, plane, corners)
@@ -145,7 +149,7 @@ def find_glass(cloud: Cloud, dirs_lidar: np.ndarray, *, min_area_m2: float = 0.3
         log.info("%.0f %% of the patch's beams return from beyond it: not a pane", 100 * frac)
         return None
     rms = float(np.sqrt(np.mean((pts @ plane[:3] + plane[3]) ** 2)))
-    return Glass(plane, corners, blind, slots, rms, frac)
+    return Glass(plane, corners, blind, slots, rms, frac, spacing)
 
 
 def blind_zone(dirs_lidar: np.ndarray, plane: np.ndarray, corners_lidar: np.ndarray
@@ -192,7 +196,7 @@ def _spacing_rad(dirs: np.ndarray, tree: cKDTree) -> float:
     return float(np.median(d[:, 4]))
 
 
-def _largest_patch(dirs: np.ndarray, slots: np.ndarray) -> np.ndarray:
+def _largest_patch(dirs: np.ndarray, slots: np.ndarray, spacing: float) -> np.ndarray:
     """Indices into ``slots`` of their largest angularly connected group."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -201,7 +205,6 @@ def _largest_patch(dirs: np.ndarray, slots: np.ndarray) -> np.ndarray:
         return np.zeros(0, np.int64)
     sub = dirs[slots]
     tree = cKDTree(sub)
-    spacing = _spacing_rad(dirs, cKDTree(dirs))
     pairs = tree.query_pairs(2.0 * spacing, output_type="ndarray")
     g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
                    shape=(slots.size, slots.size))
@@ -210,10 +213,9 @@ def _largest_patch(dirs: np.ndarray, slots: np.ndarray) -> np.ndarray:
     return np.flatnonzero(labels == big)
 
 
-def _grow(dirs: np.ndarray, seed_slots: np.ndarray, extra_slots: np.ndarray, *, rounds: int = 3
-          ) -> np.ndarray:
+def _grow(dirs: np.ndarray, seed_slots: np.ndarray, extra_slots: np.ndarray, spacing: float,
+          *, rounds: int = 3) -> np.ndarray:
     """``seed_slots`` plus the ``extra_slots`` angularly next to them (a few dilations)."""
-    spacing = _spacing_rad(dirs, cKDTree(dirs))
     members = set(seed_slots.tolist())
     rest = np.setdiff1d(extra_slots, seed_slots)
     for _ in range(rounds):
@@ -239,21 +241,19 @@ def _hull_area(uv: np.ndarray) -> float:
         return 0.0
 
 
-def _corners(dirs: np.ndarray, pane_set: set[int], slots: np.ndarray, plane: np.ndarray,
-             u_ax: np.ndarray, v_ax: np.ndarray, cloud: Cloud) -> np.ndarray | None:
+def _corners(dirs: np.ndarray, slots: np.ndarray, plane: np.ndarray, u_ax: np.ndarray,
+             v_ax: np.ndarray, tree: cKDTree, spacing: float) -> np.ndarray | None:
     """4 corners from straight lines fitted to the patch's boundary samples on each side."""
-    tree = cKDTree(dirs)
-    spacing = _spacing_rad(dirs, tree)
-    nbr = tree.query_ball_point(dirs[slots], 2.0 * spacing)
-    a_list, b_list = [], []
-    for s, ns in zip(slots, nbr, strict=True):
-        for t in ns:
-            if t not in pane_set:
-                a_list.append(s)
-                b_list.append(t)
-    if len(a_list) < 12:
+    in_pane = np.zeros(dirs.shape[0], bool)
+    in_pane[slots] = True
+    dist, nb = tree.query(dirs[slots], k=16, distance_upper_bound=2.0 * spacing)
+    found = np.isfinite(dist)
+    nb_safe = np.where(found, nb, 0)
+    pair = found & ~in_pane[nb_safe]
+    a = np.repeat(slots, 16).reshape(-1, 16)[pair]
+    b = nb_safe[pair]
+    if a.size < 12:
         return None
-    a, b = np.asarray(a_list), np.asarray(b_list)
     mid = dirs[a] + dirs[b]
     mid /= np.linalg.norm(mid, axis=1, keepdims=True)
     pa = beam_on_plane(dirs[a], plane)
@@ -337,6 +337,10 @@ def _separating_line(pane: np.ndarray, outer: np.ndarray, pre: np.ndarray, sense
     p, o = near(pane), near(outer)
     if p.shape[0] < 2 or o.shape[0] < 2:
         return pre
+    # A few hundred beams per side pin the band as well as thousands (the programme grows).
+    rng = np.random.default_rng(0)
+    p = p if len(p) <= 200 else p[rng.choice(len(p), 200, replace=False)]
+    o = o if len(o) <= 200 else o[rng.choice(len(o), 200, replace=False)]
     n_p, n_o = len(p), len(o)
     n = n_p + n_o
     # Variables (a, b, m, ξ_1…ξ_n): pane  sense·(a·x + b − y) + ξ ≥ m,

@@ -23,7 +23,7 @@ import numpy as np
 
 from fusion.cloud import SOURCE_IMAGE, Cloud, accumulate
 from fusion.fill import TargetBlob, footprint_mask, image_points, segment_target
-from fusion.glass import Glass, beam_spacing_rad, find_glass
+from fusion.glass import Glass, find_glass
 from fusion.projection import Projection, colour_points, edge_strength, project_points, splat_for
 from fusion.ranging import BOUNDS, Floor, Target, camera_rays, fit_floor, range_target, ray_plane
 
@@ -127,7 +127,7 @@ def fuse(images: dict[float, np.ndarray], dirs_lidar: np.ndarray, range_m: np.nd
         raise FuseError("no pane in the LiDAR cloud (nothing to look behind)")
     lap("glass", 0.55)
     clear = np.isin(cloud.slot, glass.pane_slots)
-    splat = splat_for(beam_spacing_rad(dirs_lidar), camera.K)
+    splat = splat_for(glass.beam_spacing_rad, camera.K)
     proj = colour_points(cloud.xyz_m, K=camera.K, dist=camera.dist, R=camera.R, t=camera.t,
                          size=camera.size, maps={"s0": S[0], "dop": dop, "aop_deg": aop,
                                                  "edge": edge},
