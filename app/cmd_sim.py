@@ -27,7 +27,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from app.common import group, number_arg, to_json
+from app.common import emit, group, number_arg, to_json
 
 log = logging.getLogger(__name__)
 
