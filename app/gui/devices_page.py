@@ -15,9 +15,9 @@ from app.gui.health import DeviceState, Health
 from app.gui.imaging import colour_levels, panorama
 from app.gui.views import AngleDial, CloudView, ImagePanel, colours_by, make_cloud_view
 
-# At 1e-3 lx one frame's shot noise (~10 DN) hides a scene ~3 DN above black; 16 frames
-# bring the noise under the signal before the stretch amplifies both.
-DEFAULT_AVERAGE = 16
+# At 1e-3 lx one frame's shot noise (~10 DN) hides a scene ~3 DN above black; 25 frames
+# (one second of frames) bring the noise under the signal before the stretch amplifies both.
+DEFAULT_AVERAGE = 25
 
 
 class PolarizerPanel(QtWidgets.QGroupBox):
