@@ -7,11 +7,12 @@ import resource
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from tests.bench.run import Case, Measurement, time_ms
+from tests.bench.run import Case, Measurement
 from tests.conftest import shared_data_dir
 
 
@@ -24,7 +25,23 @@ def _simd() -> str:
     return next((k for k in ("AVX512_SKX", "AVX512F", "AVX2", "SSE42") if have.get(k)), "no SIMD")
 
 
-ON_ONE_CORE = f"1 core, {_simd()}"
+ON_ONE_CORE = f"1 core, {_simd()}, CPU time"
+
+
+def time_ms(fn: Callable[[], object], *, repeat: int = 30, warmup: int = 3) -> float:
+    """Median CPU time of ``fn()`` in ms: on a shared machine the wall time of one core's work
+    says more about the neighbours than about the code. Equal to the wall time when the core is
+    free (the work is single-threaded)."""
+    import statistics
+
+    for _ in range(warmup):
+        fn()
+    samples = []
+    for _ in range(repeat):
+        t0 = time.process_time_ns()
+        fn()
+        samples.append((time.process_time_ns() - t0) / 1e6)
+    return statistics.median(samples)
 DEVICE_RATE = 1600  # packets/s of a full-rate ML30S (160 packets per frame, 10 Hz)
 REPO = Path(__file__).resolve().parents[2]
 
