@@ -57,9 +57,11 @@ def test_selection_never_reads_the_sims_truth_metadata(rendered, tmp_path) -> No
 def test_huge_arguments_are_refused_naming_them_and_write_nothing(tmp_path, capsys, argv,
                                                                    name) -> None:
     out = tmp_path / "s"
-    with pytest.raises(SystemExit) as exc:
-        main(["sim", "render", "--out", str(out), *argv])
-    assert exc.value.code == 2
+    try:  # a usage error is exit 2, whether argparse or the handler refuses it
+        rc = main(["sim", "render", "--out", str(out), *argv])
+    except SystemExit as exc:
+        rc = exc.code
+    assert rc == 2
     assert name in capsys.readouterr().err
     assert not out.exists()
     with pytest.raises(ValueError, match=name):
