@@ -195,13 +195,33 @@ def write_cloud(
     drivers.fileio.OutputError : the file cannot be written (names the path).
     """
     p = Path(path)
+    data = encode_cloud(_suffix(p), xyz_m, intensity, fields=fields, comment=comment)
+    atomic_write_bytes(p, data)
+    return len(np.asarray(xyz_m))
+
+
+def _suffix(p: Path) -> str:
     suffix = p.suffix.lower()
     if suffix not in FORMATS:
         raise ValueError(f"{p}: unknown format {suffix!r}; expected one of {', '.join(FORMATS)}")
+    return suffix
+
+
+def encode_cloud(
+    suffix: str,
+    xyz_m: ArrayLike,
+    intensity: ArrayLike,
+    *,
+    fields: Mapping[str, ArrayLike] | None = None,
+    comment: str = "polarfuse point cloud, metres",
+) -> bytes:
+    """The bytes :func:`write_cloud` writes, for a writer with its own file handling (a
+    session's manifest). ``suffix`` is ``".ply"`` or ``".pcd"``."""
+    if suffix not in FORMATS:
+        raise ValueError(f"format {suffix!r}: expected one of {', '.join(FORMATS)}")
     rec = cloud_records(xyz_m, intensity, fields)
     header = _ply_header(rec, comment) if suffix == ".ply" else _pcd_header(rec, comment)
-    atomic_write_bytes(p, header + rec.tobytes())
-    return len(rec)
+    return header + rec.tobytes()
 
 
 # --------------------------------------------------------------------------------------- reading
@@ -327,11 +347,15 @@ def read_cloud(path: str | os.PathLike[str]) -> Cloud:
     FileNotFoundError : no such file.
     """
     p = Path(path)
-    suffix = p.suffix.lower()
+    suffix = _suffix(p)
+    return decode_cloud(suffix, p.read_bytes(), name=str(p))
+
+
+def decode_cloud(suffix: str, data: bytes, *, name: str = "<cloud>") -> Cloud:
+    """A cloud from the bytes of a ``.ply`` or ``.pcd`` file (``name`` for messages)."""
     if suffix not in FORMATS:
-        raise ValueError(f"{p}: unknown format {suffix!r}; expected one of {', '.join(FORMATS)}")
-    data = p.read_bytes()
-    return _read_ply(data, str(p)) if suffix == ".ply" else _read_pcd(data, str(p))
+        raise ValueError(f"{name}: format {suffix!r}: expected one of {', '.join(FORMATS)}")
+    return _read_ply(data, name) if suffix == ".ply" else _read_pcd(data, name)
 
 
 # ------------------------------------------------------------------------------------ KITTI .bin
