@@ -106,7 +106,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p = verbs.add_parser(
         "info", help="frames and packet accounting of a recording", parents=parents
     )
-    p.add_argument("file", metavar="FILE.pcap", help="a pcap or pcapng recording")
+    p.add_argument("file", metavar="FILE.pcap|SESSION",
+                   help="a pcap or pcapng recording, or a session folder (its streams/lidar.pcap)")
     p.set_defaults(func=_info)
 
     p = verbs.add_parser(
@@ -186,7 +187,7 @@ def _info(args: argparse.Namespace) -> int:
 
     layouts: dict[str, int] = {}
     frames = complete = 0
-    path = _input(args.file, "capture file")
+    path = _capture(args.file)
     with PcapSource(path, port=args.port, device_ip=args.device_ip, table_from_file=False) as src:
         for f in src:
             frames += 1
@@ -226,19 +227,30 @@ def _check_correction(args: argparse.Namespace, layout: Any) -> None:
         )
 
 
+def _is_session(p: Path) -> bool:
+    return p.is_dir() and (p / "session.json").is_file()
+
+
+def _capture(file: str) -> Path:
+    """The recording ``file`` names: a pcap, or a session folder's ``streams/lidar.pcap``."""
+    if _is_session(Path(file)):
+        return _input(str(Path(file) / "streams" / "lidar.pcap"), "LiDAR recording in the session")
+    return _input(file, "capture file")
+
+
 def _recording(args: argparse.Namespace) -> tuple[Path, Any]:
     """The recording and angle table ``export`` reads: a pcap and ``--cal``, or a session folder
     and its own table unless ``--cal`` names another."""
     p = Path(args.file)
-    if p.is_dir() and (p / "session.json").is_file():
-        pcap = _input(str(p / "streams" / "lidar.pcap"), "LiDAR recording in the session")
+    if _is_session(p):
+        pcap = _capture(args.file)
         own = p / "streams" / "lidar.cal"
         if args.cal is None and not own.is_file():
             raise UsageError(
                 f"{p}: the session holds no angle table (streams/lidar.cal); pass --cal"
             )
         return pcap, _table(args.cal or str(own))
-    path = _input(args.file, "capture file")
+    path = _capture(args.file)
     if args.cal is None:
         raise UsageError("--cal: the recording's angle table is needed (FILE.cal)")
     return path, _table(args.cal)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +61,7 @@ def test_export_per_frame_clouds(a1: Capture, tmp_path, fmt) -> None:
         assert (got.fields["frame"] == k).all()
 
 
-def test_a_sessions_lidar_exports_with_its_own_table(a1: Capture, tmp_path) -> None:
+def test_a_sessions_lidar_exports_with_its_own_table(a1: Capture, tmp_path, capsys) -> None:
     from drivers.session import SessionWriter
 
     session = tmp_path / "session"
@@ -70,6 +71,9 @@ def test_a_sessions_lidar_exports_with_its_own_table(a1: Capture, tmp_path) -> N
     out = tmp_path / "velodyne"
     assert main(["lidar", "export", str(session), "--per-frame", "--out", str(out)]) == 0
     _check_bins(out, _frames(a1), range(10))
+    capsys.readouterr()
+    assert main(["lidar", "info", str(session), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["complete_frames"] == 10
 
 
 def test_bin_without_per_frame_and_pcap_without_cal_are_refused(a1: Capture, tmp_path, capsys):
