@@ -571,10 +571,14 @@ def read_udp_batches(
     ValueError : the file is neither pcap nor pcapng, or corrupt (the message names it).
     FileNotFoundError : no such file.
     """
+    records = skipped = 0
     for rec in _record_chunks(path, chunk_bytes=chunk_bytes or CHUNK_BYTES):
         batch = _udp_batch(rec)
+        records += len(rec.off)
+        skipped += len(rec.off) - len(batch)
         if len(batch):
             yield batch
+    log.debug("%s: %d records, %d skipped (not IPv4 UDP)", path, records, skipped)
 
 
 def read_udp(path: str | os.PathLike[str], *, port: int | None = None) -> Iterator[UdpDatagram]:
