@@ -8,6 +8,7 @@ Every module of the four rooms is parsed with ``ast`` (imports inside functions 
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 import pytest
@@ -27,6 +28,7 @@ def _module_name(root: Path, path: Path) -> list[str]:
     return parts[:-1] if parts[-1] == "__init__" else parts
 
 
+@functools.cache
 def imported_rooms(root: Path, path: Path) -> list[tuple[int, str]]:
     """(line, top-level package) of every import in the module at ``path`` under ``root``."""
     tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
