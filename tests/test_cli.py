@@ -23,6 +23,7 @@ def test_unknown_command_exits_2() -> None:
     assert exc.value.code == 2
 
 
+@pytest.mark.slow
 def test_console_script_runs() -> None:
     out = subprocess.run(
         [sys.executable, "-m", "app.cli", "--version"], capture_output=True, text=True, check=True
@@ -67,6 +68,7 @@ def _cli(*args: str) -> subprocess.CompletedProcess[str]:
                           text=True, timeout=120)  # fmt: skip
 
 
+@pytest.mark.slow
 def test_json_and_log_level_before_the_verb_are_honoured(shared_data) -> None:
     # Both used to be undone by the verb's own defaults: text came out, and no debug lines.
     path = str(shared_data / A1)
@@ -78,6 +80,7 @@ def test_json_and_log_level_before_the_verb_are_honoured(shared_data) -> None:
     assert json.loads(after.stdout) == json.loads(out.stdout) and "DEBUG" not in after.stderr
 
 
+@pytest.mark.slow
 def test_with_json_a_failure_is_a_document_on_stdout(tmp_path) -> None:
     out = _cli("--json", "lidar", "info", str(tmp_path / "none.pcap"))
     assert out.returncode == 2 and out.stderr.count("\n") == 1
@@ -89,6 +92,7 @@ def test_with_json_a_failure_is_a_document_on_stdout(tmp_path) -> None:
     assert doc["exit"] == 2 and "FILE.pcap" in doc["error"]
 
 
+@pytest.mark.slow
 def test_the_help_lists_the_common_flags_at_every_level() -> None:
     for args in ((), ("lidar",), ("lidar", "info")):
         out = _cli(*args, "--help")

@@ -16,6 +16,7 @@ from drivers.types import FrameSource, LidarSource, Source
 A1 = "ml30s/ML30S_A1_Default.pcap"
 
 
+@pytest.mark.slow
 def test_pcap_source_reads_iterates_counts_and_ends(shared_data: Path) -> None:
     path = shared_data / A1
     with open_source(path) as src:

@@ -67,6 +67,7 @@ def test_digest_follows_what_the_host_build_reads(firmware: Path) -> None:
     assert source_digest(firmware) != before
 
 
+@pytest.mark.slow
 def test_a_failed_build_names_the_command_and_leaves_nothing(firmware: Path, tmp_path: Path):
     broken = firmware / "core" / "pf_ring.c"
     broken.write_text(broken.read_text() + "\nthis is not C;\n")

@@ -45,6 +45,7 @@ def _tool(name: str, *args: str) -> str:
     ).stdout
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("target", ["unit", "unit-san"])
 def test_c_unit_and_fuzz_tests_pass(target: str) -> None:
     out = _make(target)
@@ -59,6 +60,7 @@ def test_c_unit_and_fuzz_tests_pass(target: str) -> None:
     assert "fuzz: 100000 strings + 2000 over-long lines" in out.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("target", "case"),
     [
@@ -107,6 +109,7 @@ def _size_by_section(elf: Path) -> dict[str, int]:
     return sizes
 
 
+@pytest.mark.slow
 def test_cross_build_fits_the_chip(elf: Path) -> None:
     s = _size_by_section(elf)
     flash = sum(s.get(k, 0) for k in (".init", ".vector", ".text", ".data"))
@@ -167,12 +170,14 @@ def handlers_not_ending_in_mret(elf: Path) -> list[str]:
     return bad
 
 
+@pytest.mark.slow
 def test_every_interrupt_handler_ends_in_mret(elf: Path) -> None:
     assert handlers_not_ending_in_mret(elf) == []
     names = {_symbols(elf)[a][0] for a in _vector_entries(elf)[1:] if a}
     assert {"tim3_handler", "usb_lp_handler", "default_handler"} <= names
 
 
+@pytest.mark.slow
 def test_mret_check_catches_a_handler_that_returns_with_ret(tmp_path: Path) -> None:
     # A handler built without the interrupt attribute, as upstream GCC builds the WCH-only one.
     src = tmp_path / "bad.c"

@@ -305,6 +305,7 @@ def _rotation_crlb(scene, *, k_free: bool, sigma_px: float = 1.0) -> np.ndarray:
     return np.linalg.inv(jac.T @ jac / sigma_px**2)[:3, :3]
 
 
+@pytest.mark.slow
 def test_k_free_rotation_error_is_the_cramer_rao_limit_not_the_solver():
     """60 pairs without K: ~0.14° of rotation error is what the data allow, K from a chessboard
     is what brings it under 0.1° (the principal point trades against pan and tilt)."""

@@ -74,6 +74,7 @@ def test_disk_full_leaves_no_half_written_array(polar_files, tmp_path: Path, cap
     assert list(out.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_existing_outputs_are_refused_unless_overwrite(polar_files, tmp_path: Path, rng,
                                                        capsys):
     out = tmp_path / "o"

@@ -173,6 +173,7 @@ def test_calibrate_writes_the_contract_file(tmp_path: Path, rng, capsys):
     assert doc["size"] == [720, 576]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["dlt", "wls", "paper-polar"])
 def test_calibrate_other_methods_without_k(tmp_path: Path, rng, method):
     _, csv, _ = _calib_inputs(tmp_path, rng)
@@ -207,6 +208,7 @@ def test_calibrate_bad_inputs_exit_2_with_one_line(tmp_path: Path, rng, capsys):
     assert not (tmp_path / "x.json").exists()
 
 
+@pytest.mark.slow
 def test_demo_prints_the_table_next_to_the_truth(capsys):
     from app import demo
 
@@ -236,6 +238,7 @@ def test_unwritable_out_exits_2_naming_out_not_a_traceback(tmp_path: Path, rng, 
     assert "--out" in err and len(err.splitlines()) == 1, err
 
 
+@pytest.mark.slow
 def test_debias_after_gaussian_filter_does_not_overcorrect(tmp_path: Path, rng, capsys):
     """--filter gaussian --noise-dn: the correction must use the smoothed planes' variance."""
     # 600 × 600 px: the filter correlates pixels over ~2σ, leaving ~12 000 independent samples,

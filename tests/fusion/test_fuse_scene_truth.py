@@ -40,6 +40,7 @@ def test_footprint_range_is_the_nearest_floor_point_of_a_turned_box():
     assert footprint_range_m(b0) == pytest.approx(np.hypot(1.5, 4.5), abs=1e-9)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
 def test_door_shows_the_contact_and_window_hides_it(seed):
     _, door = make_scene("glass-door", seed=seed)

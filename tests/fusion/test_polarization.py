@@ -319,6 +319,7 @@ def test_dolp_statistics_of_real_scenes(shared_data: Path, name, median_ref, p90
     assert np.percentile(measured, 90) == pytest.approx(p90_ref, abs=0.01)
 
 
+@pytest.mark.slow
 def test_filtered_variance_matches_the_scatter_of_filtered_noise(rng):
     from fusion.polarization import filter_variance
 

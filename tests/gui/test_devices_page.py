@@ -15,6 +15,7 @@ def _health(gui, device):
     return gui.window.device_bar.indicators[device].health
 
 
+@pytest.mark.slow
 def test_device_bar_lights_and_log(gui, qtbot, screenshots):
     bar = gui.window.device_bar
     qtbot.waitUntil(lambda: _health(gui, "camera") is Health.GREEN
@@ -40,6 +41,7 @@ def test_device_bar_lights_and_log(gui, qtbot, screenshots):
     assert shots.distinct_colours(shots.region(gui.window, page.lidar.pano, pixels)) > 20
 
 
+@pytest.mark.slow
 def test_disconnect_and_reconnect_camera(gui, qtbot):
     page = gui.window.page("Devices")
     qtbot.waitUntil(lambda: _health(gui, "camera") is Health.GREEN, timeout=WAIT_MS)

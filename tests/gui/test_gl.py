@@ -47,6 +47,7 @@ def test_polarfuse_gui_starts_the_bench_and_stops_it_on_exit(display):
     assert "camera tcp://127.0.0.1" in r.stderr and "connected" in r.stderr
 
 
+@pytest.mark.slow
 def test_gui_without_a_display_says_so():
     env = {k: v for k, v in os.environ.items()
            if k not in ("DISPLAY", "WAYLAND_DISPLAY", "QT_QPA_PLATFORM")}

@@ -64,6 +64,7 @@ def test_bad_cal_files(tmp_path: Path, text: str, match: str) -> None:
         load_calibration(path)
 
 
+@pytest.mark.slow
 def test_save_and_load_round_trip(capture: Capture, tmp_path: Path) -> None:
     cal = load_calibration(capture.cal)
     out = tmp_path / "copy.cal"
@@ -153,6 +154,7 @@ def test_unknown_model_lists_the_known_ones() -> None:
         read_calibration_tcp("127.0.0.1", model="ML30X")
 
 
+@pytest.mark.slow
 def test_stray_cal_packet_beyond_the_set_does_not_block_the_table(a1: Capture) -> None:
     from drivers.ml30s.calibration import CalCollector
     from sim.ml30s_calserver import cal_packets, cal_pairs

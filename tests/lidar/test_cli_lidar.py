@@ -53,6 +53,7 @@ def test_export_npz_keeps_every_slot(a1: Capture, tmp_path: Path, capsys) -> Non
         assert (z["distance"] == 0).sum() == sum(int((f.distance == 0).sum()) for f in ref)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("suffix", [".ply", ".pcd"])
 def test_export_clouds_read_back_in_open3d(a1: Capture, tmp_path: Path, capsys, suffix) -> None:
     import open3d as o3d
@@ -85,6 +86,7 @@ def test_usage_errors_exit_2_with_one_line(a1: Capture, tmp_path: Path, capsys) 
         assert words in err and len(err.splitlines()) == 1, err
 
 
+@pytest.mark.slow
 def test_listen_counts_and_records(a1: Capture, tmp_path: Path, capsys) -> None:
     import socket
 
@@ -123,6 +125,7 @@ def _free_udp_port() -> int:
         return int(probe.getsockname()[1])
 
 
+@pytest.mark.slow
 def test_listen_takes_frames_so_none_is_dropped_past_the_queue(a1: Capture, capsys) -> None:
     # listen used to sleep between its counter lines without reading: once the receiver's
     # 16-frame queue was full every new frame was "dropped", 10 a second at the device's rate.
@@ -166,6 +169,7 @@ def test_discover_nothing_heard(capsys) -> None:
     assert got == {"devices": []}
 
 
+@pytest.mark.slow
 def test_calibration_read_over_tcp(a1: Capture, tmp_path: Path, capsys) -> None:
     out = tmp_path / "dev.cal"
     with CalServer(a1.cal) as server:
@@ -182,6 +186,7 @@ def test_calibration_read_over_tcp(a1: Capture, tmp_path: Path, capsys) -> None:
     assert "refused" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_device_ip_keeps_one_device_of_a_mixed_recording(a1: Capture, tmp_path: Path, capsys):
     from drivers.pcap import PcapWriter, read_udp
 

@@ -110,6 +110,7 @@ def _reference_xyz(cap: Capture) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(out), np.concatenate(keys)
 
 
+@pytest.mark.slow
 def test_xyz_matches_float64_formula_to_10_um(capture: Capture) -> None:
     frames, _ = _frames(capture)
     ref, keys = _reference_xyz(capture)
@@ -196,6 +197,7 @@ def test_malformed_packets_say_why(a1: Capture) -> None:
         decode_packet(good[:100])
 
 
+@pytest.mark.slow
 def test_plus_far_correction_is_off_by_default_and_bounded(shared_data) -> None:
     from .conftest import CAPTURES
 
@@ -220,6 +222,7 @@ def test_plus_far_correction_is_off_by_default_and_bounded(shared_data) -> None:
     assert not math.isnan(float(np.median(shift)))
 
 
+@pytest.mark.slow
 def test_plus_correction_runs_in_ep1_mode_too(shared_data) -> None:
     # No EP1 capture exists; the ML30S+ capture read as EP1 still has real ranges, and the
     # correction's bounds hold whatever the geometry: nothing moves below 3 m, and beyond it a

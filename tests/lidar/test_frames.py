@@ -103,6 +103,7 @@ def _faulty(clean: list[tuple[int, bytes]], rng) -> tuple[list, set, set, dict, 
     return arrivals, drops, dups, moved, garbage
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("batch", [0, 1000], ids=["push", "push_batch"])
 def test_faults_are_counted_exactly_and_good_points_unchanged(
     capture: Capture, rng, batch: int
@@ -143,6 +144,7 @@ def test_faults_are_counted_exactly_and_good_points_unchanged(
     assert ref_asm.totals.missing == 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("hold", [1, 32])
 def test_batches_give_the_frames_and_counts_of_single_pushes(capture: Capture, rng, hold) -> None:
     clean = capture.payloads()
@@ -251,6 +253,7 @@ def test_device_clock_jump_is_not_loss(a1: Capture, caplog: pytest.LogCaptureFix
     assert "clock step" in caplog.text
 
 
+@pytest.mark.slow
 def test_table_broadcast_on_the_data_port_gives_xyz(a1: Capture, tmp_path) -> None:
     from drivers.ml30s import open_source
     from drivers.pcap import PcapWriter

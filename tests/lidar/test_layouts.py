@@ -28,6 +28,7 @@ def _slot_meaning(model: str, echo: int, seq: int, g: int, k: int) -> tuple[int,
     return (seq % 160) * 40 + g, j + 4 * (seq >= 160), r
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("model", "echo"), [("ML30S", 2), ("ML30S+", 1), ("ML30S+", 2)])
 def test_synthetic_frame_decodes_to_its_rows_fovs_and_ranges(
     a1: Capture, rng, model: str, echo: int

@@ -35,6 +35,7 @@ def _collect(src: UdpSource, n: int) -> list:
     return [src.read(timeout_s=15) for _ in range(n)]
 
 
+@pytest.mark.slow
 def test_every_packet_received_at_five_times_the_device_rate(a1: Capture, tmp_path: Path):
     cal = load_calibration(a1.cal)
     ref = list(open_source(a1.pcap, cal=cal))
@@ -66,6 +67,7 @@ def test_every_packet_received_at_five_times_the_device_rate(a1: Capture, tmp_pa
     assert np.all(np.diff([d.t_ns for d in recorded]) >= 0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["broadcast", "multicast"])
 def test_broadcast_and_multicast_destinations(a1: Capture, mode: str) -> None:
     if mode == "broadcast":
@@ -82,6 +84,7 @@ def test_broadcast_and_multicast_destinations(a1: Capture, mode: str) -> None:
     assert sum(f.complete for f in frames) == 10
 
 
+@pytest.mark.slow
 def test_bounded_queue_drops_the_oldest_frames(a1: Capture) -> None:
     with UdpSource(0, host="127.0.0.1", max_frames=2) as src:
         proc = _send(a1.pcap, "127.0.0.1", src.port, "--rate", "8000")
@@ -156,6 +159,7 @@ def test_group_that_is_not_multicast_names_the_option(group: str) -> None:
         UdpSource(0, group=group)
 
 
+@pytest.mark.slow
 def test_discover_parses_real_heartbeats(shared_data: Path) -> None:
     beats = [
         d.payload

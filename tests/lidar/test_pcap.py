@@ -200,6 +200,7 @@ def test_writer_rejects_bad_endpoint(tmp_path: Path) -> None:
         w.write_udp(b"", 0, dst=("256.1.1.1", 2368))
 
 
+@pytest.mark.slow
 def test_chunked_reading_gives_every_record_across_chunk_edges(shared_data: Path) -> None:
     from drivers.pcap import read_udp_batches
 

@@ -29,6 +29,7 @@ datagram = st.builds(
 )
 
 
+@pytest.mark.slow
 @PROPS
 @given(st.lists(datagram, max_size=20))
 def test_pcap_round_trip_of_any_datagrams(tmp_path: Path, dgrams: list[UdpDatagram]) -> None:
@@ -39,6 +40,7 @@ def test_pcap_round_trip_of_any_datagrams(tmp_path: Path, dgrams: list[UdpDatagr
     assert list(read_udp(path)) == dgrams
 
 
+@pytest.mark.slow
 @PROPS
 @given(st.lists(st.binary(max_size=1400), max_size=40))
 def test_assembler_never_raises_on_junk(junk: list[bytes]) -> None:
@@ -49,6 +51,7 @@ def test_assembler_never_raises_on_junk(junk: list[bytes]) -> None:
     assert asm.totals.malformed + asm.totals.received + asm.totals.duplicated <= len(junk)
 
 
+@pytest.mark.slow
 @PROPS
 @given(st.binary(min_size=1304, max_size=1304))
 def test_check_packet_answers_any_1304_bytes(buf: bytes) -> None:
@@ -75,6 +78,7 @@ def ml30s_packet(draw: st.DrawFn) -> bytes:
     return bytes(body)
 
 
+@pytest.mark.slow
 @PROPS
 @given(st.lists(ml30s_packet(), min_size=1, max_size=60))
 def test_assembler_accounts_for_every_valid_packet(packets: list[bytes]) -> None:

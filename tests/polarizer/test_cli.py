@@ -38,6 +38,7 @@ def controller(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[str], str]]:
     proc.wait(timeout=10)
 
 
+@pytest.mark.slow
 def test_controller_prints_its_port_and_serves_the_polarizer_verbs(controller):
     proc, port = controller
     assert Path(port).is_symlink()
@@ -84,6 +85,7 @@ def test_controller_prints_its_port_and_serves_the_polarizer_verbs(controller):
     assert not os.path.lexists(port)
 
 
+@pytest.mark.slow
 def test_no_device_is_exit_3_with_one_line(tmp_path: Path):
     out = polarfuse("polarizer", "--port", str(tmp_path / "nothing"), "status", "--json")
     assert out.returncode == 3
@@ -93,12 +95,14 @@ def test_no_device_is_exit_3_with_one_line(tmp_path: Path):
     assert doc["exit"] == 3 and str(tmp_path / "nothing") in doc["error"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("deg", ["360", "-1", "north"])
 def test_bad_angle_is_exit_2_naming_it(deg: str):
     out = polarfuse("polarizer", "--port", "/dev/null", "move", deg)
     assert out.returncode == 2 and "DEG" in out.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("timeout", ["0", "-1", "nan", "soon"])
 def test_bad_timeout_is_exit_2_naming_it_before_any_device_is_opened(timeout: str):
     # A timeout that is not > 0 used to reach the driver (exit 3, "no answer") or, as 0, to
@@ -107,6 +111,7 @@ def test_bad_timeout_is_exit_2_naming_it_before_any_device_is_opened(timeout: st
     assert out.returncode == 2 and "argument --timeout" in out.stderr
 
 
+@pytest.mark.slow
 def test_flags_before_the_verb_are_honoured(controller):
     # --json given before the verb used to be undone by the verb's own default: text came out.
     _, port = controller
@@ -128,6 +133,7 @@ def _home(port: str, *, vmax: int = 3200) -> None:
         assert pol.set_setting("vmax", vmax) == vmax
 
 
+@pytest.mark.slow
 def test_ctrl_c_during_a_move_stops_the_motor_and_says_so(controller):
     # Ctrl-C used to end the command silently (rc 130) while the motor went on to 180°.
     _, port = controller
@@ -153,6 +159,7 @@ def test_ctrl_c_during_a_move_stops_the_motor_and_says_so(controller):
     assert said == status["deg"]
 
 
+@pytest.mark.slow
 def test_a_move_that_outlasts_its_timeout_says_what_the_device_said_and_stop_stops_it(controller):
     # --timeout 0.01 used to say "no answer" though the device had answered and was moving.
     _, port = controller

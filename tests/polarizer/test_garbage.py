@@ -4,6 +4,7 @@ non-blank line gets exactly one reply, bad ones an ``err``, and the driver still
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from drivers.polarizer import Polarizer
 from drivers.polarizer_protocol import Reply, parse_line
@@ -26,6 +27,7 @@ def random_lines(rng: np.random.Generator, n: int) -> list[bytes]:
     return lines
 
 
+@pytest.mark.slow
 def test_every_random_line_gets_one_reply_and_bad_ones_an_error(rng: np.random.Generator):
     vc = VirtualController(seed=7)
     vc.advance(0.01)

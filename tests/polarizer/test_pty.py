@@ -51,6 +51,7 @@ def wait_idle(pol: Polarizer, *, timeout_s: float = 5.0) -> Status:
         time.sleep(0.05)
 
 
+@pytest.mark.slow
 def test_unplug_mid_move_then_reconnect_reads_the_position_back(homed):
     vc, server, pol = homed
     handle = pol.start_move(90.0)
@@ -77,6 +78,7 @@ def test_unplug_mid_move_then_reconnect_reads_the_position_back(homed):
     assert server.unplugs == 1
 
 
+@pytest.mark.slow
 def test_mcu_reset_mid_move_is_an_error_then_unhomed_until_homed(homed):
     _, server, pol = homed
     boot = pol.identity.boot_count
@@ -96,6 +98,7 @@ def test_mcu_reset_mid_move_is_an_error_then_unhomed_until_homed(homed):
     assert pol.status().homed
 
 
+@pytest.mark.slow
 def test_live_stream_and_completion_callback_on_the_reader_thread(homed):
     _, _, pol = homed
     reports: list[AngleReport] = []
@@ -118,6 +121,7 @@ def test_live_stream_and_completion_callback_on_the_reader_thread(homed):
     assert np.all(np.diff(t_ns) >= 0)  # host arrival times, in order
 
 
+@pytest.mark.slow
 def test_a_line_held_up_in_the_server_is_not_acted_on_before_it_was_sent(homed, monkeypatch):
     # A loaded machine can hold the serving thread up after its last pass, while the host writes.
     # The MOVE must reach the MCU at the bench time it is read, not at the stale one of that
@@ -172,6 +176,7 @@ def test_link_onto_a_users_file_is_refused_and_the_file_kept(tmp_path: Path):
     assert precious.read_text() == "keep me"
 
 
+@pytest.mark.slow
 def test_a_callback_that_raises_does_not_stop_the_reader_thread(homed, caplog):
     # It used to kill the reader thread: the move's DONE and every later reply went unread.
     _, _, pol = homed
@@ -188,6 +193,7 @@ def test_a_callback_that_raises_does_not_stop_the_reader_thread(homed, caplog):
     assert "callback raised" in caplog.text
 
 
+@pytest.mark.slow
 def test_next_move_started_from_a_completion_callback_runs(homed):
     # The callback runs on the reader thread; a command sent from it used to wait for a reply
     # only that thread could read, and time out after three sends.

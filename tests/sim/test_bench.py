@@ -49,6 +49,7 @@ def _lidar_frames(session_dir: Path):
         return list(src)
 
 
+@pytest.mark.slow
 def test_render_writes_the_session_contract(glass_session, shared_data):
     out, summary = glass_session
     s = open_session(out)
@@ -99,6 +100,7 @@ def test_render_writes_the_session_contract(glass_session, shared_data):
     assert summary["lidar_frames"] >= 10
 
 
+@pytest.mark.slow
 def test_no_lidar_return_from_behind_the_pane(glass_session):
     out, _ = glass_session
     truth = open_session(out).read_json("truth.json")
@@ -127,6 +129,7 @@ def test_no_lidar_return_from_behind_the_pane(glass_session):
         assert on_pane.sum() > 1000  # the pane's own returns are there (≈1800 rays)
 
 
+@pytest.mark.slow
 def test_cli_render_open_room_returns_the_cart(tmp_path, capsys, shared_data):
     out = tmp_path / "open"
     rc = main(["sim", "render", "--scene", "open-room", "--out", str(out), "--seed", "2",
@@ -145,6 +148,7 @@ def test_cli_render_open_room_returns_the_cart(tmp_path, capsys, shared_data):
         assert on_cart.sum() > 300  # its front face through the opening: ≈640 fires
 
 
+@pytest.mark.slow
 def test_cli_errors_are_one_line_exit_2(tmp_path, capsys):
     (tmp_path / "s").mkdir()
     (tmp_path / "s" / "session.json").write_text("{}")
@@ -160,6 +164,7 @@ def test_cli_errors_are_one_line_exit_2(tmp_path, capsys):
     assert rc == 2 and "bad.json" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_serve_puts_the_devices_on_their_wires(shared_data):
     from drivers.camera import open_camera
     from drivers.polarizer import Polarizer
@@ -203,6 +208,7 @@ def test_serve_puts_the_devices_on_their_wires(shared_data):
     rx.close()
 
 
+@pytest.mark.slow
 def test_served_lidar_frames_decode_live_and_complete(shared_data):
     from drivers.ml30s import open_source
 
@@ -235,6 +241,7 @@ def test_served_lidar_frames_decode_live_and_complete(shared_data):
         assert np.all((fr.xyz[fr.valid] > lo) & (fr.xyz[fr.valid] < hi), axis=1).sum() > 300
 
 
+@pytest.mark.slow
 def test_sim_serve_command_prints_its_connection_line():
     proc = subprocess.run(
         [sys.executable, "-m", "app.cli", "sim", "serve", "--duration", "1.5"],
@@ -247,6 +254,7 @@ def test_sim_serve_command_prints_its_connection_line():
     assert set(line["lidar"]) == {"host", "port"}
 
 
+@pytest.mark.slow
 def test_sim_never_imports_fusion_or_app():
     for path in (REPO / "sim").glob("*.py"):
         tree = ast.parse(path.read_text(), filename=str(path))
@@ -260,6 +268,7 @@ def test_sim_never_imports_fusion_or_app():
                 assert name.split(".")[0] not in ("fusion", "app"), f"{path.name} imports {name}"
 
 
+@pytest.mark.slow
 def test_captured_angles_map_through_the_truths_zero_and_handedness(tmp_path, shared_data):
     # physics.md §6.2 check 5: Stokes computed from the four captured images with their
     # NOMINAL angles read the scene's AoP turned by −θ0 (handedness +1), the offset that
@@ -286,6 +295,7 @@ def test_captured_angles_map_through_the_truths_zero_and_handedness(tmp_path, sh
     assert turn_deg == pytest.approx(-np.mean(offsets), abs=0.3)
 
 
+@pytest.mark.slow
 def test_a_render_that_dies_midway_leaves_its_streams_listed_and_readable(tmp_path, monkeypatch,
                                                                           shared_data):
     # A crash mid-capture must leave the session readable with everything received so far;
@@ -314,6 +324,7 @@ def test_a_render_that_dies_midway_leaves_its_streams_listed_and_readable(tmp_pa
     assert rows and all(s.path(f"streams/camera/{r['file']}").is_file() for r in rows)
 
 
+@pytest.mark.slow
 def test_rendered_pcap_decodes_to_the_simulated_ranges_to_the_quantum(glass_session,
                                                                         shared_data):
     # The Done-when item on the sim's own frames (the wire tests use random words): the same

@@ -29,6 +29,7 @@ def glass_cart():
     return scene
 
 
+@pytest.mark.slow
 def test_noise_free_stokes_is_the_truth(glass_cart):
     cam = CameraSim(glass_cart, seed=3)
     ideal = {a: cam.frame_dn(_static(a), noise=False) for a in ANGLES}
@@ -38,6 +39,7 @@ def test_noise_free_stokes_is_the_truth(glass_cart):
     np.testing.assert_allclose(S, truth, rtol=0, atol=1e-6 * float(truth[0].max()))
 
 
+@pytest.mark.slow
 def test_high_light_stokes_from_noisy_exposures_within_1pct_of_s0(glass_cart):
     # Fixed gain (AGC at 0 dB) and 1 lx: walls near 125 DN per analyzer image, the brightest
     # sample 163 DN, clear of the white clip. 16 frames per angle, compared on 8 × 8 blocks;
@@ -70,6 +72,7 @@ def test_high_light_stokes_from_noisy_exposures_within_1pct_of_s0(glass_cart):
         assert err.max() < 0.01, f"S{k}: worst block off by {err.max():.2%} of S0"
 
 
+@pytest.mark.slow
 def test_low_light_noise_matches_the_model_clipping_included(glass_cart):
     # 10⁻³ lx, AGC railed: ~1 e⁻ of signal against 12 e⁻ read noise, so a good share of the
     # samples falls below the decoder's floor at Y = 1. The prediction: the luma low-pass
@@ -101,6 +104,7 @@ def test_low_light_noise_matches_the_model_clipping_included(glass_cart):
     assert math.sqrt((sigma**2).mean() / var_pred.mean()) > 1.05
 
 
+@pytest.mark.slow
 def test_moving_polarizer_during_an_exposure_changes_the_image(glass_cart):
     cam = CameraSim(glass_cart.with_lux(0.05), seed=6)
 
@@ -146,6 +150,7 @@ def _delivered_change_is_the_predicted_one(cam, moving, still, fields, pol):
     assert abs(d2.mean()) < 4 * d2.std() / math.sqrt(d2.size), d2.mean()
 
 
+@pytest.mark.slow
 def test_a_frame_that_did_not_see_the_sweep_fails_the_change_check(glass_cart):
     # The check above once asserted only that two noisy frames differ, which any two do.
     cam = CameraSim(glass_cart.with_lux(0.05), seed=6)
@@ -161,6 +166,7 @@ def test_a_frame_that_did_not_see_the_sweep_fails_the_change_check(glass_cart):
         _delivered_change_is_the_predicted_one(cam, a, b, fields, pol)
 
 
+@pytest.mark.slow
 def test_pixel_rays_project_back_onto_their_pixels(glass_cart):
     import cv2
 
@@ -175,6 +181,7 @@ def test_pixel_rays_project_back_onto_their_pixels(glass_cart):
     np.testing.assert_allclose(uv.reshape(-1, 2), want, atol=1e-3)
 
 
+@pytest.mark.slow
 def test_pane_transmission_is_weakly_polarizing_at_near_normal_incidence(glass_cart):
     cam = CameraSim(glass_cart, seed=0)
     t = cam.truth_arrays()
@@ -199,6 +206,7 @@ def test_pane_transmission_is_weakly_polarizing_at_near_normal_incidence(glass_c
     assert 2.0 < ratio < 4.0
 
 
+@pytest.mark.slow
 def test_photon_transfer_gives_the_specs_gain_and_read_noise(glass_cart):
     # physics.md §6.1: the photon-transfer curve (temporal variance vs mean on a flat field)
     # must give g = 1.45 DN/e⁻ and σ_read·g = 17.4 DN within 10 %. The card's luma low-pass
@@ -219,6 +227,7 @@ def test_photon_transfer_gives_the_specs_gain_and_read_noise(glass_cart):
     assert read_dn == pytest.approx(17.4, rel=0.10)
 
 
+@pytest.mark.slow
 def test_fixed_pattern_is_the_same_in_all_four_angle_images(glass_cart):
     # physics.md §1.4/§6.1: DSNU, hot pixels, PRNU and column offsets repeat in every image of a
     # capture, so in the dark the per-pixel temporal means of two angle images correlate by
@@ -242,6 +251,7 @@ def test_fixed_pattern_is_the_same_in_all_four_angle_images(glass_cart):
     assert got > 0.01  # the pattern is there at all
 
 
+@pytest.mark.slow
 def test_dop_noise_floor_on_unpolarized_walls_follows_the_rayleigh_law(glass_cart):
     # physics.md §6.2 check 1 / §2.8: on unpolarized regions the measured DoP is noise, with
     # median 1.665·σ_I/S0 for four equal-noise images (Rayleigh), within 10 %.
@@ -264,6 +274,7 @@ def test_dop_noise_floor_on_unpolarized_walls_follows_the_rayleigh_law(glass_car
     assert np.median(dop) == pytest.approx(want, rel=0.10)
 
 
+@pytest.mark.slow
 def test_agc_rails_at_night_and_holds_the_level_in_bright_light(glass_cart):
     # physics.md §1.5: at 10⁻³ lx the automatic gain sits on its +24 dB ceiling (1.45 DN/e⁻);
     # in bright light it comes off the rail and holds the mean video level at its target.

@@ -20,6 +20,7 @@ def lidar(shared_data):
             realism.lidar_stats(realism.sim_lidar_frames(shared_data, seed=0)))
 
 
+@pytest.mark.slow
 def test_range_noise_at_bench_ranges_within_15pct_of_the_real_ml30s(lidar):
     real, sim = lidar
     # physics.md §6.3: median per-slot temporal σ at 1.5–5 m, ±15 %.
@@ -30,6 +31,7 @@ def test_range_noise_at_bench_ranges_within_15pct_of_the_real_ml30s(lidar):
     assert sim["rms_dr_cm_1.5_5m"] == pytest.approx(real["rms_dr_cm_1.5_5m"], rel=0.15)
 
 
+@pytest.mark.slow
 def test_measurement_code_reproduces_the_specs_polarization_figures(shared_data):
     real = realism.real_polarization(shared_data)
     # physics.md §6.2 (measured there with the same procedure): carps 0.553, p90 0.80, AoLP
@@ -41,6 +43,7 @@ def test_measurement_code_reproduces_the_specs_polarization_figures(shared_data)
     assert 0.02 < real["window_scene_dolp_median"] < 0.035
 
 
+@pytest.mark.slow
 def test_sim_polarization_checks_of_the_spec():
     sim = realism.sim_polarization(seed=0)
     # (2) a frontal pane adds < 0.01 (the real window scene, its own polarization included,
@@ -54,6 +57,7 @@ def test_sim_polarization_checks_of_the_spec():
     assert sim["pane_oblique35_dop_median"] > 5 * sim["pane_frontal_dop_median"]
 
 
+@pytest.mark.slow
 def test_sim_low_light_frames_are_noisier_than_the_processed_real_ones(shared_data):
     import cv2
 

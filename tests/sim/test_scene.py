@@ -45,6 +45,7 @@ def test_bad_scene_files_name_the_file_and_field(tmp_path):
         make_scene("no-such-scene")
 
 
+@pytest.mark.slow
 def test_seeds_move_the_cart_but_keep_it_behind_the_pane():
     centres = []
     for seed in range(4):
@@ -58,6 +59,7 @@ def test_seeds_move_the_cart_but_keep_it_behind_the_pane():
     assert len({tuple(c) for c in centres}) == 4
 
 
+@pytest.mark.slow
 def test_truth_extrinsics_project_lidar_points_onto_what_the_camera_renders():
     scene, truth = make_scene("glass-cart", seed=2)
     cam = CameraSim(scene, seed=2)
@@ -80,6 +82,7 @@ def test_truth_extrinsics_project_lidar_points_onto_what_the_camera_renders():
     assert cam.depth_m[round(v), round(u)] == pytest.approx(z, abs=0.01)
 
 
+@pytest.mark.slow
 def test_calibration_board_poses_are_seen_by_both_sensors(table):
     scene, truth = make_scene("calib-board", seed=0)
     assert len(truth["board"]["poses"]) >= 10
@@ -104,6 +107,7 @@ def test_calibration_board_poses_are_seen_by_both_sensors(table):
         assert on_board.sum() > 300, f"pose {i}: {on_board.sum()} LiDAR fires on the board"
 
 
+@pytest.mark.slow
 def test_oblique_pane_fills_the_opening_and_polarizes_more(table):
     scene, truth = make_scene("glass-cart-oblique", seed=0)
     n = np.asarray(truth["glass"]["normal_lidar"])
@@ -116,6 +120,7 @@ def test_oblique_pane_fills_the_opening_and_polarizes_more(table):
     assert (first == "pane").sum() > 1000
 
 
+@pytest.mark.slow
 def test_target_size_is_width_height_depth_in_the_lidar_frame():
     # The contract's size_m is [w, h, d]; it once held the extents in X, Y, Z order, which
     # read as a 0.5 m tall, 1.0 m deep cart. The cart is 0.7 m wide (X), 1.0 m tall (Z) and
@@ -136,6 +141,7 @@ def test_target_size_is_width_height_depth_in_the_lidar_frame():
     assert board["size_m"] == pytest.approx([0.02, 0.56, 0.8], abs=1e-12)
 
 
+@pytest.mark.slow
 def test_objects_in_front_of_the_glass_are_seen_by_both_sensors(table):
     # The glass-cart has "a few objects in front of the glass"; the desk and the bin
     # once stood outside the camera's view, which then saw only the wall, the pane and the cart.
