@@ -8,7 +8,7 @@ APT_PY := libusb-1.0-0
 # The Qt xcb platform's libraries, and Xvfb for the GL views' tests and benches.
 APT_GUI := libxcb-icccm4 libxcb-keysyms1 xvfb xauth
 
-.PHONY: run demo test bench lint venv clean
+.PHONY: run demo test test-fast bench lint venv clean
 
 venv: $(STAMP)
 
@@ -33,6 +33,11 @@ test: $(STAMP)
 	@sh .ci/system-deps $(APT_GUI)
 	$(MAKE) -C firmware test
 	$(PY) -m pytest
+
+# The edit loop: every test not marked slow (each over ~3 s), in well under a minute.
+test-fast: $(STAMP)
+	@sh .ci/system-deps $(APT_GUI)
+	$(PY) -m pytest -m "not slow"
 
 bench: $(STAMP)
 	@sh .ci/system-deps $(APT_GUI)
