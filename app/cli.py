@@ -43,6 +43,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "app.cmd_gui",
     "app.cmd_capture",
     "app.cmd_session",
+    "app.cmd_fuse",
 )
 
 

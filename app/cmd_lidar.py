@@ -8,14 +8,17 @@ port; ``calibration`` reads a device's angle table over TCP into a ``.cal`` file
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import logging
 import math
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from app.common import UsageError, emit, group, number_arg
+from drivers.fileio import OutputError, check_output
 
 log = logging.getLogger(__name__)
 
@@ -37,10 +40,49 @@ def _frame_range(text: str) -> slice:
     return sel
 
 
-def _check_out(path: str | None, flag: str) -> None:
-    """Refuse an output path whose folder does not exist, naming the option, before any work."""
-    if path is not None and not Path(path).parent.is_dir():
+def _ipv4(text: str) -> str:
+    """An IPv4 dotted quad (``--device-ip``)."""
+    try:
+        return str(ipaddress.IPv4Address(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: not an IPv4 address") from None
+
+
+def _check_out(path: str | None, flag: str, *, overwrite: bool) -> None:
+    """Refuse, before any work, an output whose folder does not exist or that exists already
+    (unless ``overwrite``), naming the option."""
+    if path is None:
+        return
+    if not Path(path).parent.is_dir():
         raise UsageError(f"{flag} {path}: no such directory {Path(path).parent}")
+    try:
+        check_output(path, overwrite=overwrite)
+    except OutputError as exc:
+        raise UsageError(f"{flag} {exc}") from None
+
+
+def _input(path: str, what: str, flag: str = "") -> Path:
+    """An input file that exists and is not a folder, or a one-line refusal naming it."""
+    p = Path(path)
+    name = f"{flag} {path}" if flag else path
+    if p.is_dir():
+        raise UsageError(f"{name}: is a folder, not a {what}")
+    if not p.exists():
+        raise UsageError(f"{name}: no such {what}")
+    return p
+
+
+def _table(path: str | None, flag: str = "--cal") -> Any:
+    """The angle table a ``--cal`` option names (None when not given)."""
+    from drivers.ml30s import load_calibration
+
+    if path is None:
+        return None
+    p = _input(path, ".cal angle table", flag)
+    try:
+        return load_calibration(p)
+    except OSError as exc:
+        raise UsageError(f"{flag} {path}: cannot read: {exc.strerror or exc}") from None
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -54,6 +96,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     )
     data_port.add_argument(
         "--device-ip",
+        type=_ipv4,
         default=None,
         metavar="IP",
         help="only packets from this device (default: any)",
@@ -67,18 +110,28 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.set_defaults(func=_info)
 
     p = verbs.add_parser(
-        "export", help="points of a recording to .ply, .pcd or .npz", parents=parents
-    )
-    p.add_argument("file", metavar="FILE.pcap", help="a pcap or pcapng recording")
-    p.add_argument("--cal", required=True, metavar="FILE.cal", help="the device's angle table")
+        "export", help="points of a recording to .ply, .pcd or .npz, or one file per frame",
+        parents=parents,
+    )  # fmt: skip
+    p.add_argument("file", metavar="FILE.pcap|SESSION",
+                   help="a pcap or pcapng recording, or a session folder (its streams/lidar.pcap)")
+    p.add_argument("--cal", default=None, metavar="FILE.cal",
+                   help="the device's angle table (default for a session: its streams/lidar.cal)")
+    p.add_argument("--per-frame", action="store_true",
+                   help="OUT is a folder: one file per frame, named by frame id (000000.bin …)")
+    p.add_argument("--format", choices=["bin", "ply", "pcd", "npz"], default="bin",
+                   help="with --per-frame: bin (KITTI velodyne: float32 x y z reflectance), "
+                   "ply, pcd or npz (default bin)")  # fmt: skip
     p.add_argument(
         "--frames",
         type=_frame_range,
-        default=slice(0, None),
+        default=None,
         metavar="A:B",
         help="frames A to B-1, 0-based (default: all)",
     )
-    p.add_argument("--out", required=True, metavar="OUT", help="OUT.ply, OUT.pcd or OUT.npz")
+    p.add_argument("--out", required=True, metavar="OUT",
+                   help="OUT.ply, OUT.pcd or OUT.npz; a folder with --per-frame")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
     p.add_argument(
         "--plus-correction",
         action="store_true",
@@ -90,6 +143,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--host", default="", help="local address to bind (default: all)")
     p.add_argument("--group", default=None, help="multicast group to join")
     p.add_argument("--record", default=None, metavar="OUT.pcap", help="also record to a pcap")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT.pcap")
     p.add_argument("--cal", default=None, metavar="FILE.cal", help="angle table (for XYZ)")
     p.add_argument(
         "--seconds",
@@ -122,6 +176,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         help="which read protocol (default ML30S: A1/B1)",
     )
     p.add_argument("--out", required=True, metavar="OUT.cal", help="where to write the table")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT.cal")
     p.add_argument("--timeout", type=float, default=5.0, metavar="S")
     p.set_defaults(func=_calibration)
 
@@ -131,9 +186,8 @@ def _info(args: argparse.Namespace) -> int:
 
     layouts: dict[str, int] = {}
     frames = complete = 0
-    with PcapSource(
-        args.file, port=args.port, device_ip=args.device_ip, table_from_file=False
-    ) as src:
+    path = _input(args.file, "capture file")
+    with PcapSource(path, port=args.port, device_ip=args.device_ip, table_from_file=False) as src:
         for f in src:
             frames += 1
             complete += f.complete
@@ -164,41 +218,108 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_correction(args: argparse.Namespace, layout: Any) -> None:
+    if args.plus_correction and not layout.model.startswith("ML30S+"):
+        raise UsageError(
+            f"--plus-correction: the ML30S+ far-range correction does not apply to {args.file}, "
+            f"which holds {layout.name} packets"
+        )
+
+
+def _recording(args: argparse.Namespace) -> tuple[Path, Any]:
+    """The recording and angle table ``export`` reads: a pcap and ``--cal``, or a session folder
+    and its own table unless ``--cal`` names another."""
+    p = Path(args.file)
+    if p.is_dir() and (p / "session.json").is_file():
+        pcap = _input(str(p / "streams" / "lidar.pcap"), "LiDAR recording in the session")
+        own = p / "streams" / "lidar.cal"
+        if args.cal is None and not own.is_file():
+            raise UsageError(
+                f"{p}: the session holds no angle table (streams/lidar.cal); pass --cal"
+            )
+        return pcap, _table(args.cal or str(own))
+    path = _input(args.file, "capture file")
+    if args.cal is None:
+        raise UsageError("--cal: the recording's angle table is needed (FILE.cal)")
+    return path, _table(args.cal)
+
+
 def _export(args: argparse.Namespace) -> int:
-    from drivers.ml30s import PcapSource, load_calibration
+    from drivers.ml30s import PcapSource
     from drivers.ml30s.export import FORMATS, export_frames
 
     out = Path(args.out)
-    if out.suffix.lower() not in FORMATS:
+    if args.per_frame:
+        _check_out_folder(out, overwrite=args.overwrite)
+    elif out.suffix.lower() == ".bin":
+        raise UsageError(f"--out {args.out}: a KITTI .bin holds one frame; add --per-frame")
+    elif out.suffix.lower() not in FORMATS:
         raise UsageError(f"--out {args.out}: expected a .ply, .pcd or .npz file")
-    _check_out(args.out, "--out")
-    cal = load_calibration(args.cal)
-    sel: slice = args.frames
+    else:
+        _check_out(args.out, "--out", overwrite=args.overwrite)
+    path, cal = _recording(args)
+    sel: slice = args.frames or slice(0, None)
     with PcapSource(
-        args.file, cal=cal, port=args.port, device_ip=args.device_ip,
+        path, cal=cal, port=args.port, device_ip=args.device_ip,
         plus_correction=args.plus_correction,
     ) as src:  # fmt: skip
-        # Keep only the frames asked for: a long recording does not fit in memory whole.
+        # Keep only the frames asked for (per frame: write each as it comes): a long recording
+        # does not fit in memory whole.
         chosen: list = []
         seen: int | None = 0
+        points = 0
         for f in src:
+            _check_correction(args, f.meta["layout"])
             if sel.stop is not None and f.frame_id >= sel.stop:
                 seen = None  # stopped early: the total is not known
                 break
             seen = f.frame_id + 1
-            if f.frame_id >= sel.start:
-                chosen.append(f)
+            if f.frame_id < sel.start:
+                continue
+            if args.per_frame:
+                points += _write_frame(f, out, args.format)
+                f = _Written(f.frame_id)
+            chosen.append(f)
+        port = src.port
     if not chosen:
+        if seen == 0:
+            who = f" from {args.device_ip}" if args.device_ip else ""
+            raise UsageError(f"{args.file}: no ML-30S frames on UDP port {port}{who}")
         has = "" if seen is None else f" (it has {seen})"
         raise UsageError(
             f"--frames {sel.start}:{'' if sel.stop is None else sel.stop} selects no frame "
             f"of {args.file}{has}"
         )
-    n = export_frames(chosen, out)
+    n = points if args.per_frame else export_frames(chosen, out)
     payload = {"out": str(out), "frames": len(chosen), "points": n,
                "first_frame": chosen[0].frame_id, "last_frame": chosen[-1].frame_id}  # fmt: skip
+    if args.per_frame:
+        payload["format"] = args.format
     emit(args, payload, f"{out}: {n} points from {len(chosen)} frames")
     return 0
+
+
+@dataclass(frozen=True)
+class _Written:
+    """A frame already written to its own file: only its id is kept."""
+
+    frame_id: int
+
+
+def _check_out_folder(out: Path, *, overwrite: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: is a file; --per-frame writes a folder")
+    if not out.parent.is_dir():
+        raise UsageError(f"--out {out}: no such directory {out.parent}")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise UsageError(f"--out {out}: a folder with files in it (pass --overwrite to "
+                         "replace its frames)")  # fmt: skip
+
+
+def _write_frame(frame: Any, out: Path, fmt: str) -> int:
+    from drivers.ml30s.export import frame_file_name, write_frame
+
+    return write_frame(frame, out / frame_file_name(frame, f".{fmt}"))
 
 
 def _read_until(src: Any, until_mono_s: float) -> None:
@@ -215,13 +336,13 @@ def _read_until(src: Any, until_mono_s: float) -> None:
 
 def _listen(args: argparse.Namespace) -> int:
     from drivers.errors import DeviceTimeout
-    from drivers.ml30s import UdpSource, load_calibration
+    from drivers.ml30s import UdpSource
     from drivers.ml30s.live import DATA_PORT
 
-    cal = load_calibration(args.cal) if args.cal else None
+    cal = _table(args.cal)
     if args.seconds is not None and not args.seconds > 0:
         raise UsageError(f"--seconds {args.seconds}: must be > 0")
-    _check_out(args.record, "--record")
+    _check_out(args.record, "--record", overwrite=args.overwrite)
     port = DATA_PORT if args.port is None else args.port
     t0 = time.monotonic()
     with UdpSource(
@@ -245,7 +366,9 @@ def _listen(args: argparse.Namespace) -> int:
             pass
         # What the receiver queued, so the frame counts are final.
         _read_until(src, time.monotonic())
-        counters = src.counters()
+    # After the close, which delivers the frames still open: a recording's last frame is
+    # counted as ``info`` counts it.
+    counters = src.counters()
     if counters["datagrams"] == 0:
         raise DeviceTimeout(f"udp port {port}: no packets in {time.monotonic() - t0:.1f} s")
     counters["seconds"] = round(time.monotonic() - t0, 3)
@@ -286,7 +409,7 @@ def _calibration(args: argparse.Namespace) -> int:
 
     if not args.timeout > 0:
         raise UsageError(f"--timeout {args.timeout}: must be > 0")
-    _check_out(args.out, "--out")
+    _check_out(args.out, "--out", overwrite=args.overwrite)
     cal = read_calibration_tcp(
         args.host, port=args.tcp_port, model=args.model, timeout_s=args.timeout
     )
