@@ -214,3 +214,39 @@ def test_camera_grab_writes_frames_with_kernel_timestamps_and_sequence_numbers(
     assert main(["camera", "grab", "/dev/video0", "--out", str(other), "--set", "gain=3"]) == 2
     assert "no control 'gain'" in capsys.readouterr().err
     assert not other.exists() and card.open_files == 0 and not card.buffers
+
+
+def test_camera_grab_takes_the_sim_frame_stream_too(tmp_path: Path, capsys) -> None:
+    import csv
+    import threading
+
+    from app.cli import main
+    from drivers.types import Frame
+    from sim.wires import FrameServer
+
+    server = FrameServer()
+    stop = threading.Event()
+    img = np.arange(12, dtype=np.uint8).reshape(3, 4)
+
+    def publish() -> None:
+        seq = 0
+        while not stop.wait(0.02):
+            server.publish(Frame(img, 1_700_000_000_000_000_000 + seq, seq, {}))
+            seq += 1
+
+    t = threading.Thread(target=publish, daemon=True)
+    t.start()
+    try:
+        out = tmp_path / "g"
+        assert main(["camera", "grab", server.url, "--out", str(out), "--frames", "3"]) == 0
+    finally:
+        stop.set()
+        t.join()
+        server.close()
+    rows = list(csv.DictReader((out / "frames.csv").open()))
+    assert len(rows) == 3 and all(r["t_kernel_ns"] == "" for r in rows)  # no kernel stamps here
+    seqs = [int(r["seq"]) for r in rows]
+    assert seqs == sorted(seqs) and all(int(r["t_ns"]) == 1_700_000_000_000_000_000 + s
+                                        for r, s in zip(rows, seqs, strict=True))
+    assert (out / rows[0]["file"]).read_bytes() == b"P5\n4 3\n255\n" + img.tobytes()
+    assert "3 frames from tcp://" in capsys.readouterr().out
