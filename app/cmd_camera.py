@@ -97,6 +97,15 @@ def _open(args: argparse.Namespace) -> Any:
         if controls:
             raise UsageError("--set: the frame stream has no controls")
         return open_camera(args.device, timeout_s=args.timeout)
+    if args.device.startswith("v4l2://"):  # a URL carries its own std/input/format
+        src = open_camera(args.device, timeout_s=args.timeout)
+        try:
+            for name, value in controls.items():
+                src.set_control(name, value)  # type: ignore[attr-defined]
+        except BaseException:
+            src.close()
+            raise
+        return src
     return V4l2Source(args.device, standard=args.std, input_index=args.input,
                       controls=controls, timeout_s=args.timeout)  # fmt: skip
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 from collections.abc import Iterable
 from pathlib import Path
@@ -101,7 +102,7 @@ class SerialLink:
             # The baud rate means nothing to USB-CDC or a pty; pyserial needs one.
             self._ser = serial.Serial(port, baudrate=baudrate, timeout=0.1, exclusive=True)
         except self._serial_error as exc:
-            raise LinkLost(f"{port}: cannot open: {exc}") from exc
+            raise LinkLost(f"{port}: cannot open: {_reason(exc)}") from exc
 
     def write(self, data: bytes) -> None:
         try:
@@ -129,6 +130,15 @@ class SerialLink:
             self._ser.close()
         except self._serial_error:
             log.debug("closing %s", self.port, exc_info=True)
+
+
+def _reason(exc: BaseException) -> str:
+    """The OS's words for why a port failed, without pyserial's wrapping of the same errno
+    ("[Errno 2] could not open port P: [Errno 2] No such file or directory: 'P'")."""
+    code = exc.args[0] if exc.args and isinstance(exc.args[0], int) else None
+    if code is None:
+        code = getattr(exc, "errno", None)
+    return os.strerror(code) if isinstance(code, int) and code > 0 else str(exc)
 
 
 def find_ports(
