@@ -75,9 +75,15 @@ def test_json_and_log_level_before_the_verb_are_honoured(shared_data) -> None:
     out = _cli("--json", "--log-level", "debug", "lidar", "info", path)
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["frames"] == 10
-    assert "DEBUG drivers.pcap" in out.stderr
     after = _cli("lidar", "info", path, "--json")
-    assert json.loads(after.stdout) == json.loads(out.stdout) and "DEBUG" not in after.stderr
+    assert json.loads(after.stdout) == json.loads(out.stdout)
+    # The dispatcher logs an expected failure's traceback at debug level: seen only when asked,
+    # before the verb as after it.
+    missing = str(shared_data / "no-such.pcap")
+    for args in (("--log-level", "debug", "lidar", "info", missing),
+                 ("lidar", "info", missing, "--log-level", "debug")):
+        assert "DEBUG polarfuse: bad input" in _cli(*args).stderr
+    assert "DEBUG" not in _cli("lidar", "info", missing).stderr
 
 
 @pytest.mark.slow
