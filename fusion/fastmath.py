@@ -4,10 +4,13 @@ numpy's float32 ``arctan2`` is SIMD only with AVX-512 (its SVML path); on an AVX
 one element at a time and takes most of the time of a DoP/AoP image. :func:`atan2` computes it
 from whole-array numpy operations, which are SIMD on every x86 machine:
 
-- octant reduction: t = min(|y|, |x|) / max(|y|, |x|) ∈ [0, 1];
-- atan(t) ≈ t·P(t²), P of degree 6, fitted minimax on [0, 1] (error 2.5e-7 rad);
-- back to the octant: π/2 − r where |y| > |x|, π − r where x is negative (−0 included), and the
-  sign of y (±0 included).
+- reduction to [−1, 1] without an octant swap: atan(|y|/|x|) = π/4 + atan(v),
+  v = (|y| − |x|)/(|y| + |x|);
+- atan(v) ≈ v·P(v²), P of degree 6, fitted minimax on [0, 1] (error 2.5e-7 rad);
+- back to the half-plane and the sign: 3π/4 − atan(v) where x is negative (−0 included), and
+  the sign of y (±0 included), both as bit operations. Zeros over zeros, infinities over
+  infinities, NaN and sums past the float32 range are the few elements handed to numpy's own
+  arctan2.
 
 Against numpy's float64 ``arctan2`` the error is ≤ 1e-6 rad over the whole plane (signed zeros,
 tiny and huge values, infinities; NaN where numpy gives NaN). The work goes in blocks of
@@ -18,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-# t·P(t²) ≈ atan(t) on [0, 1], minimax (Lawson's iteratively re-weighted least squares on 4000
+# v·P(v²) ≈ atan(v) on [−1, 1], minimax (Lawson's iteratively re-weighted least squares on 4000
 # Chebyshev nodes), max error 2.47e-7 rad; highest power first, for Horner's rule.
 _ATAN_COEFFS = (0.00681178, -0.03360419, 0.07962364, -0.1323334, 0.19807815, -0.33317368,
                 0.99999611)
@@ -37,58 +40,57 @@ class _Work:
     def __init__(self, n: int) -> None:
         self.ax = np.empty(n, np.float32)
         self.ay = np.empty(n, np.float32)
-        self.t = np.empty(n, np.float32)
+        self.v = np.empty(n, np.float32)
         self.s = np.empty(n, np.float32)
-        self.m = np.empty(n, bool)
 
 
 def _block(y: np.ndarray, x: np.ndarray, out: np.ndarray, w: _Work, scale: float) -> None:
     """``out`` = scale·atan2(y, x) for one block (1-D float32 arrays of one length).
 
-    Masked ufuncs (``where=``) and ``copysign`` are not SIMD in numpy, so the octant is undone
-    with arithmetic on 0/1 factors and the sign of y is copied as a bit.
+    Masked ufuncs (``where=``) and ``copysign`` are not SIMD in numpy, so the half-plane and
+    the sign are set with bit operations on the float32 patterns.
     """
     n = len(out)
-    ax, ay, t, s, m = w.ax[:n], w.ay[:n], w.t[:n], w.s[:n], w.m[:n]
+    ax, ay, v, s = w.ax[:n], w.ay[:n], w.v[:n], w.s[:n]
     np.abs(x, out=ax)
     np.abs(y, out=ay)
-    np.minimum(ax, ay, out=t)
-    np.maximum(ax, ay, out=s)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        np.divide(t, s, out=t)
-    np.isnan(t, out=m)
-    if m.any():
-        # 0/0 (both zero) is the angle of the axis, t = 0; ∞/∞ is the diagonal, t = 1. NaN
-        # inputs stay NaN (their max is NaN, neither zero nor infinite).
-        np.copyto(t, np.float32(0.0), where=m & (s == 0))
-        np.copyto(t, np.float32(1.0), where=m & np.isinf(s))
-    np.multiply(t, t, out=s)
+    # atan(|y|/|x|) = π/4 + atan(v), v = (|y| − |x|)/(|y| + |x|) ∈ [−1, 1]: no octant swap.
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+        np.add(ay, ax, out=s)
+        np.subtract(ay, ax, out=v)
+        np.divide(v, s, out=v)
+    # max() propagates NaN (0/0, ∞/∞, a NaN input) and sees a sum past the float32 range.
+    special = not (np.isfinite(v.max()) and np.isfinite(s.max()))
+    np.multiply(v, v, out=s)
     c = np.float32(scale)
     np.multiply(s, np.float32(_ATAN_COEFFS[0]) * c, out=out)
     for k in _ATAN_COEFFS[1:-1]:
         np.add(out, np.float32(k) * c, out=out)
         np.multiply(out, s, out=out)
     np.add(out, np.float32(_ATAN_COEFFS[-1]) * c, out=out)
-    np.multiply(out, t, out=out)  # r = atan(t) ∈ [0, π/4]
-    # |y| > |x|: r ← π/2 − r, as r + f·(π/2 − 2r) with f ∈ {0, 1}.
-    np.greater(ay, ax, out=t)
-    _reflect(out, t, s, np.float32(0.5 * np.pi) * c)
-    # x < 0 (−0 too): r ← π − r.
-    np.signbit(x, out=t)
-    _reflect(out, t, s, np.float32(np.pi) * c)
-    # r = scale·|atan2(y, x)| here: XOR in y's sign bit (for a negative scale too).
-    bits, ybits = out.view(np.uint32), y.view(np.uint32)
-    sign = ax.view(np.uint32)
-    np.bitwise_and(ybits, _SIGN, out=sign)
-    np.bitwise_xor(bits, sign, out=bits)
-
-
-def _reflect(r: np.ndarray, f: np.ndarray, tmp: np.ndarray, about: np.float32) -> None:
-    """r ← about − r where f = 1, r where f = 0 (f a float 0/1 array; tmp scratch)."""
-    np.multiply(r, np.float32(-2.0), out=tmp)
-    np.add(tmp, about, out=tmp)
-    np.multiply(tmp, f, out=tmp)
-    np.add(r, tmp, out=r)
+    np.multiply(out, v, out=out)  # p = atan(v) ∈ [−π/4, π/4]
+    # atan2(|y|, x) = π/4 + p for x ≥ 0 and 3π/4 − p for x < 0 (−0 too): flip p's sign bit with
+    # x's, and the offset π/2 − q with q = ±π/4 carrying x's sign bit.
+    bits, sx = out.view(np.uint32), s.view(np.uint32)
+    np.bitwise_and(x.view(np.uint32), _SIGN, out=sx)
+    np.bitwise_xor(bits, sx, out=bits)
+    np.bitwise_or(sx, np.float32(0.25 * np.pi * scale).view(np.uint32), out=sx)
+    np.add(out, np.float32(0.5 * np.pi) * c, out=out)
+    np.subtract(out, s, out=out)
+    # r ∈ [0, π]·scale; the last rounding can leave −1e-8 for y = 0, x > 0.
+    np.abs(out, out=out)
+    # OR in y's sign bit.
+    sign = v.view(np.uint32)
+    np.bitwise_and(y.view(np.uint32), _SIGN, out=sign)
+    np.bitwise_or(bits, sign, out=bits)
+    if special:
+        # Both zero (0/0), both infinite (∞/∞), a NaN, or |y| + |x| past the float32 range:
+        # those few elements from numpy's own arctan2, in float64.
+        with np.errstate(over="ignore"):
+            np.add(ay, ax, out=s)
+        bad = ~np.isfinite(s) | (s == 0)
+        yb, xb = y[bad].astype(np.float64), x[bad].astype(np.float64)
+        out[bad] = (np.arctan2(yb, xb) * scale).astype(np.float32)
 
 
 def atan2(y: np.ndarray, x: np.ndarray, *, scale: float = 1.0,
@@ -98,7 +100,8 @@ def atan2(y: np.ndarray, x: np.ndarray, *, scale: float = 1.0,
     Parameters
     ----------
     y, x : ndarray, same shape, float32 (other dtypes are converted).
-    scale : the result's unit per radian (e.g. 180/π for degrees); folded into the polynomial.
+    scale : the result's unit per radian, > 0 (e.g. 180/π for degrees); folded into the
+        polynomial.
     out : ndarray of that shape, float32, C-contiguous, optional — may not alias ``y`` or ``x``.
 
     Returns
@@ -109,8 +112,8 @@ def atan2(y: np.ndarray, x: np.ndarray, *, scale: float = 1.0,
     xx = np.ascontiguousarray(x, dtype=np.float32)
     if yy.shape != xx.shape:
         raise ValueError(f"y has shape {yy.shape}, x has {xx.shape}")
-    if not np.isfinite(scale) or scale == 0:
-        raise ValueError(f"scale must be finite and non-zero, got {scale!r}")
+    if not (np.isfinite(scale) and scale > 0):
+        raise ValueError(f"scale must be finite and > 0, got {scale!r}")
     if out is None:
         out = np.empty(yy.shape, np.float32)
     elif out.shape != yy.shape or out.dtype != np.float32 or not out.flags.c_contiguous:

@@ -223,11 +223,13 @@ def dop_aop(stokes: np.ndarray, *, s0_floor: float = 0.0) -> tuple[np.ndarray, n
     if any_unmeasured:
         np.copyto(dop, np.float32(np.nan), where=unmeasured)
     # atan2(S2, −S1) = 180° − atan2(S2, S1) (mod 360°), so AoP = 90° − ½·atan2(S2, −S1), which
-    # lands in [0°, 180°] without a branch; only the rounding at exactly 180° folds back to 0°.
+    # lands in [0°, 180°] without a branch; only the rounding at the ends folds back to 0°.
     # The arctangent is fusion.fastmath's: numpy's float32 one is scalar without AVX-512.
-    aop = fastmath.atan2(s2, np.negative(s1), scale=-90.0 / np.pi)
-    aop += np.float32(90.0)
+    aop = fastmath.atan2(s2, np.negative(s1), scale=90.0 / np.pi)
+    np.subtract(np.float32(90.0), aop, out=aop)
+    # Rounding can also leave −1e-5° for an angle of 0°.
     folded = aop >= 180.0
+    folded |= aop < 0.0
     if folded.any():  # a masked copy costs a pass even where its mask is empty: test first
         np.copyto(aop, np.float32(0.0), where=folded)
     if any_unmeasured:
