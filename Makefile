@@ -31,6 +31,8 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	@sh .ci/system-deps $(APT_GUI)
+	@sh .ci/system-deps tshark  # the Wireshark dissector's tests (drivers/wireshark/)
+	@sh .ci/system-deps chromium
 	$(MAKE) -C firmware test
 	$(PY) -m pytest
 
