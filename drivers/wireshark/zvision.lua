@@ -516,6 +516,9 @@ local function dissect_tcp(tvb, pinfo, tree)
       pinfo.desegment_len = len and (offset + len - tvb:len()) or DESEGMENT_ONE_MORE_SEGMENT
       break
     end
+    if len == 0 and offset == 0 then
+      return 0 -- not ours (port 3000 is popular): let TCP offer it to other dissectors
+    end
     if len == 0 then
       local sub = tree:add(zv, tvb(offset))
       sub:add_proto_expert_info(e_malformed, "not a ZVISION control message")

@@ -105,3 +105,14 @@ def test_a_refused_command_is_noted(shared_data, tmp_path):
     rows = run_tshark(_exchange(cal, CMD_ML30S, tmp_path, fault="nack"), FIELDS)
     assert _all(rows, "zvision.ack.status") == ["0xffff"]
     assert _all(rows, "zvision.cal.seq") == [] and _all(rows, "_ws.malformed") == []
+
+
+def test_other_traffic_on_the_control_port_is_left_to_other_dissectors(tmp_path):
+    pcap = tmp_path / "http.pcap"
+    write_tcp_conversation(pcap, request=b"GET / HTTP/1.1\r\nHost: x\r\n\r\n",
+                           response=b"HTTP/1.1 200 OK\r\nContent-Length: 0\r\n\r\n",
+                           server_port=CONTROL_PORT)
+    rows = run_tshark(pcap, ["frame.protocols", *FIELDS])
+    protocols = [r["frame.protocols"][0] for r in rows]
+    assert not any(p.endswith("zvision") for p in protocols)
+    assert sum(p.endswith(":http") for p in protocols) == 2 and _warnings(rows) == []
