@@ -207,43 +207,67 @@ def internal_tau(t_slab: np.ndarray, n: float) -> np.ndarray:
     return (-(T**2) + np.sqrt(T**4 + 4 * t**2 * R**2)) / (2 * t * R**2)
 
 
-_POISSON_DIRECT_MAX = 24.0  # larger means go to numpy's sampler (PTRS); see poisson_f32
-_POISSON_DENSE_UNTIL = 64  # the CDF is summed over all samples until 1/64 are left
+_POISSON_DIRECT_MAX = 24.0  # larger means go to numpy's sampler (PTRS); see PoissonCdf
+_POISSON_DENSE_UNTIL = 64  # the CDF is tabled over all samples until 1/64 of its mass is left
+_POISSON_TABLE_MAX = 40  # terms tabled at most (a mean of 24 has 1/64 left by its 37th)
 
 
-def poisson_f32(lam: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Poisson draws of mean ``lam`` (any shape, ≥ 0) as float32, about twice numpy's speed at
-    the few-electron means of a night frame.
+class PoissonCdf:
+    """Poisson draws of fixed means ``lam`` (any shape, ≥ 0) as float32, by inverting one uniform
+    per sample through the Poisson CDF; the CDF's first terms are tabled once, so every further
+    draw from the same means (a frame of a still polarizer) costs one comparison per term.
 
-    numpy draws each small-mean variate by a scalar loop (~50 ns each); here one uniform per
-    sample is inverted through the Poisson CDF, built up term by term over the whole array at
-    once, then over the few samples still short of their uniform. Means above
-    ``_POISSON_DIRECT_MAX`` (hot pixels, bright scenes) are drawn by numpy. The CDF is summed in
-    float32: its rounding (≤ 1e-6) moves the distribution by less than that, and a sample whose
-    uniform lies above what float32 can sum to stops where the remaining mass is < 1e-9.
+    numpy draws each small-mean variate by a scalar loop (~50 ns each); here the CDF is built
+    term by term over the whole array at once, until less than 1/64 of its mass is left (≈10
+    terms at the few-electron means of a night frame), and each draw then finishes the few
+    samples beyond that term by term. Means above ``_POISSON_DIRECT_MAX`` (hot pixels, bright
+    scenes) are drawn by numpy. The CDF is summed in float32: its rounding (≤ 1e-6) moves the
+    distribution by less than that, and a sample whose uniform lies above what float32 can sum
+    to stops where the remaining mass is < 1e-9.
     """
-    flat = np.asarray(lam, np.float32).ravel()
-    n = flat.size
-    big = flat > _POISSON_DIRECT_MAX
-    small = np.where(big, np.float32(0.0), flat)
-    u = rng.random(n, dtype=np.float32)
-    term = np.exp(-small)  # P(k = i), from i = 0
-    cdf = term.copy()
-    k = np.zeros(n, np.int16)  # counts ≤ a few × _POISSON_DIRECT_MAX; adds a bool fast
-    short = np.empty(n, bool)
-    i = 0
-    # Dense over all samples while many are still short of their uniform (≈10 terms at night).
-    while True:
-        np.greater(u, cdf, out=short)
-        if np.count_nonzero(short) <= n // _POISSON_DENSE_UNTIL:
-            break
-        k += short
-        i += 1
-        term *= small
-        term *= np.float32(1.0 / i)
-        cdf += term
+
+    def __init__(self, lam: np.ndarray) -> None:
+        flat = np.asarray(lam, np.float32).ravel()
+        self.shape = np.shape(lam)
+        self._hot = np.flatnonzero(flat > _POISSON_DIRECT_MAX)
+        self._hot_lam = flat[self._hot].astype(np.float64)
+        self._small = flat.copy()
+        self._small[self._hot] = 0.0
+        term = np.exp(-self._small)  # P(k = i), from i = 0
+        table = np.empty((_POISSON_TABLE_MAX, flat.size), np.float32)  # F(0), F(1), …
+        table[0] = term
+        rows = 1
+        left = np.float32(1.0 - 1.0 / _POISSON_DENSE_UNTIL)
+        while rows < _POISSON_TABLE_MAX and np.mean(table[rows - 1]) < left:
+            term *= self._small
+            term *= np.float32(1.0 / rows)
+            np.add(table[rows - 1], term, out=table[rows])
+            rows += 1
+        self._cdfs = table[:rows]
+        self._term = term  # P(k = K), K the last tabled term, for the tail
+        self._short = np.empty(flat.size, bool)
+
+    def draw(self, rng: np.random.Generator) -> np.ndarray:
+        """One draw per mean, float32, the shape of ``lam``."""
+        n = self._small.size
+        u = rng.random(n, dtype=np.float32)
+        k = np.zeros(n, np.int16)  # counts ≤ a few × _POISSON_DIRECT_MAX; adds a bool fast
+        short = self._short
+        for cdf in self._cdfs:
+            np.greater(u, cdf, out=short)
+            k += short
+        _finish(k, u, short, self._small, self._term, self._cdfs[-1], len(self._cdfs) - 1)
+        out = k.astype(np.float32)
+        if self._hot.size:
+            out[self._hot] = rng.poisson(self._hot_lam)
+        return out.reshape(self.shape)
+
+
+def _finish(k: np.ndarray, u: np.ndarray, short: np.ndarray, lam: np.ndarray, term: np.ndarray,
+            cdf: np.ndarray, i: int) -> None:
+    """The samples whose uniform is beyond F(i) (``short``; k = i + 1 so far), term by term."""
     idx = np.flatnonzero(short)
-    lam_s, u_s, term_s, cdf_s = small[idx], u[idx], term[idx], cdf[idx]
+    lam_s, u_s, term_s, cdf_s = lam[idx], u[idx], term[idx], cdf[idx]
     while idx.size:
         i += 1
         term_s = term_s * lam_s / np.float32(i)
@@ -253,8 +277,34 @@ def poisson_f32(lam: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         keep = ~done
         idx, lam_s, u_s = idx[keep], lam_s[keep], u_s[keep]
         term_s, cdf_s = term_s[keep], cdf_s[keep]
+
+
+def poisson_f32(lam: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Poisson draws of mean ``lam`` (any shape, ≥ 0) as float32, for means drawn from once:
+    the CDF inversion of ``PoissonCdf`` with its terms summed in place rather than tabled."""
+    flat = np.asarray(lam, np.float32).ravel()
+    n = flat.size
+    hot = np.flatnonzero(flat > _POISSON_DIRECT_MAX)
+    small = flat.copy()
+    small[hot] = 0.0
+    u = rng.random(n, dtype=np.float32)
+    term = np.exp(-small)
+    cdf = term.copy()
+    k = np.zeros(n, np.int16)
+    short = np.empty(n, bool)
+    i = 0
+    while True:  # over all samples while many are short of their uniform
+        np.greater(u, cdf, out=short)
+        if np.count_nonzero(short) <= n // _POISSON_DENSE_UNTIL:
+            break
+        k += short
+        i += 1
+        term *= small
+        term *= np.float32(1.0 / i)
+        cdf += term
+    k += short  # those left are beyond F(i) too
+    _finish(k, u, short, small, term, cdf, i)
     out = k.astype(np.float32)
-    hot = np.flatnonzero(big)
     if hot.size:
         out[hot] = rng.poisson(flat[hot].astype(np.float64))
     return out.reshape(np.shape(lam))
@@ -336,6 +386,9 @@ class CameraSim:
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng([self.seed, 25])
         self._noisy: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        # The shot noise's CDF for the last analyzer state: frames of a still polarizer reuse it.
+        self._shot: tuple[tuple[tuple[float, float], ...], PoissonCdf] | None = None
+        self._last_key: tuple[tuple[float, float], ...] | None = None
         self._render()
         # The settled AGC: the frame's mean signal (analyzer at 0°) brought to the target.
         p = self.params
@@ -468,15 +521,7 @@ class CameraSim:
             return luma(g * self.expected_electrons(fields))
         # Expected photo- and dark electrons with the PRNU applied, float32 (the noise dwarfs
         # its rounding); the constant parts were folded together once in _noisy_terms.
-        B0, B1, B2 = self._noisy_terms()
-        lam = np.empty(B0.shape, np.float32)
-        for parity, f in enumerate(fields):
-            rows = slice(parity, None, 2)
-            np.multiply(B1[rows], np.float32(f.mean_cos2), out=lam[rows])
-            lam[rows] += B0[rows]
-            lam[rows] += B2[rows] * np.float32(f.mean_sin2)
-        np.maximum(lam, 0.0, out=lam)
-        e = poisson_f32(lam, rng)
+        e = self._shot_noise(fields, rng)
         # The optical-black clamp removes the mean dark level; its shot noise and DSNU remain.
         e -= np.float32(p.dark_e)
         e += normal_f32(e.shape, rng) * np.float32(p.read_e)
@@ -489,6 +534,27 @@ class CameraSim:
         y = v + np.float32(p.black_dn)
         y += normal_f32(y.shape, rng) * np.float32(p.adc_sigma_dn)
         return np.clip(np.rint(y, out=y), 1, 254, out=y).astype(np.uint8)
+
+    def _shot_noise(self, fields: Sequence[FieldAngles], rng: np.random.Generator) -> np.ndarray:
+        """Photo- and dark electrons drawn for one frame (H, W) float32. While the analyzer
+        stands still, its second frame tables the CDF (``PoissonCdf``) for the frames after it;
+        a frame of a new state is drawn without the table (most of a move's frames differ)."""
+        key = tuple((f.mean_cos2, f.mean_sin2) for f in fields)
+        if self._shot is not None and self._shot[0] == key:
+            return self._shot[1].draw(rng)
+        B0, B1, B2 = self._noisy_terms()
+        lam = np.empty(B0.shape, np.float32)
+        for parity, f in enumerate(fields):
+            rows = slice(parity, None, 2)
+            np.multiply(B1[rows], np.float32(f.mean_cos2), out=lam[rows])
+            lam[rows] += B0[rows]
+            lam[rows] += B2[rows] * np.float32(f.mean_sin2)
+        np.maximum(lam, 0.0, out=lam)
+        if self._last_key == key:
+            self._shot = (key, PoissonCdf(lam))
+            return self._shot[1].draw(rng)
+        self._last_key, self._shot = key, None
+        return poisson_f32(lam, rng)
 
     def _noisy_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(A0·PRNU + dark, A1·PRNU, A2·PRNU) as float32 (H, W), made on first use."""

@@ -275,21 +275,28 @@ def test_agc_rails_at_night_and_holds_the_level_in_bright_light(glass_cart):
     assert level == pytest.approx(bright.params.agc_target_dn, rel=1e-6)
 
 
-def test_fast_poisson_draws_follow_the_poisson_law():
+@pytest.mark.parametrize("tabled", [False, True])
+def test_fast_poisson_draws_follow_the_poisson_law(tabled):
     # The frame's shot noise comes from poisson_f32 (CDF inversion over the array; numpy for
-    # means above 24). Each mean's histogram must match the exact pmf within 5 binomial σ per
+    # means above 24), or from a PoissonCdf's table while the analyzer stands still (its second
+    # draw here). Each mean's histogram must match the exact pmf within 5 binomial σ per
     # count, on means that exercise every path: the dense sum, the tail over few samples, the
     # boundary and numpy's sampler; and no draw beyond the pmf's 1e-9 tail (a float32 CDF that
     # never reaches its uniform once ran such a sample up to the iteration cap).
     from scipy.stats import poisson
 
-    from sim.camera import poisson_f32
+    from sim.camera import PoissonCdf, poisson_f32
 
     rng = np.random.default_rng(0)
     means = np.array([0.0, 0.05, 0.7, 2.5, 4.0, 9.0, 23.9, 24.5, 180.0])
     n = 100_000
     lam = np.repeat(means, n).reshape(len(means), n).T.copy()  # interleaved, as in a frame
-    k = poisson_f32(lam, rng)
+    if tabled:
+        table = PoissonCdf(lam)
+        table.draw(rng)
+        k = table.draw(rng)
+    else:
+        k = poisson_f32(lam, rng)
     assert k.dtype == np.float32 and k.shape == lam.shape
     for j, m in enumerate(means):
         draws = k[:, j].astype(np.int64)
