@@ -70,6 +70,7 @@ def test_imports_come_from_site_packages(installed: Path, tmp_path: Path) -> Non
     site_dir = next(installed.glob("lib/python*/site-packages"))
     assert all(p.is_relative_to(site_dir) for p in paths), paths
     assert paths[-1].is_file()  # errors.csv shipped
+    assert (site_dir / "drivers" / "wireshark" / "zvision.lua").is_file()  # and the dissector
 
 
 @pytest.mark.slow
@@ -82,7 +83,8 @@ def test_sim_controller_and_identify_from_a_plain_install(installed: Path, tmp_p
     try:
         assert server.stdout is not None
         line = server.stdout.readline()
-        assert json.loads(line) == {"port": str(link)}, server.stderr.read() if server.stderr else ""
+        why = server.stderr.read() if server.stderr and not line else ""
+        assert json.loads(line) == {"port": str(link)}, why
         out = subprocess.run([cli, "polarizer", "--port", str(link), "identify", "--json"],
                              cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
     finally:
