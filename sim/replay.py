@@ -16,7 +16,16 @@ one offset, so it keeps the same frames. ``base`` is the wall clock at ``start()
 ``start_delay_s`` (time for clients to connect). ``shift`` follows the host: when it sends a
 command earlier or later than its recorded time (it connected at once, or late, or it is slower
 than the recording), the whole timeline moves to agree, so no device answers out of step with
-the others; what is already sent stays as it was sent.
+the others; what is already sent stays as it was sent. Bytes the pty server writes late (a
+loaded machine) move the timeline with them, so the frames after a move's DONE keep their
+recorded distance from it as sent; what the host adds on its side (its read latency) is beyond
+the replay's reach. At ``speed`` ≠ 1 the timeline is scaled but a capture's timing model (the
+40 ms exposure, the settle time) is not, so only a replay at speed 1 keeps a capture's frames.
+
+Python API (what ``capture --replay`` and the GUI use): ``Replay(session, lidar_dest=(host,
+port), ...)``, ``start()`` → the connection line ``{"polarizer", "lidar": {"host", "port"},
+"camera"}`` as ``sim serve`` prints it, ``wait(timeout_s)`` → True once everything was served,
+``stats()``, ``stop()``; a context manager.
 """
 
 from __future__ import annotations
