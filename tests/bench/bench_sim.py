@@ -117,12 +117,8 @@ def _frame_ms(key: str) -> float:
         cam = Devices.build("glass-cart", seed=0).camera
         fields = [field_angles(lambda _t: 10.0, 0.0), field_angles(lambda _t: 10.0, 0.02)]
         _frame["wall"] = time_ms(lambda: cam.frame_dn(fields), repeat=60)
-        cpu = []
-        for _ in range(60):
-            c0 = time.process_time_ns()
-            cam.frame_dn(fields)
-            cpu.append((time.process_time_ns() - c0) / 1e6)
-        _frame["cpu"] = statistics.median(cpu)
+        _frame["cpu"] = time_ms(lambda: cam.frame_dn(fields), repeat=60,
+                                clock=time.thread_time_ns)
     return _frame[key]
 
 
