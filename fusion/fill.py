@@ -75,6 +75,35 @@ def smooth_s0(s0: np.ndarray, *, sigma_px: float) -> np.ndarray:
     return cv2.GaussianBlur(a, (k, k), sigma_px)
 
 
+def row_background(sm: np.ndarray, footprint: np.ndarray, *, passes: int = 3) -> np.ndarray:
+    """(H, W) background: per row a straight line in u through the footprint's background.
+
+    It starts at each row's median (the target covers less than half the row) and is refitted
+    by least squares to the pixels within 2.5 robust σ of it, ``passes`` times, so the lens's
+    fall-off toward the image's edge is followed while the target's pixels are left out.
+    """
+    h, w = sm.shape
+    n = footprint.sum(axis=1)
+    srt = np.sort(np.where(footprint, sm, np.inf), axis=1)
+    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[:, None], axis=1)[:, 0]
+    hi = np.take_along_axis(srt, np.minimum(n // 2, w - 1)[:, None], axis=1)[:, 0]
+    a = np.where(n > 0, 0.5 * (lo + hi), 0.0)
+    b = np.zeros(h)
+    u = np.arange(w, dtype=np.float64)[None, :]
+    for _ in range(passes):
+        bg = a[:, None] + b[:, None] * u
+        res = sm - bg
+        sig = 1.4826 * float(np.median(np.abs(res[footprint]))) if footprint.any() else 0.0
+        wgt = (footprint & (np.abs(res) <= 2.5 * max(sig, 1e-12))).astype(np.float64)
+        s0, s1, s2 = wgt.sum(1), (wgt * u).sum(1), (wgt * u * u).sum(1)
+        t0, t1 = (wgt * sm).sum(1), (wgt * u * sm).sum(1)
+        det = s0 * s2 - s1 * s1
+        ok = (s0 >= 10) & (np.abs(det) > 1e-9)
+        a = np.where(ok, (s2 * t0 - s1 * t1) / np.where(ok, det, 1.0), a)
+        b = np.where(ok, (s0 * t1 - s1 * t0) / np.where(ok, det, 1.0), b)
+    return a[:, None] + b[:, None] * u
+
+
 def segment_target(s0: np.ndarray, footprint: np.ndarray, *, sigma_px: float = 3.0,
                    k_sigma: float = 4.0, min_area_px: int = 400) -> TargetBlob | None:
     """The target blob in ``footprint`` of the S0 image (H, W), or None when none stands out."""
@@ -86,12 +115,7 @@ def segment_target(s0: np.ndarray, footprint: np.ndarray, *, sigma_px: float = 3
     if rows.size < 10:
         return None
     sm = smooth_s0(s0, sigma_px=sigma_px).astype(np.float64)
-    # Each row's median inside the footprint: one sort with the outside pushed to the end.
-    n = footprint.sum(axis=1)
-    srt = np.sort(np.where(footprint, sm, np.inf), axis=1)
-    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[:, None], axis=1)[:, 0]
-    hi = np.take_along_axis(srt, (n // 2)[:, None], axis=1)[:, 0]
-    bg = np.where(n > 0, 0.5 * (lo + hi), np.nan)[:, None]
+    bg = row_background(sm, footprint)
     res = np.where(footprint, sm - bg, 0.0)
     sig = 1.4826 * float(np.median(np.abs(res[footprint])))
     if not sig > 0:
