@@ -24,6 +24,8 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
+CONTACT_GAP_PX = 12.0
+
 
 @dataclass(frozen=True)
 class TargetBlob:
@@ -66,11 +68,23 @@ def footprint_mask(corners_uv: np.ndarray, size: tuple[int, int], *, margin_px: 
     return m.astype(bool)
 
 
-def smooth_s0(s0: np.ndarray, *, sigma_px: float) -> np.ndarray:
-    """S0 with hot pixels removed (3 × 3 median) and a Gaussian of ``sigma_px``; float32."""
+def destripe(img: np.ndarray, *, width_px: int = 15) -> np.ndarray:
+    """``img`` less its column offsets (the CCD's column pattern, the same in every frame): per
+    column, the median over the rows of the image less its horizontal running mean."""
     import cv2
 
-    a = cv2.medianBlur(np.nan_to_num(s0).astype(np.float32), 3)
+    a = np.nan_to_num(img).astype(np.float32)
+    smooth = cv2.blur(a, (width_px, 1), borderType=cv2.BORDER_REFLECT)
+    col = np.median(a - smooth, axis=0)
+    return a - col[None, :]
+
+
+def smooth_s0(s0: np.ndarray, *, sigma_px: float) -> np.ndarray:
+    """S0 with column offsets and hot pixels removed (:func:`destripe`, 3 × 3 median) and a
+    Gaussian of ``sigma_px``; float32."""
+    import cv2
+
+    a = cv2.medianBlur(destripe(s0), 3)
     k = 2 * int(np.ceil(3 * sigma_px)) + 1
     return cv2.GaussianBlur(a, (k, k), sigma_px)
 
@@ -150,15 +164,15 @@ def _edges(sm: np.ndarray, mask: np.ndarray, footprint: np.ndarray, contrast: fl
     span = c1 - c0
     inner = np.arange(c0 + int(0.1 * span), c1 - int(0.1 * span) + 1)
     h = mask.shape[0]
-    us, vs, touch = [], [], 0
+    us, vs, gaps = [], [], []
     for u in inner:
         rows = np.flatnonzero(mask[:, u])
         if rows.size == 0:
             continue
         vb = int(rows[-1])
         fp_rows = np.flatnonzero(footprint[:, u])
-        if fp_rows.size and vb >= fp_rows[-1] - 3:
-            touch += 1
+        if fp_rows.size:
+            gaps.append(fp_rows[-1] - vb)
         lo, hi = max(vb - 12, 0), min(vb + 13, h)
         prof = sm[lo:hi, u]
         inside = np.median(sm[max(vb - 12, 0):max(vb - 5, 1), u])
@@ -180,8 +194,11 @@ def _edges(sm: np.ndarray, mask: np.ndarray, footprint: np.ndarray, contrast: fl
         line = np.polyfit(U[keep], V[keep], 1)
     rms = float(np.sqrt(np.mean((V[keep] - np.polyval(line, U[keep])) ** 2)))
     top = [np.flatnonzero(mask[:, u])[0] for u in inner if mask[:, u].any()]
+    # Its foot is hidden when less than CONTACT_GAP_PX of the pane's footprint shows below it:
+    # the frame or sill cuts it off (the footprint's corners are good to a few pixels only).
+    touches = not gaps or float(np.median(gaps)) < CONTACT_GAP_PX
     return TargetBlob(mask, footprint, line, (int(inner[0]), int(inner[-1])), rms,
-                      int(keep.sum()), touch > 0.5 * len(inner), float(np.median(top)), contrast)
+                      int(keep.sum()), touches, float(np.median(top)), contrast)
 
 
 def _crossing(prof: np.ndarray, level: float, near: int) -> float | None:
@@ -193,6 +210,20 @@ def _crossing(prof: np.ndarray, level: float, near: int) -> float | None:
     i = int(idx[np.argmin(np.abs(idx - near))])
     a, b = prof[i], prof[i + 1]
     return i + float((level - a) / (b - a))
+
+
+def find_target(s0: np.ndarray, footprint: np.ndarray, *,
+                sigmas_px: tuple[float, ...] = (3.0, 6.0, 10.0), min_contrast: float = 6.0,
+                max_edge_rms_px: float = 2.0) -> TargetBlob | None:
+    """:func:`segment_target` at the least smoothing that gives a clean blob: contrast of at
+    least ``min_contrast`` σ and a lowest edge straight to ``max_edge_rms_px`` (at 10⁻³ lx a
+    few frames per angle leave the target under the noise at 3 px; more blur finds it)."""
+    for sigma in sigmas_px:
+        blob = segment_target(s0, footprint, sigma_px=sigma)
+        if blob is not None and blob.contrast >= min_contrast \
+                and blob.bottom_rms_px <= max_edge_rms_px:
+            return blob
+    return None
 
 
 def image_points(blob: TargetBlob, *, step_px: int = 4) -> np.ndarray:

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fusion.cloud import SOURCE_IMAGE, Cloud, accumulate
-from fusion.fill import TargetBlob, footprint_mask, image_points, segment_target
+from fusion.fill import TargetBlob, find_target, footprint_mask, image_points
 from fusion.glass import Glass, find_glass
 from fusion.projection import Projection, colour_points, edge_strength, project_points, splat_for
 from fusion.ranging import BOUNDS, Floor, Target, camera_rays, fit_floor, range_target, ray_plane
@@ -135,7 +135,7 @@ def fuse(images: dict[float, np.ndarray], dirs_lidar: np.ndarray, range_m: np.nd
     lap("projection", 0.75)
     corners_uv, _ = project_points(glass.corners_lidar, camera.K, camera.dist, camera.R,
                                    camera.t)
-    blob = segment_target(S[0], footprint_mask(corners_uv, camera.size))
+    blob = find_target(S[0], footprint_mask(corners_uv, camera.size))
     # The floor in front of the glass: points on the sensors' side of the pane's plane.
     front = cloud.xyz_m @ glass.plane[:3] + glass.plane[3] > 0.05
     floor = fit_floor(cloud.select(front), seed=seed)
