@@ -24,6 +24,8 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
+CONTACT_GAP_PX = 12.0
+
 
 @dataclass(frozen=True)
 class TargetBlob:
@@ -66,13 +68,54 @@ def footprint_mask(corners_uv: np.ndarray, size: tuple[int, int], *, margin_px: 
     return m.astype(bool)
 
 
-def smooth_s0(s0: np.ndarray, *, sigma_px: float) -> np.ndarray:
-    """S0 with hot pixels removed (3 × 3 median) and a Gaussian of ``sigma_px``; float32."""
+def destripe(img: np.ndarray, *, width_px: int = 15) -> np.ndarray:
+    """``img`` less its column offsets (the CCD's column pattern, the same in every frame): per
+    column, the median over the rows of the image less its horizontal running mean."""
     import cv2
 
-    a = cv2.medianBlur(np.nan_to_num(s0).astype(np.float32), 3)
+    a = np.nan_to_num(img).astype(np.float32)
+    smooth = cv2.blur(a, (width_px, 1), borderType=cv2.BORDER_REFLECT)
+    col = np.median(a - smooth, axis=0)
+    return a - col[None, :]
+
+
+def smooth_s0(s0: np.ndarray, *, sigma_px: float) -> np.ndarray:
+    """S0 with column offsets and hot pixels removed (:func:`destripe`, 3 × 3 median) and a
+    Gaussian of ``sigma_px``; float32."""
+    import cv2
+
+    a = cv2.medianBlur(destripe(s0), 3)
     k = 2 * int(np.ceil(3 * sigma_px)) + 1
     return cv2.GaussianBlur(a, (k, k), sigma_px)
+
+
+def row_background(sm: np.ndarray, footprint: np.ndarray, *, passes: int = 3) -> np.ndarray:
+    """(H, W) background: per row a straight line in u through the footprint's background.
+
+    It starts at each row's median (the target covers less than half the row) and is refitted
+    by least squares to the pixels within 2.5 robust σ of it, ``passes`` times, so the lens's
+    fall-off toward the image's edge is followed while the target's pixels are left out.
+    """
+    h, w = sm.shape
+    n = footprint.sum(axis=1)
+    srt = np.sort(np.where(footprint, sm, np.inf), axis=1)
+    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[:, None], axis=1)[:, 0]
+    hi = np.take_along_axis(srt, np.minimum(n // 2, w - 1)[:, None], axis=1)[:, 0]
+    a = np.where(n > 0, 0.5 * (lo + hi), 0.0)
+    b = np.zeros(h)
+    u = np.arange(w, dtype=np.float64)[None, :]
+    for _ in range(passes):
+        bg = a[:, None] + b[:, None] * u
+        res = sm - bg
+        sig = 1.4826 * float(np.median(np.abs(res[footprint]))) if footprint.any() else 0.0
+        wgt = (footprint & (np.abs(res) <= 2.5 * max(sig, 1e-12))).astype(np.float64)
+        s0, s1, s2 = wgt.sum(1), (wgt * u).sum(1), (wgt * u * u).sum(1)
+        t0, t1 = (wgt * sm).sum(1), (wgt * u * sm).sum(1)
+        det = s0 * s2 - s1 * s1
+        ok = (s0 >= 10) & (np.abs(det) > 1e-9)
+        a = np.where(ok, (s2 * t0 - s1 * t1) / np.where(ok, det, 1.0), a)
+        b = np.where(ok, (s0 * t1 - s1 * t0) / np.where(ok, det, 1.0), b)
+    return a[:, None] + b[:, None] * u
 
 
 def segment_target(s0: np.ndarray, footprint: np.ndarray, *, sigma_px: float = 3.0,
@@ -86,12 +129,7 @@ def segment_target(s0: np.ndarray, footprint: np.ndarray, *, sigma_px: float = 3
     if rows.size < 10:
         return None
     sm = smooth_s0(s0, sigma_px=sigma_px).astype(np.float64)
-    # Each row's median inside the footprint: one sort with the outside pushed to the end.
-    n = footprint.sum(axis=1)
-    srt = np.sort(np.where(footprint, sm, np.inf), axis=1)
-    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[:, None], axis=1)[:, 0]
-    hi = np.take_along_axis(srt, (n // 2)[:, None], axis=1)[:, 0]
-    bg = np.where(n > 0, 0.5 * (lo + hi), np.nan)[:, None]
+    bg = row_background(sm, footprint)
     res = np.where(footprint, sm - bg, 0.0)
     sig = 1.4826 * float(np.median(np.abs(res[footprint])))
     if not sig > 0:
@@ -126,15 +164,15 @@ def _edges(sm: np.ndarray, mask: np.ndarray, footprint: np.ndarray, contrast: fl
     span = c1 - c0
     inner = np.arange(c0 + int(0.1 * span), c1 - int(0.1 * span) + 1)
     h = mask.shape[0]
-    us, vs, touch = [], [], 0
+    us, vs, gaps = [], [], []
     for u in inner:
         rows = np.flatnonzero(mask[:, u])
         if rows.size == 0:
             continue
         vb = int(rows[-1])
         fp_rows = np.flatnonzero(footprint[:, u])
-        if fp_rows.size and vb >= fp_rows[-1] - 3:
-            touch += 1
+        if fp_rows.size:
+            gaps.append(fp_rows[-1] - vb)
         lo, hi = max(vb - 12, 0), min(vb + 13, h)
         prof = sm[lo:hi, u]
         inside = np.median(sm[max(vb - 12, 0):max(vb - 5, 1), u])
@@ -156,8 +194,11 @@ def _edges(sm: np.ndarray, mask: np.ndarray, footprint: np.ndarray, contrast: fl
         line = np.polyfit(U[keep], V[keep], 1)
     rms = float(np.sqrt(np.mean((V[keep] - np.polyval(line, U[keep])) ** 2)))
     top = [np.flatnonzero(mask[:, u])[0] for u in inner if mask[:, u].any()]
+    # Its foot is hidden when less than CONTACT_GAP_PX of the pane's footprint shows below it:
+    # the frame or sill cuts it off (the footprint's corners are good to a few pixels only).
+    touches = not gaps or float(np.median(gaps)) < CONTACT_GAP_PX
     return TargetBlob(mask, footprint, line, (int(inner[0]), int(inner[-1])), rms,
-                      int(keep.sum()), touch > 0.5 * len(inner), float(np.median(top)), contrast)
+                      int(keep.sum()), touches, float(np.median(top)), contrast)
 
 
 def _crossing(prof: np.ndarray, level: float, near: int) -> float | None:
@@ -169,6 +210,20 @@ def _crossing(prof: np.ndarray, level: float, near: int) -> float | None:
     i = int(idx[np.argmin(np.abs(idx - near))])
     a, b = prof[i], prof[i + 1]
     return i + float((level - a) / (b - a))
+
+
+def find_target(s0: np.ndarray, footprint: np.ndarray, *,
+                sigmas_px: tuple[float, ...] = (3.0, 6.0, 10.0), min_contrast: float = 6.0,
+                max_edge_rms_px: float = 2.0) -> TargetBlob | None:
+    """:func:`segment_target` at the least smoothing that gives a clean blob: contrast of at
+    least ``min_contrast`` σ and a lowest edge straight to ``max_edge_rms_px`` (at 10⁻³ lx a
+    few frames per angle leave the target under the noise at 3 px; more blur finds it)."""
+    for sigma in sigmas_px:
+        blob = segment_target(s0, footprint, sigma_px=sigma)
+        if blob is not None and blob.contrast >= min_contrast \
+                and blob.bottom_rms_px <= max_edge_rms_px:
+            return blob
+    return None
 
 
 def image_points(blob: TargetBlob, *, step_px: int = 4) -> np.ndarray:
