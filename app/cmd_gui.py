@@ -2,7 +2,7 @@
 
     polarfuse gui                                   # the sim bench (glass-cart) as a child
     polarfuse gui --sim SCENE [--seed N]            # another scene
-    polarfuse gui --replay SESSION                  # a recorded session's LiDAR, opened
+    polarfuse gui --replay SESSION                  # a recorded session (polarfuse sim replay)
     polarfuse gui --polarizer PORT --camera URL --lidar SOURCE   # hardware (any subset)
 
 The sim bench is ``polarfuse sim serve`` in a child process, stopped when the window closes.
@@ -61,10 +61,10 @@ def _endpoints(args: argparse.Namespace) -> tuple[object, object]:
         raise ValueError("--sim/--replay cannot be combined with --polarizer/--camera/--lidar")
     if args.replay:
         session = Path(args.replay)
-        pcap = session / "streams" / "lidar.pcap"
         if not (session / "session.json").is_file():
-            raise FileNotFoundError(f"{session}: no session manifest (session.json)")
-        return Endpoints(lidar=str(pcap) if pcap.is_file() else None), None
+            raise FileNotFoundError(f"--replay: {session}: no session manifest (session.json)")
+        bench = SimBench.replay(session)
+        return bench.start(), bench
     if hardware:
         return Endpoints(polarizer=args.polarizer, camera=args.camera, lidar=args.lidar), None
     bench = SimBench(scene=args.sim or "glass-cart", seed=args.seed)
@@ -78,7 +78,8 @@ def cmd_gui(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     from sim.bench import default_cal_path
 
-    cal = args.cal or str(default_cal_path())
+    table = Path(args.replay or ".") / "streams" / "lidar.cal"
+    cal = args.cal or (str(table) if args.replay and table.is_file() else str(default_cal_path()))
     if not Path(cal).is_file():
         raise FileNotFoundError(f"--cal: {cal}: no such angle table")
     endpoints, bench = _endpoints(args)

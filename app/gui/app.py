@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from PySide6 import QtCore, QtWidgets
@@ -17,8 +17,9 @@ from app.gui.bridge import BridgeLogHandler, EventBridge, attach_log_handler, de
 from app.gui.capture_page import CapturePage
 from app.gui.controllers import DeviceSet
 from app.gui.devices_page import DevicesPage
+from app.gui.jobs import Job
 from app.gui.sessions_page import SessionsPage
-from app.gui.simbench import Endpoints
+from app.gui.simbench import Endpoints, SimBench
 from app.gui.window import MainWindow
 
 log = logging.getLogger(__name__)
@@ -32,9 +33,26 @@ class Gui:
     bridge: EventBridge
     devices: DeviceSet
     log_handler: BridgeLogHandler
+    benches: list[SimBench] = field(default_factory=list)
+
+    def replay(self, session: Path) -> Job:
+        """Replay ``session`` through ``polarfuse sim replay`` and point every page at it (on a
+        job thread: the child takes seconds to start); the session becomes the one in use."""
+        def start() -> str:
+            bench = SimBench.replay(session)
+            endpoints = bench.start()
+            self.benches.append(bench)
+            table = session / "streams" / "lidar.cal"
+            self.devices.retarget(endpoints, cal=str(table) if table.is_file() else None)
+            return str(session)
+
+        self.window.set_session(session)
+        return Job(f"replay {session}", start, emit=self.bridge.post).start()
 
     def close(self) -> None:
         self.devices.close()
+        for bench in self.benches:
+            bench.stop()
         self.bridge.drain()
         self.bridge.stop()
         detach_log_handler(self.log_handler)
@@ -51,8 +69,10 @@ def build(endpoints: Endpoints, *, cal: str | None = None, sessions_dir: Path | 
     window.add_page(DevicesPage(devices, bridge), "Devices")
     window.add_page(CapturePage(window, devices, folder=sessions_dir or Path.cwd(), cal=cal),
                     "Capture")
-    window.add_page(SessionsPage(window, folder=sessions_dir), "Sessions")
+    sessions_page = SessionsPage(window, folder=sessions_dir)
+    window.add_page(sessions_page, "Sessions")
     gui = Gui(window, bridge, devices, handler)
+    sessions_page.replay = gui.replay
     if session is not None:
         window.set_session(session)
     if connect:

@@ -135,8 +135,9 @@ class CaptureRun:
         ep = self.devices.endpoints
         self.devices.close()  # release the ports: the capture opens them itself
         try:
+            table = self.devices.cal if isinstance(self.devices.cal, str) else None
             bench = wire_bench(polarizer=ep.polarizer, camera=ep.camera, lidar=ep.lidar,
-                               cal=self.cal)
+                               cal=Path(table) if table else self.cal)
             self.controller = CaptureController(self.out, bench, settings=self.settings,
                                                 on_event=self._on_event,
                                                 overwrite=self.overwrite)

@@ -422,8 +422,21 @@ class DeviceSet:
 
     def __init__(self, endpoints: Any, *, emit: Emit, cal: str | AngleTable | None = None,
                  retry_s: float = 1.0) -> None:
-        self.endpoints = endpoints
         self.emit = emit
+        self.retry_s = retry_s
+        self._make(endpoints, cal)
+
+    def retarget(self, endpoints: Any, *, cal: str | AngleTable | None = None) -> None:
+        """Close every controller and make new ones for ``endpoints`` (a replay, other
+        devices), connected; the pages keep this object, so they follow."""
+        self.close()
+        self._make(endpoints, cal)
+        self.connect_all()
+
+    def _make(self, endpoints: Any, cal: str | AngleTable | None) -> None:
+        retry_s, emit = self.retry_s, self.emit
+        self.endpoints = endpoints
+        self.cal = cal
         self.polarizer = (PolarizerController(endpoints.polarizer, emit=emit, retry_s=retry_s)
                           if endpoints.polarizer else None)
         self.camera = (CameraController(endpoints.camera, emit=emit, retry_s=retry_s)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+from collections.abc import Callable
 from pathlib import Path
 
 from PySide6 import QtCore, QtWidgets
@@ -67,6 +68,8 @@ class SessionsPage(QtWidgets.QWidget):
         col.addWidget(self.table, 1)
         col.addLayout(buttons)
         col.addWidget(self.result)
+        self.replay: Callable[[Path], object] | None = None
+        self.replay_btn.clicked.connect(self.replay_selected)
         self.verify_btn.clicked.connect(self.verify_selected)
         self.open_btn.clicked.connect(self.open_selected)
         self.bridge.other.connect(self._job_done)
@@ -112,6 +115,11 @@ class SessionsPage(QtWidgets.QWidget):
 
     @QtCore.Slot(object)
     def _job_done(self, ev: object) -> None:
+        if isinstance(ev, JobDone) and ev.name.startswith("replay "):
+            name = Path(ev.name[len("replay "):]).name
+            self.result.setText(f"{name}: replaying on every page" if ev.ok else
+                                f"{name}: cannot replay: {ev.error}")
+            return
         if not (isinstance(ev, JobDone) and ev.name.startswith("verify ")):
             return
         self.verify_btn.setEnabled(True)
@@ -122,6 +130,15 @@ class SessionsPage(QtWidgets.QWidget):
             self.result.setText(f"{name}: {len(ev.result)} problems: " + "; ".join(ev.result))
         else:
             self.result.setText(f"{name}: every file matches its manifest sha256")
+
+    @QtCore.Slot()
+    def replay_selected(self) -> None:
+        row = self.selected()
+        if row is None or row.error or self.replay is None:
+            self.result.setText("no readable session selected")
+            return
+        self.result.setText(f"replaying {row.path.name} through sim replay …")
+        self.replay(row.path)
 
     @QtCore.Slot()
     def open_selected(self) -> None:

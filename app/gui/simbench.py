@@ -11,12 +11,17 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from app.cmd_capture import ChildBench
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
+
+# The app closes its controllers and opens new ones on the replay's wires before the recording's
+# first event, so none of it is missed (a rendered session lasts only seconds).
+REPLAY_DELAY_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -50,10 +55,18 @@ class SimBench:
     """
 
     def __init__(self, *, scene: str = "glass-cart", seed: int = 0,
-                 extra: tuple[str, ...] = ()) -> None:
-        self.argv = ["sim", "serve", "--scene", scene, "--seed", str(seed), *extra]
+                 extra: tuple[str, ...] = (), argv: list[str] | None = None) -> None:
+        self.argv = argv or ["sim", "serve", "--scene", scene, "--seed", str(seed), *extra]
         self.child: ChildBench | None = None
         self.endpoints: Endpoints | None = None
+
+    @classmethod
+    def replay(cls, session: str | Path, *, speed: float = 1.0,
+               start_delay_s: float = REPLAY_DELAY_S) -> SimBench:
+        """``polarfuse sim replay SESSION``: a recorded session back on the same three wires,
+        its first event ``start_delay_s`` after the endpoints are printed."""
+        return cls(argv=["sim", "replay", str(session), "--speed", repr(speed),
+                         "--start-delay", repr(start_delay_s)])
 
     def start(self) -> Endpoints:
         self.child = ChildBench(self.argv, what=" ".join(self.argv[:4]))
