@@ -33,6 +33,7 @@ Model (pymeasure style, STYLE.md): settings in :class:`CaptureSettings`, ``run()
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import hashlib
 import logging
@@ -343,7 +344,7 @@ class CaptureController:
         self.kept: dict[str, list[int]] = {}
         self.reached: dict[str, float] = {}
         self.faults: list[dict[str, Any]] = []
-        self.counts = {"camera_frames": 0, "camera_gaps": 0, "lidar_frames": 0,
+        self.counts: dict[str, Any] = {"camera_frames": 0, "camera_gaps": 0, "lidar_frames": 0,
                        "lidar_frames_kept": 0}
         self.summary: dict[str, Any] = {}
         self.in_progress = ""
@@ -356,6 +357,7 @@ class CaptureController:
         self._pending: list[Future[Any]] = []
         self._done_frames = 0
         self._listed_ns = 0
+        self._cal: Calibration | None = None
 
     # ------------------------------------------------------------------ model interface
     def stop(self) -> None:
@@ -472,6 +474,7 @@ class CaptureController:
         except DriverError as exc:
             raise CaptureError("polarizer", str(exc)) from exc
         self._emit("identified", message=f"{ident.firmware} serial {ident.serial}")
+        self._prepare()
         self._home_if_needed()
         self._open_sources()
         if self.settings.dark_frames:
@@ -489,26 +492,32 @@ class CaptureController:
         self.pol.home(timeout_s=self.settings.home_timeout_s)
         self._emit("homed")
 
-    def _open_sources(self) -> None:
+    def _prepare(self) -> None:
+        """What takes time before the sequence, done before homing: the index's header and the
+        angle table. After homing only sockets are opened, so the first move follows the
+        device's HOMED at once, as it did in the recording a replay plays back."""
         assert self.writer is not None
+        self.writer.append_line(INDEX, INDEX_HEADER)
+        if self.devices.lidar is not None and self.devices.lidar_cal is not None:
+            cal_path = self.writer.write_bytes("streams/lidar.cal", self.devices.lidar_cal)
+            self._cal = load_calibration(cal_path)
+
+    def _open_sources(self) -> None:
+        """The LiDAR (recording every datagram from now on), then the camera."""
+        assert self.writer is not None
+        if self.devices.lidar is not None:
+            self.in_progress = "opening the LiDAR"
+            pcap = self.writer.path("streams/lidar.pcap")
+            try:
+                self.lidar = self.devices.lidar(pcap, self._cal)
+            except DriverError as exc:
+                raise CaptureError("lidar", str(exc)) from exc
+            self.writer.add_file("streams/lidar.pcap")  # listed from its first byte
         self.in_progress = "opening the camera"
         try:
             self.camera = self.devices.camera()
         except DriverError as exc:
             raise CaptureError("camera", str(exc)) from exc
-        self.writer.append_line(INDEX, INDEX_HEADER)
-        if self.devices.lidar is not None:
-            self.in_progress = "opening the LiDAR"
-            cal = None
-            if self.devices.lidar_cal is not None:
-                cal_path = self.writer.write_bytes("streams/lidar.cal", self.devices.lidar_cal)
-                cal = load_calibration(cal_path)
-            pcap = self.writer.path("streams/lidar.pcap")
-            try:
-                self.lidar = self.devices.lidar(pcap, cal)
-            except DriverError as exc:
-                raise CaptureError("lidar", str(exc)) from exc
-            self.writer.add_file("streams/lidar.pcap")  # listed from its first byte
 
     def _sequence(self) -> None:
         """Each angle: move, wait for DONE, keep N still frames; a fault resumes the angle.
@@ -780,6 +789,10 @@ class CaptureController:
         w = self.writer
         try:
             self._close_lidar()
+            if self.camera is not None:
+                with contextlib.suppress(Exception):
+                    # The source's own view: frames it dropped because this side lagged.
+                    self.counts["camera_source"] = dict(self.camera.counters())
             for closer in (self.camera, self.pol):
                 if closer is not None:
                     try:
