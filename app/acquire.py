@@ -53,6 +53,7 @@ from drivers.fileio import atomic_write_bytes
 from drivers.ml30s.calibration import Calibration, load_calibration
 from drivers.polarizer import MoveHandle, MoveResult, MoveStopped, Polarizer
 from drivers.polarizer_link import ByteLog, PolarizerLink
+from drivers.polarizer_protocol import DEG_PER_USTEP, move_duration_s
 from drivers.session import SessionWriter
 from drivers.types import Frame, FrameSource, LidarFrame
 from fusion.polarization import mean_frames
@@ -280,6 +281,22 @@ def select_frames(frames: Sequence[tuple[int, int]], moves: Sequence[MoveRecord]
         if len(chosen) == settings.frames_per_angle:
             kept[f"{mv.angle_deg:g}"] = chosen
     return kept
+
+
+def physical_floor_s(settings: CaptureSettings, *, vmax: float, amax: float,
+                     start_deg: float = 0.0) -> float:
+    """The shortest a capture can take: Σ over angles of (the move's time by the motion profile
+    + settle + N frame periods), from ``start_deg`` (0 after homing), seconds.
+
+    vmax, amax : the controller's cruise speed (µsteps/s) and acceleration (µsteps/s²).
+    """
+    total, at = 0.0, start_deg
+    for a in settings.angles_deg:
+        turn = abs((a - at + 180.0) % 360.0 - 180.0)  # the device takes the shorter way
+        total += move_duration_s(round(turn / DEG_PER_USTEP), vmax=vmax, amax=amax)
+        total += settings.settle_s + settings.frames_per_angle * settings.timing.frame_period_s
+        at = a
+    return total
 
 
 def expected_bytes(settings: CaptureSettings, *, lidar: bool) -> int:
