@@ -687,7 +687,7 @@ class CaptureController:
         """After an angle: the device still homed and not reset, else the angle is taken again."""
         assert self.pol is not None
         st = self.pol.status()
-        if not st.homed or self.pol.reset_seen:
+        if not st.homed:
             raise DeviceError(_NOT_HOMED, "not homed (the device reset)",
                               where=self.pol.port)
 

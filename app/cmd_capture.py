@@ -49,6 +49,8 @@ from drivers.errors import DriverError, LinkLost
 log = logging.getLogger(__name__)
 
 EXIT_INTERRUPTED = 130
+_CAMERA_QUEUE = 64  # frames held while the sequence is busy (2.5 s): stamped at the source,
+# a frame read late is judged as when it came
 _START_TIMEOUT_S = 120.0  # a child bench builds its scene before it prints its line
 _frames = number_arg(int, lo=1, hi=MAX_FRAMES_PER_ANGLE)
 _dark = number_arg(int, lo=0, hi=MAX_FRAMES_PER_ANGLE)
@@ -168,7 +170,7 @@ def wire_bench(*, polarizer: str | None, camera: str | None, lidar: str | None,
 
     return BenchDevices(
         clock=SYSTEM_CLOCK, polarizer_link=lambda: SerialLink(port),
-        camera=lambda: open_camera(camera), lidar=lidar_open,
+        camera=lambda: open_camera(camera, max_frames=_CAMERA_QUEUE), lidar=lidar_open,
         lidar_cal=cal.read_bytes() if (cal is not None and lidar is not None) else None,
         info={"polarizer": {"port": port}, "camera": {"url": camera},
               "lidar": {"source": lidar}, **(info or {})})

@@ -57,10 +57,13 @@ def test_selection_never_reads_the_sims_truth_metadata(rendered, tmp_path) -> No
 def test_huge_arguments_are_refused_naming_them_and_write_nothing(tmp_path, capsys, argv,
                                                                    name) -> None:
     out = tmp_path / "s"
-    with pytest.raises(SystemExit) as exc:
-        main(["sim", "render", "--out", str(out), *argv])
-    assert exc.value.code == 2
-    assert name in capsys.readouterr().err
+    try:
+        rc = main(["sim", "render", "--out", str(out), *argv])
+    except SystemExit as exc:  # refused by the argument's own type
+        rc = exc.code
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and name in err[0]
     assert not out.exists()
     with pytest.raises(ValueError, match=name):
         render_session(out, lux=1e300 if name == "--lux" else None,
