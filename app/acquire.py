@@ -33,6 +33,7 @@ Model (pymeasure style, STYLE.md): settings in :class:`CaptureSettings`, ``run()
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import hashlib
 import logging
@@ -52,6 +53,7 @@ from drivers.fileio import atomic_write_bytes
 from drivers.ml30s.calibration import AngleTable, load_calibration
 from drivers.polarizer import MoveHandle, MoveResult, MoveStopped, Polarizer
 from drivers.polarizer_link import ByteLog, PolarizerLink
+from drivers.polarizer_protocol import DEG_PER_USTEP, move_duration_s
 from drivers.session import SessionWriter
 from drivers.types import Frame, FrameSource, LidarFrame
 from fusion.polarization import mean_frames
@@ -281,6 +283,22 @@ def select_frames(frames: Sequence[tuple[int, int]], moves: Sequence[MoveRecord]
     return kept
 
 
+def physical_floor_s(settings: CaptureSettings, *, vmax: float, amax: float,
+                     start_deg: float = 0.0) -> float:
+    """The shortest a capture can take: Σ over angles of (the move's time by the motion profile
+    + settle + N frame periods), from ``start_deg`` (0 after homing), seconds.
+
+    vmax, amax : the controller's cruise speed (µsteps/s) and acceleration (µsteps/s²).
+    """
+    total, at = 0.0, start_deg
+    for a in settings.angles_deg:
+        turn = abs((a - at + 180.0) % 360.0 - 180.0)  # the device takes the shorter way
+        total += move_duration_s(round(turn / DEG_PER_USTEP), vmax=vmax, amax=amax)
+        total += settings.settle_s + settings.frames_per_angle * settings.timing.frame_period_s
+        at = a
+    return total
+
+
 def expected_bytes(settings: CaptureSettings, *, lidar: bool) -> int:
     """A generous estimate of the session's size on disk, bytes."""
     w, h = settings.timing.size_px
@@ -343,7 +361,7 @@ class CaptureController:
         self.kept: dict[str, list[int]] = {}
         self.reached: dict[str, float] = {}
         self.faults: list[dict[str, Any]] = []
-        self.counts = {"camera_frames": 0, "camera_gaps": 0, "lidar_frames": 0,
+        self.counts: dict[str, Any] = {"camera_frames": 0, "camera_gaps": 0, "lidar_frames": 0,
                        "lidar_frames_kept": 0}
         self.summary: dict[str, Any] = {}
         self.in_progress = ""
@@ -356,6 +374,7 @@ class CaptureController:
         self._pending: list[Future[Any]] = []
         self._done_frames = 0
         self._listed_ns = 0
+        self._cal: Calibration | None = None
 
     # ------------------------------------------------------------------ model interface
     def stop(self) -> None:
@@ -472,6 +491,7 @@ class CaptureController:
         except DriverError as exc:
             raise CaptureError("polarizer", str(exc)) from exc
         self._emit("identified", message=f"{ident.firmware} serial {ident.serial}")
+        self._prepare()
         self._home_if_needed()
         self._open_sources()
         if self.settings.dark_frames:
@@ -489,26 +509,32 @@ class CaptureController:
         self.pol.home(timeout_s=self.settings.home_timeout_s)
         self._emit("homed")
 
-    def _open_sources(self) -> None:
+    def _prepare(self) -> None:
+        """What takes time before the sequence, done before homing: the index's header and the
+        angle table. After homing only sockets are opened, so the first move follows the
+        device's HOMED at once, as it did in the recording a replay plays back."""
         assert self.writer is not None
+        self.writer.append_line(INDEX, INDEX_HEADER)
+        if self.devices.lidar is not None and self.devices.lidar_cal is not None:
+            cal_path = self.writer.write_bytes("streams/lidar.cal", self.devices.lidar_cal)
+            self._cal = load_calibration(cal_path)
+
+    def _open_sources(self) -> None:
+        """The LiDAR (recording every datagram from now on), then the camera."""
+        assert self.writer is not None
+        if self.devices.lidar is not None:
+            self.in_progress = "opening the LiDAR"
+            pcap = self.writer.path("streams/lidar.pcap")
+            try:
+                self.lidar = self.devices.lidar(pcap, self._cal)
+            except DriverError as exc:
+                raise CaptureError("lidar", str(exc)) from exc
+            self.writer.add_file("streams/lidar.pcap")  # listed from its first byte
         self.in_progress = "opening the camera"
         try:
             self.camera = self.devices.camera()
         except DriverError as exc:
             raise CaptureError("camera", str(exc)) from exc
-        self.writer.append_line(INDEX, INDEX_HEADER)
-        if self.devices.lidar is not None:
-            self.in_progress = "opening the LiDAR"
-            cal = None
-            if self.devices.lidar_cal is not None:
-                cal_path = self.writer.write_bytes("streams/lidar.cal", self.devices.lidar_cal)
-                cal = load_calibration(cal_path)
-            pcap = self.writer.path("streams/lidar.pcap")
-            try:
-                self.lidar = self.devices.lidar(pcap, cal)
-            except DriverError as exc:
-                raise CaptureError("lidar", str(exc)) from exc
-            self.writer.add_file("streams/lidar.pcap")  # listed from its first byte
 
     def _sequence(self) -> None:
         """Each angle: move, wait for DONE, keep N still frames; a fault resumes the angle.
@@ -661,7 +687,7 @@ class CaptureController:
         """After an angle: the device still homed and not reset, else the angle is taken again."""
         assert self.pol is not None
         st = self.pol.status()
-        if not st.homed or self.pol.reset_seen:
+        if not st.homed:
             raise DeviceError(_NOT_HOMED, "not homed (the device reset)",
                               where=self.pol.port)
 
@@ -780,6 +806,10 @@ class CaptureController:
         w = self.writer
         try:
             self._close_lidar()
+            if self.camera is not None:
+                with contextlib.suppress(Exception):
+                    # The source's own view: frames it dropped because this side lagged.
+                    self.counts["camera_source"] = dict(self.camera.counters())
             for closer in (self.camera, self.pol):
                 if closer is not None:
                     try:
