@@ -374,7 +374,7 @@ class CaptureController:
         self._pending: list[Future[Any]] = []
         self._done_frames = 0
         self._listed_ns = 0
-        self._cal: Calibration | None = None
+        self._cal: AngleTable | None = None
 
     # ------------------------------------------------------------------ model interface
     def stop(self) -> None:
