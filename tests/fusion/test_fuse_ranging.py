@@ -76,12 +76,12 @@ def test_ray_meets_the_floor_where_geometry_says():
 
 def test_fuse_refuses_a_cloud_without_a_pane():
     dirs = np.array([[0.0, 1.0, 0.0]] * 50)
-    img = np.zeros((4, 6))
-    cam = Camera(np.eye(3), np.zeros(5), np.eye(3), np.zeros(3), (6, 4))
+    img = np.zeros((40, 60))  # large enough for the default Stokes filter's window
+    cam = Camera(np.eye(3), np.zeros(5), np.eye(3), np.zeros(3), (60, 40))
     with pytest.raises(FuseError, match="no pane"):
         fuse({a: img for a in (0.0, 45.0, 90.0, 135.0)}, dirs, np.full((3, 50), 5.0),
              np.full((3, 50), 30.0), cam)
-    with pytest.raises(ValueError, match="the calibration's image 6 × 5"):
+    with pytest.raises(ValueError, match="the calibration's image 60 × 50"):
         fuse({a: img for a in (0.0, 45.0, 90.0, 135.0)}, dirs, np.full((3, 50), 5.0),
              np.full((3, 50), 30.0), Camera(np.eye(3), np.zeros(5), np.eye(3), np.zeros(3),
-                                            (6, 5)))
+                                            (60, 50)))
