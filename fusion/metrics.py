@@ -15,8 +15,7 @@ averages; ``n_unprojected`` says how many.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -44,9 +43,6 @@ class MatchMetrics:
     e_max_mm: float
     n: int
     n_unprojected: int = 0
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 def reprojection_errors(uv_labelled_px: np.ndarray, uv_projected_px: np.ndarray) -> np.ndarray:
