@@ -95,8 +95,8 @@ def test_hidden_points_get_no_colour_and_seen_ones_do(pillar):
     assert hidden.sum() > 200, "the scene must hide part of the wall from the camera"
     assert not np.any(proj.visible & hidden)
     assert np.all(np.isnan(proj.s0[hidden]))
-    ui = np.clip(np.round(uv_true[:, 0]).astype(int), 0, w - 1)
-    vi = np.clip(np.round(uv_true[:, 1]).astype(int), 0, h - 1)
+    ui = np.clip(np.round(np.nan_to_num(uv_true[:, 0])).astype(int), 0, w - 1)
+    vi = np.clip(np.round(np.nan_to_num(uv_true[:, 1])).astype(int), 0, h - 1)
     judged = inside & p["seen"] & ~_band(p["depth"])[vi, ui]
     assert np.mean(proj.visible[judged]) >= 0.95
     # A coloured point carries the image's value at its pixel.
