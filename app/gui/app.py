@@ -17,6 +17,7 @@ from app.gui.bridge import BridgeLogHandler, EventBridge, attach_log_handler, de
 from app.gui.capture_page import CapturePage
 from app.gui.controllers import DeviceSet
 from app.gui.devices_page import DevicesPage
+from app.gui.fusion_page import FusionPage
 from app.gui.jobs import Job
 from app.gui.sessions_page import SessionsPage
 from app.gui.simbench import Endpoints, SimBench
@@ -69,6 +70,7 @@ def build(endpoints: Endpoints, *, cal: str | None = None, sessions_dir: Path | 
     window.add_page(DevicesPage(devices, bridge), "Devices")
     window.add_page(CapturePage(window, devices, folder=sessions_dir or Path.cwd(), cal=cal),
                     "Capture")
+    window.add_page(FusionPage(window), "Fusion")
     sessions_page = SessionsPage(window, folder=sessions_dir)
     window.add_page(sessions_page, "Sessions")
     gui = Gui(window, bridge, devices, handler)
