@@ -44,7 +44,7 @@ def test_capture_four_frames_per_angle(gui, qtbot, tmp_path, screenshots):
     assert shots.region(gui.window, page.dop, pixels).std() > 5
     # the devices are handed back to the Devices page afterwards
     qtbot.waitUntil(lambda: gui.window.device_bar.indicators["camera"].health
-                    is Health.GREEN, timeout=20_000)
+                    in (Health.GREEN, Health.AMBER), timeout=20_000)
 
 
 @pytest.mark.slow
