@@ -18,6 +18,7 @@ import os
 import sys
 from pathlib import Path
 
+from app.cmd_sim import _scene_arg  # the one check of a scene name, as sim serve makes it
 from app.common import EXIT_USAGE, number_arg
 
 log = logging.getLogger(__name__)
@@ -34,7 +35,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                        description="The desktop app. With no device given it starts the "
                        "simulated bench (polarfuse sim serve) as a child process.")
     src = p.add_mutually_exclusive_group()
-    src.add_argument("--sim", metavar="SCENE", default=None,
+    src.add_argument("--sim", metavar="SCENE", default=None, type=_scene_arg,
                      help="run the simulated bench with this scene (default glass-cart)")
     src.add_argument("--replay", metavar="SESSION", default=None,
                      help="open a recorded session and replay its LiDAR stream")
