@@ -26,13 +26,14 @@ import hashlib
 import json
 import logging
 import os
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from drivers.cloudio import Cloud, decode_cloud, encode_cloud
 from drivers.fileio import AppendStream, atomic_write
 
 log = logging.getLogger(__name__)
@@ -142,25 +143,19 @@ class SessionWriter:
             raise ValueError(f"{rel}: could not encode the image")
         return self.write_bytes(rel, enc.tobytes())
 
-    def write_ply(self, rel: str, xyz_m: np.ndarray, intensity: np.ndarray) -> Path:
-        """A point cloud as binary little-endian PLY: float32 x, y, z (m) and uint8 intensity.
+    def write_ply(self, rel: str, xyz_m: np.ndarray, intensity: np.ndarray, *,
+                  fields: Mapping[str, np.ndarray] | None = None) -> Path:
+        """A point cloud in the project's one PLY layout (:mod:`drivers.cloudio`).
 
-        xyz_m : (N, 3) metres; intensity : (N,) the reflectivity byte.
+        xyz_m : (N, 3) metres; intensity : (N,) the reflectivity byte, stored as float32;
+        fields : further named (N,) arrays (point_index, frame, …), as cloudio stores them.
         """
-        xyz = np.asarray(xyz_m, np.float32)
-        inten = np.asarray(intensity, np.uint8)
-        if xyz.ndim != 2 or xyz.shape[1] != 3 or inten.shape != (xyz.shape[0],):
-            raise ValueError(f"{rel}: xyz must be (N, 3) and intensity (N,)")
-        rec = np.empty(xyz.shape[0], dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
-                                             ("intensity", "u1")])
-        rec["x"], rec["y"], rec["z"], rec["intensity"] = xyz[:, 0], xyz[:, 1], xyz[:, 2], inten
-        head = (
-            "ply\nformat binary_little_endian 1.0\n"
-            f"element vertex {xyz.shape[0]}\n"
-            "property float x\nproperty float y\nproperty float z\n"
-            "property uchar intensity\nend_header\n"
-        )
-        return self.write_bytes(rel, head.encode() + rec.tobytes())
+        try:
+            data = encode_cloud(".ply", xyz_m, intensity, fields=fields,
+                                comment="polarfuse session cloud, LiDAR frame, metres")
+        except ValueError as exc:
+            raise ValueError(f"{rel}: {exc}") from exc
+        return self.write_bytes(rel, data)
 
     def add_file(self, rel: str) -> Path:
         """List a file written in place by someone else (e.g. a pcap writer) in the manifest."""
@@ -274,19 +269,9 @@ class Session:
             raise ValueError(f"{self.path(rel)}: not a readable image")
         return img
 
-    def read_ply(self, rel: str) -> tuple[np.ndarray, np.ndarray]:
-        """(xyz (N, 3) float32 m, intensity (N,) uint8) of a PLY written by ``write_ply``."""
-        data = self.path(rel).read_bytes()
-        end = data.find(b"end_header\n")
-        if not data.startswith(b"ply\n") or end < 0:
-            raise ValueError(f"{self.path(rel)}: not a PLY file")
-        head = data[:end].decode("ascii").splitlines()
-        n = next((int(h.split()[2]) for h in head if h.startswith("element vertex")), None)
-        if n is None or "format binary_little_endian 1.0" not in head:
-            raise ValueError(f"{self.path(rel)}: not a binary little-endian PLY point cloud")
-        dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "u1")])
-        rec = np.frombuffer(data, dtype=dt, count=n, offset=end + len(b"end_header\n"))
-        return np.stack([rec["x"], rec["y"], rec["z"]], axis=1), rec["intensity"].copy()
+    def read_ply(self, rel: str) -> Cloud:
+        """The cloud of a PLY in the session (:func:`drivers.cloudio.decode_cloud`)."""
+        return decode_cloud(".ply", self.path(rel).read_bytes(), name=str(self.path(rel)))
 
     def camera_index(self) -> list[dict[str, str]]:
         """Rows of ``streams/camera/index.csv`` as dicts of strings (the CSV's header names)."""

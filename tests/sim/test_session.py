@@ -32,9 +32,10 @@ def test_round_trip_lists_every_file_with_its_sha256(tmp_path, rng):
     back = s.read_image("capture/I000.tiff")
     assert back.dtype == np.float32
     np.testing.assert_array_equal(back, mean)
-    bx, bi = s.read_ply("capture/cloud.ply")
-    np.testing.assert_array_equal(bx, xyz)
-    np.testing.assert_array_equal(bi, inten)
+    cloud = s.read_ply("capture/cloud.ply")
+    np.testing.assert_array_equal(cloud.xyz, xyz)
+    assert cloud.intensity.dtype == np.float32  # one layout: the same as lidar export's
+    np.testing.assert_array_equal(cloud.intensity, inten)
     assert s.read_json("truth.json") == {"a": 1.5, "b": [0, 1, 2]}
     np.testing.assert_array_equal(s.read_npz("truth.npz")["depth"], mean)
     assert s.manifest["frames_per_angle"] == 4
@@ -109,3 +110,15 @@ def test_overwrite_refuses_a_folder_whose_manifest_is_not_one(tmp_path):
     with pytest.raises(ValueError, match=r"session\.json: not a session manifest"):
         SessionWriter(tmp_path, overwrite=True)
     assert (tmp_path / "keep.txt").exists()
+
+
+def test_session_cloud_reads_through_open3d_tensor_reader_with_its_intensity(tmp_path) -> None:
+    """issue 10 item 18: the session's cloud.ply is the project's one layout, float intensity."""
+    import open3d as o3d
+
+    xyz = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]], np.float32)
+    with SessionWriter(tmp_path / "s") as w:
+        w.write_ply("capture/cloud.ply", xyz, np.array([7, 250], np.uint8))
+    pcd = o3d.t.io.read_point_cloud(str(tmp_path / "s" / "capture" / "cloud.ply"))
+    np.testing.assert_array_equal(pcd.point.positions.numpy(), xyz)
+    np.testing.assert_array_equal(pcd.point.intensity.numpy().ravel(), [7.0, 250.0])
