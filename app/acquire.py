@@ -218,6 +218,8 @@ class BenchDevices:
     light : turns the scene light off/on for a dark capture (the sim), or asks the operator to
         cap and uncap the lens; None: no dark capture possible.
     info : the devices' descriptions for the manifest (``devices``).
+    control : requests to a simulated bench (``sim serve``'s unplug, replug, reset), for tests
+        and the GUI; never used by the sequence.
     """
 
     clock: Clock
@@ -227,6 +229,7 @@ class BenchDevices:
     lidar_cal: bytes | None = None
     light: Callable[[bool], None] | None = None
     info: dict[str, Any] = field(default_factory=dict)
+    control: Callable[[dict[str, Any]], None] | None = None
 
 
 @dataclass

@@ -103,7 +103,7 @@ class ChildBench:
         self._err = tempfile.TemporaryFile()  # noqa: SIM115 - read back if it fails to start
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "app.cli", *argv], stdout=subprocess.PIPE,
-            stderr=self._err, stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent,
+            stderr=self._err, stdin=subprocess.PIPE, preexec_fn=_die_with_parent,
             cwd=Path(__file__).resolve().parent.parent)
         self.line = self._first_line()
 
@@ -120,12 +120,21 @@ class ChildBench:
                 return line
         except json.JSONDecodeError:
             pass
-        self.stop()
         self._err.seek(0)
         tail = self._err.read().decode(errors="replace").strip().splitlines()
+        self.stop()
         raise LinkLost(f"{self.what}: did not start ({tail[-1] if tail else 'no output'})")
 
+    def control(self, request: dict[str, Any]) -> None:
+        """One request to the bench on its stdin (``sim serve``: unplug, replug, reset)."""
+        assert self.proc.stdin is not None
+        self.proc.stdin.write((json.dumps(request) + "\n").encode())
+        self.proc.stdin.flush()
+
     def stop(self) -> None:
+        if self.proc.stdin is not None:
+            with contextlib.suppress(OSError):
+                self.proc.stdin.close()
         if self.proc.poll() is None:
             self.proc.terminate()
             try:
@@ -187,11 +196,15 @@ def open_bench(args: argparse.Namespace, cfg: BenchConfig) -> Iterator[BenchDevi
                          device_ip=cfg.lidar.device_ip)
         return
     port = _free_udp_port()
+    stack = contextlib.ExitStack()
     if args.sim is not None:
         from sim.bench import default_cal_path
 
+        # A stable name for the controller's pty: a replugged device comes back behind it.
+        link_dir = tempfile.TemporaryDirectory(prefix="polarfuse-bench-")
+        stack.callback(link_dir.cleanup)
         argv = ["sim", "serve", "--scene", args.sim, "--seed", str(args.seed),
-                "--lidar-port", str(port)]
+                "--lidar-port", str(port), "--link", str(Path(link_dir.name) / "polarizer")]
         if args.lux is not None:
             argv += ["--lux", repr(args.lux)]
         if cal is not None:
@@ -209,10 +222,13 @@ def open_bench(args: argparse.Namespace, cfg: BenchConfig) -> Iterator[BenchDevi
         info = {"bench": {"replay": str(replay)}}
     try:
         line = child.line
-        yield wire_bench(polarizer=line["polarizer"], camera=line["camera"],
-                         lidar=f"udp://127.0.0.1:{port}", cal=cal, info=info)
+        devices = wire_bench(polarizer=line["polarizer"], camera=line["camera"],
+                             lidar=f"udp://127.0.0.1:{port}", cal=cal, info=info)
+        devices.control = child.control
+        yield devices
     finally:
         child.stop()
+        stack.close()
 
 
 def settings_from(args: argparse.Namespace, cfg: BenchConfig) -> CaptureSettings:

@@ -107,3 +107,45 @@ def test_capture_of_a_replay_keeps_the_recorded_frames(rendered, tmp_path) -> No
     for k in ("000", "045", "090", "135"):
         assert (out / "capture" / f"I{k}.tiff").read_bytes() == (
             rendered / "capture" / f"I{k}.tiff").read_bytes()
+
+
+@pytest.mark.parametrize("kind", ["unplug", "reset"])
+def test_live_fault_mid_capture_resumes_and_finishes(tmp_path, kind) -> None:
+    # The live bench pulls the controller's cable (or resets its MCU) 0.1 s after 45 deg is
+    # reached; the capture reconnects, homes again if the device says so, takes 45 deg again.
+    import argparse
+    import threading
+
+    from app.acquire import CaptureController
+    from app.benchcfg import BenchConfig
+    from app.cmd_capture import open_bench, settings_from
+
+    args = argparse.Namespace(sim="glass-cart", replay=None, seed=4, lux=None, cal=None,
+                              polarizer=None, camera=None, lidar=None, frames_per_angle=4,
+                              settle_s=None, dark=0)
+    cfg = BenchConfig()
+    with open_bench(args, cfg) as devices:
+        control = devices.control
+        assert control is not None
+
+        def on_event(ev) -> None:
+            if ev.kind == "angle_reached" and ev.angle_deg == 45.0 and not fired:
+                fired.append(ev)
+                if kind == "reset":
+                    control({"cmd": "reset", "device": "polarizer"})
+                else:
+                    control({"cmd": "stop", "device": "polarizer"})
+                    threading.Timer(0.5, control, [{"cmd": "start",
+                                                    "device": "polarizer"}]).start()
+
+        fired: list[object] = []
+        ctl = CaptureController(tmp_path / kind, devices, settings=settings_from(args, cfg),
+                                on_event=on_event)
+        summary = ctl.run()
+    assert summary["complete"] and summary["faults"] >= 1
+    for k, reached in summary["angles_reached_deg"].items():
+        assert reached == pytest.approx(float(k), abs=0.05)
+    m = open_session(tmp_path / kind).manifest
+    angles = [mv["angle_deg"] for mv in m["moves"]]
+    assert angles[:2] == [0.0, 45.0] and angles[-2:] == [90.0, 135.0] and angles.count(45.0) >= 2
+    assert check_session(tmp_path / kind).code == 0
