@@ -50,7 +50,7 @@ import numpy as np
 from drivers.clock import Clock
 from drivers.errors import DeviceError, DeviceTimeout, DriverError, LinkLost
 from drivers.fileio import atomic_write_bytes
-from drivers.ml30s.calibration import Calibration, load_calibration
+from drivers.ml30s.calibration import AngleTable, load_calibration
 from drivers.polarizer import MoveHandle, MoveResult, MoveStopped, Polarizer
 from drivers.polarizer_link import ByteLog, PolarizerLink
 from drivers.polarizer_protocol import DEG_PER_USTEP, move_duration_s
@@ -225,7 +225,7 @@ class BenchDevices:
     clock: Clock
     polarizer_link: Callable[[], PolarizerLink]
     camera: Callable[[], FrameSource]
-    lidar: Callable[[Path, Calibration | None], Any] | None = None
+    lidar: Callable[[Path, AngleTable | None], Any] | None = None
     lidar_cal: bytes | None = None
     light: Callable[[bool], None] | None = None
     info: dict[str, Any] = field(default_factory=dict)
@@ -377,7 +377,7 @@ class CaptureController:
         self._pending: list[Future[Any]] = []
         self._done_frames = 0
         self._listed_ns = 0
-        self._cal: Calibration | None = None
+        self._cal: AngleTable | None = None
 
     # ------------------------------------------------------------------ model interface
     def stop(self) -> None:

@@ -35,6 +35,7 @@ log = logging.getLogger("polarfuse")
 COMMAND_MODULES: tuple[str, ...] = (
     "app.cmd_polar",
     "app.cmd_calibrate",
+    "app.cmd_camera",
     "app.cmd_polarizer",
     "app.cmd_lidar",
     "app.cmd_sim",
@@ -42,6 +43,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "app.cmd_gui",
     "app.cmd_capture",
     "app.cmd_session",
+    "app.cmd_fuse",
 )
 
 

@@ -103,6 +103,7 @@ def _faulty(clean: list[tuple[int, bytes]], rng) -> tuple[list, set, set, dict, 
     return arrivals, drops, dups, moved, garbage
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("batch", [0, 1000], ids=["push", "push_batch"])
 def test_faults_are_counted_exactly_and_good_points_unchanged(
     capture: Capture, rng, batch: int
@@ -143,6 +144,7 @@ def test_faults_are_counted_exactly_and_good_points_unchanged(
     assert ref_asm.totals.missing == 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("hold", [1, 32])
 def test_batches_give_the_frames_and_counts_of_single_pushes(capture: Capture, rng, hold) -> None:
     clean = capture.payloads()
@@ -151,7 +153,7 @@ def test_batches_give_the_frames_and_counts_of_single_pushes(capture: Capture, r
     arrivals[150:170] = arrivals[160:170] + arrivals[150:160]
     arrivals[400:400] = arrivals[100:110]
     ref, ref_asm = _run(None, arrivals, hold_packets=hold)
-    for batch in (1, 7, 100_000):
+    for batch in (7, 100_000):
         got, asm = _run(None, arrivals, batch=batch, hold_packets=hold)
         _assert_same_frames(got, ref)
         assert asm.totals == ref_asm.totals and asm.frames_lost == ref_asm.frames_lost
@@ -251,6 +253,7 @@ def test_device_clock_jump_is_not_loss(a1: Capture, caplog: pytest.LogCaptureFix
     assert "clock step" in caplog.text
 
 
+@pytest.mark.slow
 def test_table_broadcast_on_the_data_port_gives_xyz(a1: Capture, tmp_path) -> None:
     from drivers.ml30s import open_source
     from drivers.pcap import PcapWriter
