@@ -156,8 +156,11 @@ class CloudView(QtWidgets.QWidget):
 
     def _draw(self, limit: int) -> None:
         n = len(self._xyz)
-        step = max(1, math.ceil(n / limit)) if n else 1
-        xyz, rgba = self._xyz[::step], self._rgba[::step]
+        if n > limit:  # evenly spread, exactly ``limit`` of them (a stride would give fewer)
+            idx = np.arange(limit, dtype=np.int64) * n // limit
+            xyz, rgba = self._xyz[idx], self._rgba[idx]
+        else:
+            xyz, rgba = self._xyz, self._rgba
         self.scatter.setData(pos=xyz if len(xyz) else np.zeros((1, 3), np.float32),
                              color=rgba if len(rgba) else (0, 0, 0, 0))
         self.drawn_points = len(xyz)

@@ -25,7 +25,8 @@ def display():
 
 @pytest.mark.slow
 def test_devices_page_draws_the_live_cloud_in_3d(display, screenshots):
-    r = run_gl("tests.gui.gl_probe", "screens", str(screenshots), display=display)
+    r = run_gl("tests.gui.gl_probe", "screens", str(screenshots), display=display,
+               timeout_s=300)  # the bench, three connections and GL on a loaded machine
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(r.stdout.strip().splitlines()[-1])
     assert res["platform"] == "xcb" and res["cloud_view"] == "CloudView"
