@@ -53,7 +53,7 @@ from drivers.fileio import atomic_write_bytes
 from drivers.ml30s.calibration import AngleTable, load_calibration
 from drivers.polarizer import MoveHandle, MoveResult, MoveStopped, Polarizer
 from drivers.polarizer_link import ByteLog, PolarizerLink
-from drivers.polarizer_protocol import DEG_PER_USTEP, move_duration_s
+from drivers.polarizer_protocol import DEG_PER_USTEP, NOMINAL_ANGLES_DEG, move_duration_s
 from drivers.session import SessionWriter
 from drivers.types import Frame, FrameSource, LidarFrame
 from fusion.polarization import mean_frames
@@ -61,7 +61,6 @@ from fusion.polarization import mean_frames
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
 
-NOMINAL_ANGLES_DEG = (0.0, 45.0, 90.0, 135.0)
 MAX_FRAMES_PER_ANGLE = 500  # 500 × 720 × 576 B = 207 MB of kept frames held for one mean
 INDEX = "streams/camera/index.csv"
 INDEX_HEADER = "seq,t_ns,angle_start_deg,angle_end_deg,moving,verdict,file"
