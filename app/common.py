@@ -7,11 +7,11 @@ file, line or argument), 3 a device or link failed (no answer, timeout, lost).
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import sys
 from collections.abc import Callable
 from typing import Any
+
+from drivers.jsonsafe import dumps
 
 EXIT_OK = 0
 EXIT_USAGE = 2
@@ -51,22 +51,9 @@ def common_parser(*, defaults: bool = True) -> argparse.ArgumentParser:
     return common
 
 
-def _jsonable(value: Any) -> Any:
-    """numpy scalars and arrays, tuples and non-finite floats made safe for strict JSON."""
-    if hasattr(value, "tolist"):
-        value = value.tolist()
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 def to_json(payload: Any, *, indent: int | None = 2) -> str:
     """Strict JSON (NaN and infinity become null) of dicts, lists and numpy values."""
-    return json.dumps(_jsonable(payload), indent=indent, allow_nan=False)
+    return dumps(payload, non_finite="null", indent=indent)
 
 
 def emit(args: argparse.Namespace, payload: dict[str, Any], text: str | None = None) -> None:

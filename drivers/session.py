@@ -35,6 +35,7 @@ import numpy as np
 
 from drivers.cloudio import Cloud, decode_cloud, encode_cloud
 from drivers.fileio import AppendStream, atomic_write
+from drivers.jsonsafe import dumps, plain
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +98,7 @@ class SessionWriter:
         for key in ("schema", "files"):
             if key in fields:
                 raise ValueError(f"manifest field {key!r} is maintained by the writer")
-        self.manifest.update(_plain(fields))
+        self.manifest.update(plain(fields, non_finite="refuse"))
         self._write_manifest()
 
     def _record(self, rel: str) -> None:
@@ -105,7 +106,7 @@ class SessionWriter:
         self.manifest["files"][rel] = {"sha256": _sha256(p), "bytes": p.stat().st_size}
 
     def _write_manifest(self) -> None:
-        text = json.dumps(self.manifest, indent=2, sort_keys=True, allow_nan=False) + "\n"
+        text = dumps(self.manifest, non_finite="refuse", sort_keys=True) + "\n"
         atomic_write(self.root / MANIFEST, lambda f: f.write(text.encode()))
 
     # -- whole files ------------------------------------------------------------------------
@@ -119,7 +120,7 @@ class SessionWriter:
         return path
 
     def write_json(self, rel: str, payload: Any) -> Path:
-        text = json.dumps(_plain(payload), indent=2, allow_nan=False) + "\n"
+        text = dumps(payload, non_finite="refuse") + "\n"
         return self.write_bytes(rel, text.encode())
 
     def write_npz(self, rel: str, **arrays: np.ndarray) -> Path:
@@ -186,7 +187,7 @@ class SessionWriter:
         f.write(line.rstrip("\n").encode() + b"\n")
 
     def append_jsonl(self, rel: str, record: dict[str, Any]) -> None:
-        self.append_line(rel, json.dumps(_plain(record), allow_nan=False))
+        self.append_line(rel, dumps(record, non_finite="refuse", indent=None))
 
     def flush(self) -> None:
         """Sync every open stream and bring its size and sha256 in the manifest up to date."""
@@ -227,17 +228,6 @@ def _remove_listed(root: Path) -> None:
         except ValueError:
             log.warning("%s: file %r lies outside the session; left alone", mpath, rel)
     mpath.unlink()
-
-
-def _plain(value: Any) -> Any:
-    """numpy values made JSON-ready (non-finite floats are refused by ``allow_nan=False``)."""
-    if isinstance(value, np.ndarray | np.generic):
-        return value.tolist()
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_plain(v) for v in value]
-    return value
 
 
 @dataclass
