@@ -29,8 +29,8 @@ from typing import IO
 __all__ = ["AppendStream", "OutputError", "atomic_write", "atomic_write_bytes",
            "atomic_write_text", "check_output", "shared_data_dir", "umask_mode"]
 
-_USER_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG,
-                errno.ENOTDIR, errno.EISDIR, errno.ENAMETOOLONG}
+_USER_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EEXIST, errno.EROFS, errno.EACCES, errno.EPERM,
+                errno.EFBIG, errno.ENOTDIR, errno.EISDIR, errno.ENAMETOOLONG}
 
 
 class OutputError(ValueError):
