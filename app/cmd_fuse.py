@@ -170,7 +170,10 @@ def metrics(res: Any, *, n_frames: int) -> dict[str, Any]:
 
 
 def fused_ply(res: Any) -> bytes:
-    """Binary little-endian PLY of the LiDAR and image-derived points with their colours."""
+    """The LiDAR and image-derived points in the project's one PLY layout (``drivers.cloudio``):
+    x y z, intensity, dop, aop, edge (1 on a Canny edge of S0), source (0 LiDAR, 1 image),
+    visible, point_index (the LiDAR slot, -1 for image points), then s0 and edge_strength."""
+    from drivers.cloudio import encode_cloud
     from fusion.cloud import SOURCE_IMAGE
 
     lid, img = res.cloud, res.image_cloud
@@ -181,28 +184,18 @@ def fused_ply(res: Any) -> bytes:
     def at(a: np.ndarray) -> np.ndarray:
         return np.asarray(a, np.float64)[uv[:, 1], uv[:, 0]] if n_i else np.zeros(0)
 
-    cols = {
-        "x": np.concatenate([lid.xyz_m[:, 0], img.xyz_m[:, 0]]),
-        "y": np.concatenate([lid.xyz_m[:, 1], img.xyz_m[:, 1]]),
-        "z": np.concatenate([lid.xyz_m[:, 2], img.xyz_m[:, 2]]),
-        "intensity": np.concatenate([lid.intensity, np.zeros(n_i)]),
-        "s0": np.concatenate([p.s0, at(res.stokes[0])]),
+    strength = np.concatenate([p.edge, at(res.edge)])
+    fields = {
         "dop": np.concatenate([p.dop, at(res.dop)]),
         "aop": np.concatenate([p.aop_deg, at(res.aop_deg)]),
-        "edge": np.concatenate([p.edge, at(res.edge)]),
+        "edge": (np.nan_to_num(strength) > 0).astype(np.uint8),
+        "source": np.concatenate([lid.source, np.full(n_i, SOURCE_IMAGE, np.uint8)]),
+        "visible": np.concatenate([p.visible, np.ones(n_i, bool)]).astype(np.uint8),
+        "point_index": np.concatenate([lid.slot, np.full(n_i, -1)]).astype(np.int32),
+        "s0": np.concatenate([p.s0, at(res.stokes[0])]),
+        "edge_strength": strength,
     }
-    source = np.concatenate([lid.source, np.full(n_i, SOURCE_IMAGE, np.uint8)])
-    visible = np.concatenate([p.visible, np.ones(n_i, bool)]).astype(np.uint8)
-    return ply_bytes(cols, {"source": source, "visible": visible})
-
-
-def ply_bytes(floats: dict[str, np.ndarray], uchars: dict[str, np.ndarray]) -> bytes:
-    """A binary little-endian PLY vertex list: float properties, then uchar ones (NaN kept)."""
-    n = len(next(iter(floats.values())))
-    dt = np.dtype([(k, "<f4") for k in floats] + [(k, "u1") for k in uchars])
-    rec = np.empty(n, dt)
-    for k, v in {**floats, **uchars}.items():
-        rec[k] = v
-    head = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
-    head += [f"property float {k}" for k in floats] + [f"property uchar {k}" for k in uchars]
-    return ("\n".join([*head, "end_header"]) + "\n").encode("ascii") + rec.tobytes()
+    return encode_cloud(".ply", np.concatenate([lid.xyz_m, img.xyz_m]),
+                        np.concatenate([lid.intensity, np.zeros(n_i)]), fields=fields,
+                        comment="polarfuse fused cloud, LiDAR frame (X right, Y forward, Z up), "
+                                "metres; source 0 = LiDAR, 1 = image")

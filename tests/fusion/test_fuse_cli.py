@@ -36,12 +36,15 @@ def test_fuse_writes_its_files_in_their_schemas(door):
     assert set(t) == {"range_m", "range_sigma_m", "range_interval_m", "case", "center_lidar",
                       "size_m"}
     assert t["case"] == "contact" and len(t["size_m"]) == 3
-    data = (out / "fused.ply").read_bytes()
-    head = data[: data.index(b"end_header\n")].decode().splitlines()
-    props = [h.split()[-1] for h in head if h.startswith("property")]
-    assert props == ["x", "y", "z", "intensity", "s0", "dop", "aop", "edge", "source", "visible"]
-    n = int(next(h for h in head if h.startswith("element vertex")).split()[2])
-    assert len(data) - data.index(b"end_header\n") - 11 == n * (8 * 4 + 2)
+    from drivers.cloudio import read_cloud
+
+    cloud = read_cloud(out / "fused.ply")
+    for name in ("dop", "aop", "edge", "source", "visible", "point_index", "s0",
+                 "edge_strength"):
+        assert name in cloud.fields, name
+    image = cloud.fields["source"] == 1
+    assert image.sum() > 500 and np.all(cloud.fields["visible"][image] == 1)
+    assert np.all(cloud.fields["point_index"][image] == -1)
     page = (out / "report.html").read_text()
     assert page.count("data:image/png;base64,") >= 12 and "<script" not in page
 
