@@ -17,7 +17,6 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-ANGLES_DEG = (0, 45, 90, 135)
 
 
 class InputError(ValueError):
@@ -43,7 +42,7 @@ class CameraCalib:
 class FuseInputs:
     """A session as arrays.
 
-    images : {angle_deg: (H, W) float64 DN} for 0, 45, 90, 135.
+    images : {angle_deg: (H, W) float64 DN} for the nominal 0, 45, 90, 135.
     dirs_lidar : (S, 3) float64 unit beam directions of the LiDAR's slots.
     range_m : (K, S) float64 per-frame ranges, 0 where no return.
     intensity : (K, S) float64 reflectivity bytes.
@@ -87,8 +86,11 @@ def read_session(path: str | Path, *, max_frames: int | None = None) -> FuseInpu
         s = open_session(root)
     except (FileNotFoundError, ValueError) as exc:
         raise InputError(str(exc)) from exc
+    from drivers.polarizer_protocol import NOMINAL_ANGLES_DEG
+
     images = {}
-    for a in ANGLES_DEG:
+    for angle in NOMINAL_ANGLES_DEG:
+        a = round(angle)
         rel = f"capture/I{a:03d}.tiff"
         f = s.path(rel)
         if not f.is_file():
