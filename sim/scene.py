@@ -237,10 +237,8 @@ def _objects(d: dict[str, Any], key: str, where: str) -> list[dict[str, Any]]:
     return items
 
 
-def scene_from_dict(d: dict[str, Any], *, where: str = "scene") -> Scene:
-    """Build and check a :class:`Scene` from its JSON form; errors name ``where`` and the field."""
-    if not isinstance(d, dict):
-        raise ValueError(f"{where}: a scene is a JSON object")
+def _materials(d: dict[str, Any], where: str) -> dict[str, Material]:
+    """The default materials plus the scene's own (``materials``), checked."""
     materials = dict(DEFAULT_MATERIALS)
     given = d.get("materials", {})
     if not isinstance(given, dict) or not all(isinstance(m, dict) for m in given.values()):
@@ -258,6 +256,11 @@ def scene_from_dict(d: dict[str, Any], *, where: str = "scene") -> Scene:
             else 0.5,
             retro=bool(m.get("retro", False)),
         )
+    return materials
+
+
+def _boxes(d: dict[str, Any], where: str, materials: dict[str, Material]) -> list[Box]:
+    """The scene's ``boxes``, checked against ``materials``."""
     boxes = []
     for i, b in enumerate(_objects(d, "boxes", where)):
         w = f"{where}: boxes[{i}]"
@@ -283,6 +286,11 @@ def scene_from_dict(d: dict[str, Any], *, where: str = "scene") -> Scene:
                 dark,
             )
         )
+    return boxes
+
+
+def _panes(d: dict[str, Any], where: str) -> list[Pane]:
+    """The scene's ``panes``, checked."""
     panes = []
     for i, p in enumerate(_objects(d, "panes", where)):
         w = f"{where}: panes[{i}]"
@@ -306,6 +314,16 @@ def scene_from_dict(d: dict[str, Any], *, where: str = "scene") -> Scene:
             Pane(str(p.get("name", f"pane{i}")), _vec(p, "center_m", w),
                  _positive(p, "width_m", w), _positive(p, "height_m", w), **kw)
         )
+    return panes
+
+
+def scene_from_dict(d: dict[str, Any], *, where: str = "scene") -> Scene:
+    """Build and check a :class:`Scene` from its JSON form; errors name ``where`` and the field."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{where}: a scene is a JSON object")
+    materials = _materials(d, where)
+    boxes = _boxes(d, where, materials)
+    panes = _panes(d, where)
     lux = _num(d, "lux", where, 1e-3)
     if lux <= 0:
         raise ValueError(f"{where}: 'lux' must be positive, got {lux}")
