@@ -145,8 +145,23 @@ def format_table(rows: list[tuple[str, dict[str, float]]], tau_px: float, n: int
     return "\n".join(lines)
 
 
+# Options of the calibration table; without any of them ``make demo`` runs the main job end to
+# end (``app.demo_fuse``: render glass-door, calibrate, fuse, score).
+TABLE_OPTIONS = ("--pairs", "--tau-px", "--table")
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m app.demo", description=__doc__)
+    args = list(sys.argv[1:] if argv is None else argv)
+    if any(a.split("=")[0] in TABLE_OPTIONS for a in args):
+        return calibration_table([a for a in args if a != "--table"])
+    from app.demo_fuse import main as fuse_main
+
+    return fuse_main(args)
+
+
+def calibration_table(argv: list[str] | None = None) -> int:
+    """The calibration methods on generated pairs (``python -m app.demo --table``)."""
+    parser = argparse.ArgumentParser(prog="python -m app.demo --table", description=__doc__)
     parser.add_argument("--pairs", type=int, default=200, help="correspondences (default 200)")
     parser.add_argument("--seed", type=int, default=2025, help="noise seed (default 2025)")
     parser.add_argument("--tau-px", type=float, default=3.0, help="matching threshold τ, px")
