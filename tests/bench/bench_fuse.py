@@ -24,8 +24,8 @@ _TMP = Path(tempfile.mkdtemp(prefix="bench_fuse_"))
 
 @functools.cache
 def _session(scene: str, seed: int, lux: float, fpa: int) -> Path:
-    from drivers.fileio import shared_data_dir
     from app.simrender import render_session
+    from drivers.fileio import shared_data_dir
 
     out = _TMP / f"{scene}-{seed}-{lux:g}-{fpa}"
     render_session(out, scene=scene, seed=seed, lux=lux, frames_per_angle=fpa,
