@@ -4,10 +4,11 @@ The pane's visible corners (LiDAR frame) projected into the image bound its foot
 ``margin_px`` it keeps clear of the frame, which the two sensors see from slightly different
 places. Inside it, S0 (hot pixels removed by a 3 × 3 median, then a Gaussian of ``sigma_px``)
 is compared with the background of its own row: behind a pane stand a far wall and a floor, each
-level across a row, and the target covers less than half of the footprint's width, so the row's
-median is the background. A pixel belongs to the target where it departs from its row by more
-than ``k_sigma`` times the residual's robust σ; the largest connected blob (after an opening
-and a closing) is the target.
+level across a row but for the lens's fall-off, and the target covers less than half of the
+footprint's width, so a straight line along the row, started at its median and refitted around
+the target (:func:`row_background`), is the background. A pixel belongs to the target where it
+departs from its row by more than ``k_sigma`` times the residual's robust σ; the largest
+connected blob (after an opening and a closing) is the target.
 
 Its lowest edge is found per column to a fraction of a pixel: the crossing, on the smoothed
 column profile, of the level halfway between the target just above the blob's lowest pixel and
