@@ -24,7 +24,13 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         "pixel, metres in the LiDAR frame). Writes CALIB.json with per-pair residuals, "
         "inliers, the paper's matching rate and errors over all pairs and 5-fold held out.",
     )
-    p.add_argument("pairs", type=Path, metavar="PAIRS.csv")
+    p.add_argument("pairs", type=Path, metavar="PAIRS.csv", nargs="?",
+                   help="the pairs (or give --board / --table4 instead)")
+    p.add_argument("--board", nargs="+", type=Path, metavar="SESSION",
+                   help="board capture sessions, one per pose: pairs found in both sensors, "
+                   "scored leave-one-pose-out (app/calib_board.py)")
+    p.add_argument("--table4", nargs="+", type=Path, metavar="SESSION",
+                   help="print the paper's Table 4 on these board sessions (app/table4.py)")
     p.add_argument("--K", dest="k_json", type=Path, metavar="K.json",
                    help='known intrinsics {"K": 3x3, "dist": [k1,k2,p1,p2,k3], "size": [w, h]}, '
                    "from chessboard views (polarfuse camera intrinsics); give it: without K "
@@ -42,7 +48,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                    help="inlier threshold in units of each pair's sigma_px (default 4)")
     p.add_argument("--seed", type=number_arg(int, lo=0, hi=2**32 - 1), default=0,
                    help="RANSAC and fold seed (default 0)")
-    p.add_argument("--out", required=True, type=Path, metavar="CALIB.json")
+    p.add_argument("--out", type=Path, metavar="CALIB.json",
+                   help="the calibration to write (required but with --table4)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing CALIB.json")
     p.set_defaults(func=run)
 
@@ -74,6 +81,18 @@ def run(args: argparse.Namespace) -> int:
     from app.io_out import refuse_existing, writing
     from fusion.calibration import calibrate_and_evaluate
 
+    if args.table4:
+        from app.table4 import run_table4
+
+        return run_table4(args)
+    if args.out is None:
+        raise UsageError("--out: required (the CALIB.json to write)")
+    if args.board:
+        from app.calib_board import run_board
+
+        return run_board(args)
+    if args.pairs is None:
+        raise UsageError("PAIRS.csv: give the pairs file, or --board SESSION...")
     refuse_existing("--out", [args.out], overwrite=args.overwrite)
     camera = read_camera_json(args.k_json) if args.k_json else None
     pairs = read_pairs_csv(args.pairs)
