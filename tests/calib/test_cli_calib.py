@@ -1,0 +1,61 @@
+"""The calibration room's commands as a stranger runs them: panorama, export, --board."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from app.cli import main
+
+pytestmark = pytest.mark.slow
+
+
+def test_panorama_map_names_the_pixel_of_every_slot(board_sessions, tmp_path):
+    import cv2
+
+    session = board_sessions([0])[0]
+    out = tmp_path / "pano.png"
+    assert main(["lidar", "panorama", str(session), "--out", str(out)]) == 0
+    img = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
+    table = np.loadtxt(out.with_suffix(".slots.csv"), delimiter=",", skiprows=1)
+    slot, u, v, az, el, refl = table.T
+    assert len(slot) == 51200
+    # Where one slot alone lands on a pixel, the pixel holds its reflectivity.
+    key = v.astype(int) * img.shape[1] + u.astype(int)
+    uniq, counts = np.unique(key, return_counts=True)
+    alone = np.isin(key, uniq[counts == 1])
+    assert alone.sum() > 20000
+    np.testing.assert_array_equal(img[v[alone].astype(int), u[alone].astype(int)],
+                                  np.clip(np.round(refl[alone]), 0, 255))
+    # Left is −70°, top the highest beam.
+    assert az[u == 0].min() == pytest.approx(az.min()) and el[v == 0].max() == el.max()
+    assert main(["lidar", "panorama", str(session), "--out", str(out)]) == 2  # exists
+
+
+def test_board_calibrate_then_export(board_sessions, tmp_path, capsys):
+    from fusion.exports import kitti_project, parse_kitti_calib
+
+    sessions = board_sessions([0, 1, 2])
+    truth = json.loads((sessions[0] / "truth.json").read_text())
+    k_json = tmp_path / "K.json"
+    k_json.write_text(json.dumps(truth["intrinsics"]))
+    calib = tmp_path / "calib.json"
+    args = ["calibrate", "--board", *map(str, sessions), "--K", str(k_json), "--out", str(calib)]
+    assert main(args) == 0
+    doc = json.loads(calib.read_text())
+    assert doc["metrics"]["heldout"]["scheme"] == "leave-one-pose-out"
+    assert calib.with_suffix(".png").is_file()
+    assert main(args) == 2  # an existing output is refused
+    assert main(["calibrate", "--board", str(sessions[0]), "--out", str(tmp_path / "x.json")]) == 2
+    assert "need 3" in capsys.readouterr().err
+    kitti = tmp_path / "calib.txt"
+    assert main(["export", str(calib), "--format", "kitti", "--out", str(kitti)]) == 0
+    mats = parse_kitti_calib(kitti.read_text())
+    x = np.array([[0.1, 2.0, 0.2]])
+    r, t, k = np.asarray(doc["R"]), np.asarray(doc["t"]), np.asarray(doc["K"])
+    p = k @ (r @ x[0] + t)
+    np.testing.assert_allclose(kitti_project(mats, x)[0], p[:2] / p[2], atol=1e-6)
+    assert main(["export", str(tmp_path / "none.json"), "--format", "ros", "--out",
+                 str(tmp_path / "r.yaml")]) == 2
