@@ -44,6 +44,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "app.cmd_capture",
     "app.cmd_session",
     "app.cmd_fuse",
+    "app.cmd_export",
+    "app.cmd_panorama",
 )
 
 
