@@ -105,9 +105,32 @@ def pose_pairs(session: str | Path, *, geometry: BoardGeometry = BENCH_BOARD,
         f_px = float(fi.images[0].shape[1])  # about the focal length of a 40–60° lens
     depth_m = np.maximum(xyz[:, 1], 0.1)  # the LiDAR's boresight is near the camera's
     sigma = np.sqrt(sig_img**2 + (f_px * sig_lid / depth_m) ** 2)
-    pairs = Pairs(uv, xyz, sigma_px=np.maximum(sigma, 0.05), source=name)
+    dop, aop = _polarization_at(fi.images, uv)
+    pairs = Pairs(uv, xyz, sigma_px=np.maximum(sigma, 0.05), dop=dop, aop_deg=aop,
+                  intensity=_reflectivity_near(cloud, xyz), source=name)
     return PosePairs(name, pairs, board_img.corner_sigma_px, float(board.corner_sigma_m.mean()),
                      board)
+
+
+def _polarization_at(images: dict[int, np.ndarray], uv: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """DoP ([0, 1]) and AoP (degrees) at pixels (N, 2), nearest pixel (for paper-polar)."""
+    h, w = images[0].shape
+    col = np.clip(np.round(uv[:, 0]).astype(int), 0, w - 1)
+    row = np.clip(np.round(uv[:, 1]).astype(int), 0, h - 1)
+    i0, i45, i90, i135 = (images[a][row, col] for a in (0, 45, 90, 135))
+    s0 = np.maximum(0.5 * (i0 + i45 + i90 + i135), 1e-9)
+    s1, s2 = i0 - i90, i45 - i135
+    dop = np.clip(np.hypot(s1, s2) / s0, 0.0, 1.0)
+    return dop, np.degrees(0.5 * np.arctan2(s2, s1)) % 180.0
+
+
+def _reflectivity_near(cloud: Any, xyz: np.ndarray) -> np.ndarray:
+    """The LiDAR reflectivity of the cloud point nearest each point (N, 3) (for paper-polar)."""
+    from scipy.spatial import cKDTree
+
+    _, idx = cKDTree(cloud.xyz_m).query(xyz)
+    return np.clip(np.asarray(cloud.intensity, dtype=np.float64)[idx], 0.0, 255.0)
 
 
 def join(poses: list[PosePairs], source: str) -> tuple[Pairs, np.ndarray]:
@@ -116,7 +139,11 @@ def join(poses: list[PosePairs], source: str) -> tuple[Pairs, np.ndarray]:
     xyz = np.vstack([p.pairs.xyz_m for p in poses])
     sig = np.concatenate([p.pairs.sigma for p in poses])
     group = np.concatenate([np.full(len(p.pairs), i) for i, p in enumerate(poses)])
-    return Pairs(uv, xyz, sigma_px=sig, source=source), group
+    feats = {}
+    for name in ("dop", "aop_deg", "intensity"):
+        cols = [getattr(p.pairs, name) for p in poses]
+        feats[name] = None if any(c is None for c in cols) else np.concatenate(cols)
+    return Pairs(uv, xyz, sigma_px=sig, source=source, **feats), group
 
 
 def leave_one_pose_out(pairs: Pairs, group: np.ndarray, *, method: str, camera: Camera | None,
