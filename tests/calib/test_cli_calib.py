@@ -59,3 +59,23 @@ def test_board_calibrate_then_export(board_sessions, tmp_path, capsys):
     np.testing.assert_allclose(kitti_project(mats, x)[0], p[:2] / p[2], atol=1e-6)
     assert main(["export", str(tmp_path / "none.json"), "--format", "ros", "--out",
                  str(tmp_path / "r.yaml")]) == 2
+
+
+def test_table4_prints_a_row_per_method_beside_the_paper(board_sessions, tmp_path, capsys):
+    sessions = board_sessions([0, 1, 2])
+    truth = json.loads((sessions[0] / "truth.json").read_text())
+    k_json = tmp_path / "K.json"
+    k_json.write_text(json.dumps(truth["intrinsics"]))
+    out = tmp_path / "table4.json"
+    assert main(["calibrate", "--table4", *map(str, sessions), "--K", str(k_json),
+                 "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    for name, paper in (("original", "52.14%"), ("icp", "60.37%"), ("paper-polar", "74.82%"),
+                        ("ours", "—")):
+        line = next(ln for ln in text.splitlines() if ln.startswith(name + " "))
+        assert line.split("|")[-1].strip().startswith(paper)
+    rows = {r["method"]: r for r in json.loads(out.read_text())["rows"]}
+    assert rows["ours"]["heldout"]["matching_rate"] >= 0.98
+    # The plain least squares (no K, every pair) is the worst of them on held-out poses.
+    assert rows["original"]["heldout"]["e_avg_px"] > rows["ours"]["heldout"]["e_avg_px"]
+    assert out.with_suffix(".png").is_file()
