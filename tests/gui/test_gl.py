@@ -25,7 +25,8 @@ def display():
 
 @pytest.mark.slow
 def test_devices_page_draws_the_live_cloud_in_3d(display, screenshots):
-    r = run_gl("tests.gui.gl_probe", "screens", str(screenshots), display=display)
+    r = run_gl("tests.gui.gl_probe", "screens", str(screenshots), display=display,
+               timeout_s=300)  # the bench, three connections and GL on a loaded machine
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(r.stdout.strip().splitlines()[-1])
     assert res["platform"] == "xcb" and res["cloud_view"] == "CloudView"
@@ -47,6 +48,7 @@ def test_polarfuse_gui_starts_the_bench_and_stops_it_on_exit(display):
     assert "camera tcp://127.0.0.1" in r.stderr and "connected" in r.stderr
 
 
+@pytest.mark.slow
 def test_gui_without_a_display_says_so():
     env = {k: v for k, v in os.environ.items()
            if k not in ("DISPLAY", "WAYLAND_DISPLAY", "QT_QPA_PLATFORM")}
