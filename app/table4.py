@@ -31,7 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -187,7 +187,7 @@ def run_table4(args: argparse.Namespace) -> int:
                             tau_px=args.tau_px)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    doc = {"rows": [{"method": r.method, "fit": r.fit.to_dict(), "heldout": r.heldout.to_dict(),
+    doc = {"rows": [{"method": r.method, "fit": asdict(r.fit), "heldout": asdict(r.heldout),
                      "rot_err_deg": r.rot_err_deg, "trans_err_mm": r.trans_err_mm,
                      "paper": PAPER[r.method]} for r in rows]}
     if args.out is not None:
