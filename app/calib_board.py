@@ -199,7 +199,7 @@ class BoardRun:
 def calibrate_boards(
     sessions: list[str | Path], *, geometry: BoardGeometry = BENCH_BOARD,
     camera: Camera | None = None, method: str = "pnp-lm", seed: int = 0,
-    ransac_sigmas: float = 4.0, tau_px: float = DEFAULT_TAU_PX,
+    ransac_sigmas: float = 4.0, tau_px: float = DEFAULT_TAU_PX, option: str = "--board",
 ) -> BoardRun:
     """Pairs from every board session, the calibration, its scores on the fit and held out.
 
@@ -218,9 +218,9 @@ def calibrate_boards(
             found.append(got)
     if len(found) < MIN_POSES:
         named = "; ".join(f"{m.session}: not in the {m.sensor}" for m in missed) or "none missed"
-        raise ValueError(f"--board: {len(found)} of {len(sessions)} sessions have the board in "
+        raise ValueError(f"{option}: {len(found)} of {len(sessions)} sessions have the board in "
                          f"both sensors, need {MIN_POSES} ({named})")
-    pairs, group = join(found, "--board")
+    pairs, group = join(found, option)
     cal = calibrate(pairs, method=method, camera=camera, seed=seed, ransac_sigmas=ransac_sigmas)
     metrics = evaluate(cal, pairs, tau_px=tau_px)
     fit_px, fit_mm = pair_errors(cal, pairs)

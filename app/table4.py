@@ -107,7 +107,8 @@ def table4(sessions: list[Path], *, camera: Camera | None, seed: int = 0,
     from app.calib_board import join, leave_one_pose_out
     from fusion.calibration import evaluate
 
-    ours = calibrate_boards(list(sessions), camera=camera, seed=seed, tau_px=tau_px)
+    ours = calibrate_boards(list(sessions), camera=camera, seed=seed, tau_px=tau_px,
+                            option="--table4")
     poses = ours.poses
     pairs, group = join(poses, "--table4")
     rows = []
