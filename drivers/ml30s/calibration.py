@@ -156,11 +156,6 @@ class AngleTable:
         return axes
 
 
-# The name this class had before it was named for what it is; kept one release for callers not
-# yet renamed (not to be used in new code).
-Calibration = AngleTable
-
-
 def unit_vectors_rad(azimuth_rad: np.ndarray, elevation_rad: np.ndarray) -> np.ndarray:
     """(N, 3) float64 unit vectors of azimuth/elevation pairs in radians (module docstring axes)."""
     ce = np.cos(elevation_rad)
