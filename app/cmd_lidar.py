@@ -85,6 +85,8 @@ def _table(path: str | None, flag: str = "--cal") -> Any:
         raise UsageError(f"{flag} {path}: cannot read: {exc.strerror or exc}") from None
 
 
+# Over 80 lines by design: one flat table of every lidar verb's options, read as the group's
+# reference; split up, the options the verbs share (--port, --device-ip, --cal) would scatter.
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     verbs = group(sub, "lidar", help="the ZVISION ML-30S LiDAR (UDP, pcap)", common=common)
     data_port = argparse.ArgumentParser(add_help=False)

@@ -21,6 +21,8 @@ JOB = "capture"
 
 
 class CapturePage(QtWidgets.QWidget):
+    # Over 80 lines by design: the page's widget tree in reading order, a few lines of layout per
+    # block; split up, each piece would only hand the same dozen widgets back and forth.
     def __init__(self, window: MainWindow, devices: DeviceSet, *, folder: Path,
                  cal: str | None) -> None:
         super().__init__()
