@@ -31,8 +31,9 @@ def test_device_bar_lights_and_log(gui, qtbot, screenshots):
     assert gui.window.windowTitle() == "polarfuse — no session"
     qtbot.waitUntil(lambda: "camera tcp://" in gui.window.log_pane.toPlainText(), timeout=WAIT_MS)
     page = gui.window.page("Devices")
-    qtbot.waitUntil(lambda: page.camera.view.shown > 0 and page.lidar.last_panorama is not None,
-                    timeout=WAIT_MS)
+    # The first frame drawn may be one the socket joined midway; a whole one follows in 0.1 s.
+    qtbot.waitUntil(lambda: page.camera.view.shown > 0 and page.lidar.last_panorama is not None
+                    and np.isfinite(page.lidar.last_panorama).mean() > 0.2, timeout=WAIT_MS)
     pixels = shots.save(gui.window, screenshots / "devices.png")
     cam_px = shots.region(gui.window, page.camera.view, pixels)
     assert cam_px.std() > 10  # the stretched frame, not a flat panel
