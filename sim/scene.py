@@ -323,6 +323,8 @@ def scene_from_dict(d: dict[str, Any], *, where: str = "scene") -> Scene:
         raise ValueError(f"{where}: a scene is a JSON object")
     materials = _materials(d, where)
     boxes = _boxes(d, where, materials)
+    if not boxes:  # nothing for a ray to meet: every later stage would index an empty scene
+        raise ValueError(f"{where}: 'boxes' is missing or empty; a scene needs at least one box")
     panes = _panes(d, where)
     lux = _num(d, "lux", where, 1e-3)
     if lux <= 0:

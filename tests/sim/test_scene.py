@@ -197,3 +197,15 @@ def test_malformed_scene_files_are_refused_naming_the_field(tmp_path, text, mess
     path.write_text(text)
     with pytest.raises(ValueError, match=r"bad\.json: " + message):
         load_scene(path)
+
+
+def test_a_scene_file_with_no_boxes_is_refused_naming_the_file(tmp_path) -> None:
+    """issue 10 item 3: ``{"name": "x"}`` was an IndexError traceback deep in the ray caster."""
+    from app.cli import main
+
+    path = tmp_path / "s.json"
+    path.write_text('{"name": "x"}')
+    with pytest.raises(ValueError, match=r"s\.json: 'boxes' is missing or empty"):
+        load_scene(path)
+    assert main(["sim", "render", "--scene", str(path), "--out", str(tmp_path / "out")]) == 2
+    assert not (tmp_path / "out").exists()
