@@ -323,8 +323,6 @@ def scene_from_dict(d: dict[str, Any], *, where: str = "scene") -> Scene:
         raise ValueError(f"{where}: a scene is a JSON object")
     materials = _materials(d, where)
     boxes = _boxes(d, where, materials)
-    if not boxes:  # nothing for a ray to meet: every later stage would index an empty scene
-        raise ValueError(f"{where}: 'boxes' is missing or empty; a scene needs at least one box")
     panes = _panes(d, where)
     lux = _num(d, "lux", where, 1e-3)
     if lux <= 0:
@@ -339,6 +337,8 @@ def scene_from_dict(d: dict[str, Any], *, where: str = "scene") -> Scene:
     for i, bp in enumerate(_objects(d, "board_poses", where)):
         w = f"{where}: board_poses[{i}]"
         poses.append((rotation_deg(*_vec(bp, "rotation_deg", w)), _vec(bp, "center_m", w)))
+    if not boxes:  # nothing for a ray to meet: every later stage would index an empty scene
+        raise ValueError(f"{where}: 'boxes' is missing or empty; a scene needs at least one box")
     if poses and not any(b.name == "board" for b in boxes):
         raise ValueError(f"{where}: board_poses given but no box named 'board'")
     scene = Scene(
