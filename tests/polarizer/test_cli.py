@@ -137,19 +137,19 @@ def _home(port: str, *, vmax: int = 3200) -> None:
 def test_ctrl_c_during_a_move_stops_the_motor_and_says_so(controller):
     # Ctrl-C used to end the command silently (rc 130) while the motor went on to 180°.
     _, port = controller
-    _home(port, vmax=400)
+    _home(port, vmax=200)  # 32 s for the half turn: Ctrl-C lands mid-move even when starved
     proc = subprocess.Popen(
         [sys.executable, "-m", "app.cli", "--log-level", "info", "polarizer", "--port", port,
          "move", "180"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     assert proc.stderr is not None
     seen = []
-    for line in proc.stderr:  # wait until the device has accepted the move: 16 s planned
+    for line in proc.stderr:  # wait until the device has accepted the move: 32 s planned
         seen.append(line)
         if "moving to 180.000" in line:
             break
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=30)
+    _, err = proc.communicate(timeout=60)
     err = "".join(seen) + err
     assert proc.returncode == 130, err
     assert "interrupted: move to 180.000 deg; motor stopped at" in err
