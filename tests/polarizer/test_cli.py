@@ -141,6 +141,9 @@ def test_ctrl_c_during_a_move_stops_the_motor_and_says_so(controller):
     proc = subprocess.Popen(
         [sys.executable, "-m", "app.cli", "--log-level", "info", "polarizer", "--port", port,
          "move", "180"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        # Ctrl-C as a terminal delivers it: a runner started in the background (as a CI job may
+        # be) ignores SIGINT, and a child inherits that, so Python would install no handler.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
     assert proc.stderr is not None
     seen = []
