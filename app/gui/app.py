@@ -14,6 +14,7 @@ from pathlib import Path
 from PySide6 import QtCore, QtWidgets
 
 from app.gui.bridge import BridgeLogHandler, EventBridge, attach_log_handler, detach_log_handler
+from app.gui.calib_page import CalibrationPage
 from app.gui.capture_page import CapturePage
 from app.gui.controllers import DeviceSet
 from app.gui.devices_page import DevicesPage
@@ -70,6 +71,7 @@ def build(endpoints: Endpoints, *, cal: str | None = None, sessions_dir: Path | 
     window.add_page(DevicesPage(devices, bridge), "Devices")
     window.add_page(CapturePage(window, devices, folder=sessions_dir or Path.cwd(), cal=cal),
                     "Capture")
+    window.add_page(CalibrationPage(window, folder=sessions_dir), "Calibration")
     window.add_page(FusionPage(window), "Fusion")
     sessions_page = SessionsPage(window, folder=sessions_dir)
     window.add_page(sessions_page, "Sessions")

@@ -1,0 +1,252 @@
+"""What the Calibration page holds and computes, without Qt: board sessions loaded, poses and
+pairs dropped, manual pairs picked, the calibration solved and saved.
+
+Every step calls the functions ``polarfuse calibrate --board`` and ``polarfuse export`` call:
+the pairs of a pose are :func:`app.calib_board.pose_pairs`, the solve is
+:func:`fusion.calibration.calibrate` with :func:`~fusion.calibration.evaluate`,
+:func:`~fusion.calibration.pair_errors` and :func:`app.calib_board.leave_one_pose_out` (as
+``calibrate_boards`` runs them), the record is :meth:`app.calib_board.BoardRun.record`, the
+figure :func:`app.calib_board.fig25_png`, and each export ``app.cmd_export.run``. What this
+module adds is only the choice of inputs: which poses, which pairs, which manual pairs.
+
+A manual pair joins the pose it was picked on (a pixel of that pose's S0, a LiDAR slot picked on
+that pose's reflectivity panorama), so leave-one-pose-out holds it out with its pose.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.calib_board import (
+    BoardMiss,
+    BoardRun,
+    PosePairs,
+    fig25_png,
+    join,
+    leave_one_pose_out,
+    pose_pairs,
+)
+from fusion.calibration import calibrate, evaluate, pair_errors
+from fusion.calibration.recipe import CalibrationRun
+from fusion.camera import Camera
+from fusion.cloud import Cloud, accumulate
+from fusion.metrics import DEFAULT_TAU_PX
+from fusion.pairs import Pairs
+
+log = logging.getLogger(__name__)
+log.addHandler(logging.NullHandler())
+
+MANUAL_SIGMA_PX = 2.0  # a pixel and a LiDAR slot picked by eye: about a slot's width at 5 m
+PX_PER_DEG = 320 / 140  # the panorama's scale, as `lidar panorama` draws it by default
+EXPORTS = {"kitti": ".kitti.txt", "ros": ".ros.yaml", "koide3": ".koide3.json"}
+SOURCE = "--board"  # the pairs are named as the command names them
+
+
+@dataclass(frozen=True)
+class PoseView:
+    """One board session as the page shows it.
+
+    found : its pairs (:class:`PosePairs`) or why there are none (:class:`BoardMiss`).
+    s0 : (H, W) float64 DN, the image the board was looked for in.
+    cloud : the accumulated LiDAR cloud (one point per slot with a return).
+    panorama : (Hp, Wp) uint8 reflectivity; pano_map : `lidar panorama`'s slot map
+        {slot, u, v, azimuth_deg, elevation_deg, reflectivity}.
+    """
+
+    session: Path
+    found: PosePairs | BoardMiss
+    s0: np.ndarray
+    cloud: Cloud
+    panorama: np.ndarray
+    pano_map: dict[str, np.ndarray]
+
+    @property
+    def ok(self) -> bool:
+        return isinstance(self.found, PosePairs)
+
+    def slot_at(self, u_px: float, v_px: float, *, max_px: float = 3.0) -> int | None:
+        """The slot drawn nearest panorama pixel (u, v), None when none lies within ``max_px``.
+
+        Slots whose directions round to one pixel share it; the one the image shows there
+        (the last written, as numpy assigns) is the one returned.
+        """
+        m = self.pano_map
+        d2 = (m["u"] - u_px) ** 2 + (m["v"] - v_px) ** 2
+        if d2.size == 0 or d2.min() > max_px**2:
+            return None
+        return int(m["slot"][np.flatnonzero(d2 == d2.min())[-1]])
+
+    def point_of_slot(self, slot: int) -> np.ndarray | None:
+        """The cloud's point (3,) metres, LiDAR frame, of ``slot``; None: the slot kept none."""
+        hit = np.flatnonzero(self.cloud.slot == slot)
+        return None if hit.size == 0 else np.asarray(self.cloud.xyz_m[hit[0]], np.float64)
+
+
+def load_pose(session: str | Path, *, camera: Camera | None = None) -> PoseView:
+    """Read one board session and find its board (seconds: run it on a job thread)."""
+    from app.calib_board import _s0  # the S0 the board is looked for in, as the command takes it
+    from app.cmd_panorama import panorama
+    from app.fuse_inputs import read_session
+
+    root = Path(session)
+    fi = read_session(root)
+    found = pose_pairs(root, camera=camera)
+    cloud = accumulate(fi.dirs_lidar, fi.range_m, fi.intensity)
+    img, slot_map = panorama(fi.dirs_lidar, fi.intensity, fi.range_m > 0, px_per_deg=PX_PER_DEG)
+    return PoseView(root, found, _s0(fi.images), cloud, img, slot_map)
+
+
+@dataclass(frozen=True)
+class ManualPair:
+    """A pair picked by hand on pose ``pose``: pixel (u, v) and the LiDAR point of ``slot``."""
+
+    pose: int
+    uv_px: tuple[float, float]
+    slot: int
+    xyz_m: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class PairRef:
+    """Where a pair of the solved set came from: pose index, index in that pose's pairs (or in
+    the manual list when ``manual``)."""
+
+    pose: int
+    index: int
+    manual: bool = False
+
+
+@dataclass
+class Selection:
+    """What the user chose: poses left out, pairs dropped, pairs added."""
+
+    dropped_poses: set[int] = field(default_factory=set)
+    dropped_pairs: set[tuple[int, int]] = field(default_factory=set)  # (pose, index)
+    manual: list[ManualPair] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Solved:
+    """A solve: the command's :class:`BoardRun` and, for each of its pairs, where it came from.
+
+    ``run.poses[k]`` is pose ``pose_index[k]`` of the loaded list.
+    """
+
+    run: BoardRun
+    refs: list[PairRef]
+    pose_index: list[int]
+
+
+def _pose_inputs(poses: list[PoseView], sel: Selection
+                 ) -> tuple[list[PosePairs], list[PairRef], list[int]]:
+    """Each kept pose's pairs less those dropped, plus its manual pairs."""
+    used: list[PosePairs] = []
+    refs: list[PairRef] = []
+    index: list[int] = []
+    for i, view in enumerate(poses):
+        if not isinstance(view.found, PosePairs) or i in sel.dropped_poses:
+            continue
+        pp = view.found
+        keep = np.array([(i, j) not in sel.dropped_pairs for j in range(len(pp.pairs))])
+        parts = [dataclasses.replace(pp, pairs=pp.pairs.subset(keep))]
+        refs += [PairRef(i, int(j)) for j in np.flatnonzero(keep)]
+        picked = [(k, m) for k, m in enumerate(sel.manual) if m.pose == i]
+        if picked:
+            extra = Pairs(np.array([m.uv_px for _, m in picked]),
+                          np.array([m.xyz_m for _, m in picked]),
+                          sigma_px=np.full(len(picked), MANUAL_SIGMA_PX), source=SOURCE)
+            parts.append(dataclasses.replace(pp, pairs=extra))
+            refs += [PairRef(i, k, manual=True) for k, _ in picked]
+        pairs, _ = join(parts, SOURCE)
+        if len(pairs):
+            used.append(dataclasses.replace(pp, pairs=pairs))
+            index.append(i)
+    return used, refs, index
+
+
+def solve(poses: list[PoseView], sel: Selection, *, camera: Camera | None = None,
+          method: str = "pnp-lm", seed: int = 0, ransac_sigmas: float = 4.0,
+          tau_px: float = DEFAULT_TAU_PX) -> Solved:
+    """The calibration of the chosen poses and pairs, scored on the fit and leave-one-pose-out,
+    as ``calibrate_boards`` scores it. ``ValueError`` naming the shortfall when fewer than the
+    command's minimum of poses remain (seconds: run it on a job thread)."""
+    from app.calib_board import MIN_POSES
+
+    used, refs, index = _pose_inputs(poses, sel)
+    if len(used) < MIN_POSES:
+        raise ValueError(f"{len(used)} poses with pairs left, need {MIN_POSES} "
+                         "(put a pose back or load more board sessions)")
+    missed = [v.found for v in poses if isinstance(v.found, BoardMiss)]
+    pairs, group = join(used, SOURCE)
+    cal = calibrate(pairs, method=method, camera=camera, seed=seed, ransac_sigmas=ransac_sigmas)
+    metrics = evaluate(cal, pairs, tau_px=tau_px)
+    fit_px, fit_mm = pair_errors(cal, pairs)
+    held, hr, he = leave_one_pose_out(pairs, group, method=method, camera=camera, seed=seed,
+                                      ransac_sigmas=ransac_sigmas, tau_px=tau_px)
+    run = CalibrationRun(cal, metrics, held, None, len(used))
+    return Solved(BoardRun(run, used, missed, group, fit_px, fit_mm, hr, he), refs, index)
+
+
+def per_pose_errors(solved: Solved) -> list[dict[str, float]]:
+    """Per solved pose: mean and max pixel error on the fit and held out (``record()``'s own)."""
+    keys = ("fit_e_avg_px", "fit_e_max_px", "heldout_e_avg_px", "heldout_e_max_px")
+    return [{k: float(p[k]) for k in keys} for p in solved.run.record()["board"]["poses"]]
+
+
+def outputs(out: Path) -> list[Path]:
+    """Every file :func:`save` writes for CALIB.json ``out``: it, its figure, its exports."""
+    return [out, out.with_suffix(".png"), *(out.with_suffix(s) for s in EXPORTS.values())]
+
+
+def save(solved: Solved, out: str | Path, *, size: tuple[int, int], camera: Camera | None = None,
+         tau_px: float = DEFAULT_TAU_PX, overwrite: bool = False) -> list[Path]:
+    """CALIB.json and its Fig. 25 PNG as ``calibrate --board`` writes them, then each export
+    beside it through ``polarfuse export``'s own ``run``. An existing output is refused unless
+    ``overwrite`` (``UsageError`` naming it, nothing written).
+
+    ``size`` : (width, height) pixels of the board images, recorded when no K.json gave it
+    (fuse and export need it; ``calibrate --board`` without ``--K`` leaves it out).
+    """
+    from app.cmd_export import run as export_run
+    from app.io_calib import write_json
+    from app.io_out import refuse_existing, writing
+    from drivers.fileio import atomic_write_bytes
+
+    out = Path(out)
+    files = outputs(out)
+    refuse_existing("save", files, overwrite=overwrite)
+    doc: dict[str, Any] = solved.run.record()
+    doc["size"] = list(camera.size if camera is not None and camera.size is not None
+                       else size)
+    with writing("save", out):
+        write_json(out, doc)
+    with writing("save", files[1]):
+        atomic_write_bytes(files[1], fig25_png(solved.run, tau_px=tau_px))
+    for fmt, suffix in EXPORTS.items():
+        export_run(argparse.Namespace(calib=out, format=fmt, out=out.with_suffix(suffix),
+                                      overwrite=True, json=False))
+    log.info("calibration saved: %s", ", ".join(str(f) for f in files))
+    return files
+
+
+def corners_on_panorama(view: PoseView) -> np.ndarray:
+    """(N, 2) panorama pixels (u, v) of the pose's LiDAR corners: the slot of the cloud point
+    nearest each corner, drawn where `lidar panorama` draws that slot (empty without pairs)."""
+    from scipy.spatial import cKDTree
+
+    if not isinstance(view.found, PosePairs) or len(view.cloud.xyz_m) == 0:
+        return np.zeros((0, 2))
+    _, idx = cKDTree(view.cloud.xyz_m).query(view.found.pairs.xyz_m)
+    slots = view.cloud.slot[idx]
+    m = view.pano_map
+    where = {int(s): k for k, s in enumerate(m["slot"])}
+    rows = [where.get(int(s), -1) for s in slots]
+    return np.array([(m["u"][k], m["v"][k]) if k >= 0 else (np.nan, np.nan) for k in rows],
+                    np.float64).reshape(-1, 2)
