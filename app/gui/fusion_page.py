@@ -1,18 +1,27 @@
 """The Fusion page: ``polarfuse fuse`` on the session in use, in a job, its target read out and
 its HTML report one click away. It calls the command's own ``fuse_session`` and
-``write_outputs``, so the page writes exactly what the command would."""
+``write_outputs``, so the page writes exactly what the command would; then it reads those files
+back (a second job, :mod:`app.gui.fusion_view`) for the 3D view's layers — the LiDAR cloud
+coloured by intensity, DoP, AoP or edges, the image-derived fill, the glass polygon and the
+target's box with its range ± σ, each on a checkbox — and the 2D overlay of the LiDAR points on
+S0."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
 
+from app.gui import fusion_view as fv
 from app.gui.jobs import Job, JobDone
+from app.gui.views import CloudView, ImagePanel, make_cloud_view
 from app.gui.window import MainWindow
 
-JOB = "fuse"
+JOB, LAYERS = "fuse", "fusion layers"
+GLASS_RGBA = (0.3, 0.8, 1.0, 1.0)
+TARGET_RGBA = (1.0, 0.2, 0.2, 1.0)
 
 
 def run_fuse(session: Path, calib: Path, out: Path) -> dict[str, Any]:
@@ -58,6 +67,23 @@ class FusionPage(QtWidgets.QWidget):
         self.target.setFont(font)
         self.details = QtWidgets.QPlainTextEdit()
         self.details.setReadOnly(True)
+        self.details.setMaximumHeight(110)
+        self.scene: fv.FusedScene | None = None
+        self.channel = QtWidgets.QComboBox()
+        self.channel.setObjectName("fusion_channel")
+        self.channel.addItems(fv.CHANNELS)
+        self.layers = {name: QtWidgets.QCheckBox(text) for name, text in (
+            ("lidar", "LiDAR cloud"), ("fill", "image fill"), ("glass", "glass"),
+            ("target", "target box"))}
+        for name, box in self.layers.items():
+            box.setObjectName(f"fusion_layer_{name}")
+            box.setChecked(True)
+            box.toggled.connect(self.redraw)
+        self.channel.currentTextChanged.connect(self.redraw)
+        self.cloud = make_cloud_view()
+        self.overlay = ImagePanel()
+        self.overlay.setObjectName("fusion_overlay")
+        self.drawn_points = 0
         form = QtWidgets.QFormLayout()
         form.addRow("Session", self.session)
         form.addRow("Calibration", self.calib)
@@ -65,11 +91,22 @@ class FusionPage(QtWidgets.QWidget):
         buttons.addWidget(self.fuse_btn)
         buttons.addWidget(self.report_btn)
         buttons.addStretch(1)
+        layer_row = QtWidgets.QHBoxLayout()
+        layer_row.addWidget(QtWidgets.QLabel("colour by"))
+        layer_row.addWidget(self.channel)
+        for box in self.layers.values():
+            layer_row.addWidget(box)
+        layer_row.addStretch(1)
+        views = QtWidgets.QHBoxLayout()
+        views.addWidget(self.cloud, 1)
+        views.addWidget(self.overlay, 1)
         col = QtWidgets.QVBoxLayout(self)
         col.addLayout(form)
         col.addLayout(buttons)
         col.addWidget(self.target)
-        col.addWidget(self.details, 1)
+        col.addLayout(layer_row)
+        col.addLayout(views, 1)
+        col.addWidget(self.details)
         self.fuse_btn.clicked.connect(self.fuse)
         self.report_btn.clicked.connect(self.open_report)
         window.session_changed.connect(self._session)
@@ -86,7 +123,8 @@ class FusionPage(QtWidgets.QWidget):
             self.target.setText("no session in use")
             return
         calib = Path(self.calib.text()) if self.calib.text() else session / "calibration.json"
-        self.summary, self.error = None, ""
+        self.summary, self.error, self.scene = None, "", None
+        self._calib = calib
         self.fuse_btn.setEnabled(False)
         self.target.setText(f"fusing {session.name} …")
         Job(JOB, run_fuse, session, calib, session / "fusion",
@@ -94,6 +132,9 @@ class FusionPage(QtWidgets.QWidget):
 
     @QtCore.Slot(object)
     def _done(self, ev: object) -> None:
+        if isinstance(ev, JobDone) and ev.name == LAYERS:
+            self._layers_done(ev)
+            return
         if not (isinstance(ev, JobDone) and ev.name == JOB):
             return
         self.fuse_btn.setEnabled(True)
@@ -105,6 +146,50 @@ class FusionPage(QtWidgets.QWidget):
         self.target.setText(describe(ev.result.get("target")))
         self.details.setPlainText("\n".join(f"{k}: {v}" for k, v in ev.result.items()))
         self.report_btn.setEnabled(True)
+        out, session = Path(ev.result["out"]), Path(ev.result["session"])
+        Job(LAYERS, fv.load_layers, out, session, self._calib,
+            emit=self.window_.bridge.post).start()
+
+    def _layers_done(self, ev: JobDone) -> None:
+        if not ev.ok:
+            self.details.appendPlainText(f"layers: {ev.error}")
+            return
+        self.scene, rgb = ev.result
+        self.overlay.show_image(rgb, levels=(0, 255))
+        self.redraw()
+
+    @QtCore.Slot()
+    def redraw(self) -> None:
+        """The 3D view's layers as the checkboxes say (the arrays are ready: no wait)."""
+        scene = self.scene
+        if scene is None:
+            return
+        xyz, rgba = fv.layer_points(scene, channel=self.channel.currentText(),
+                                    lidar=self.layers["lidar"].isChecked(),
+                                    fill=self.layers["fill"].isChecked())
+        self.drawn_points = len(xyz)
+        if isinstance(self.cloud, CloudView):
+            self._draw_gl(scene, xyz, rgba)
+
+    def _draw_gl(self, scene: fv.FusedScene, xyz: np.ndarray, rgba: np.ndarray) -> None:
+        import pyqtgraph.opengl as gl
+
+        assert isinstance(self.cloud, CloudView)
+        self.cloud.set_cloud(xyz, rgba)
+        self.cloud.clear_items()
+        if self.layers["glass"].isChecked() and len(scene.glass_corners_m):
+            loop = np.vstack([scene.glass_corners_m, scene.glass_corners_m[:1]])
+            self.cloud.add_item(gl.GLLinePlotItem(pos=loop, color=GLASS_RGBA, width=3,
+                                                  mode="line_strip"))
+        t = scene.target
+        if self.layers["target"].isChecked() and t is not None:
+            self.cloud.add_item(gl.GLLinePlotItem(
+                pos=fv.box_segments(np.asarray(t["center_lidar"]), np.asarray(t["size_m"])),
+                color=TARGET_RGBA, width=2, mode="lines"))
+            top = np.asarray(t["center_lidar"], float)
+            top[2] += float(t["size_m"][2]) / 2 + 0.1  # the label just above the box
+            self.cloud.add_item(gl.GLTextItem(pos=top, text=fv.target_label(t),
+                                              color=(255, 80, 80, 255)))
 
     def report_path(self) -> Path | None:
         return None if self.summary is None else Path(self.summary["out"]) / "report.html"

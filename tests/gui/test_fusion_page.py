@@ -1,15 +1,27 @@
 """The Fusion page fuses the session in use (glass-door, 4 frames per angle, its true
-calibration) in a job, and the range it shows agrees with the simulator's truth."""
+calibration) in a job, and the range it shows agrees with the simulator's truth; its layers are
+the files the fusion wrote, toggled, and its 2D overlay puts the LiDAR points on S0."""
 
 from __future__ import annotations
 
 import json
 import re
 
+import numpy as np
 import pytest
 
 from app.cli import main
+from app.gui import fusion_view as fv
 from tests.gui import shots
+
+
+def test_box_segments_are_the_twelve_edges_of_the_box():
+    seg = fv.box_segments(np.array([1.0, 5.0, -0.5]), np.array([0.7, 1.0, 0.5]))
+    assert seg.shape == (24, 3)
+    lengths = np.sort(np.linalg.norm(seg[1::2] - seg[0::2], axis=1))
+    assert np.allclose(lengths, np.repeat([0.5, 0.7, 1.0], 4))
+    assert np.allclose(seg.min(axis=0), [0.65, 4.5, -0.75])
+    assert np.allclose(seg.max(axis=0), [1.35, 5.5, -0.25])
 
 
 @pytest.mark.slow
@@ -34,4 +46,38 @@ def test_fuse_and_read_the_range_off_the_widget(gui, qtbot, tmp_path, screenshot
     assert abs(range_m - r_true) <= 0.02 * r_true  # the fuse command's own promise
     assert abs(range_m - r_true) <= 2 * sigma_m + 0.0005  # the text rounds to 1 mm
     assert page.report_path() is not None and page.report_path().is_file()
+
+    qtbot.waitUntil(lambda: page.scene is not None, timeout=60_000)
+    _check_layers(page, session)
     shots.save(gui.window, screenshots / "fusion.png")
+
+
+def _check_layers(page, session):
+    from drivers.cloudio import read_cloud
+
+    scene = page.scene
+    ply = read_cloud(session / "fusion" / "fused.ply")
+    n_lidar = int((ply.fields["source"] == 0).sum())
+    n_fill = len(ply) - n_lidar
+    assert n_fill > 0 and page.drawn_points == len(ply)
+    page.layers["fill"].setChecked(False)
+    assert page.drawn_points == n_lidar
+    page.layers["lidar"].setChecked(False)
+    page.layers["fill"].setChecked(True)
+    assert page.drawn_points == n_fill
+    page.layers["lidar"].setChecked(True)
+    for channel in fv.CHANNELS:
+        page.channel.setCurrentText(channel)
+        assert page.drawn_points == len(ply)
+    # the glass polygon is the fusion's pane, within 5 cm of the simulator's
+    truth = json.loads((session / "truth.json").read_text())["glass"]
+    found = scene.glass_corners_m
+    true_corners = np.asarray(truth["visible_corners_lidar"])
+    assert found.shape == (4, 3)
+    assert max(np.min(np.linalg.norm(true_corners - c, axis=1)) for c in found) < 0.05
+    # the overlay: the LiDAR points that fall in the image, at least those the fusion saw
+    seen = int(((ply.fields["source"] == 0) & (ply.fields["visible"] > 0)).sum())
+    assert seen <= len(scene.overlay_uv_px) <= n_lidar
+    h, w = scene.s0.shape
+    assert (scene.overlay_uv_px >= -0.5).all() and (scene.overlay_uv_px[:, 0] < w).all()
+    assert page.overlay.shown == 1
