@@ -12,7 +12,6 @@ __all__ = ["shared_data_dir"]
 
 REPO = Path(__file__).resolve().parent.parent
 
-
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """The real recordings. A test that needs them fails, never skips, when they are absent."""
@@ -30,3 +29,11 @@ def rng(request: pytest.FixtureRequest):
     import numpy as np
 
     return np.random.default_rng(zlib.crc32(request.node.nodeid.encode()))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _render_cache(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """Where ``tests.renders.rendered`` keeps this run's sessions (one folder for all workers)."""
+    from tests import renders
+
+    renders.use_root(renders.shared_root(tmp_path_factory))

@@ -6,17 +6,14 @@ from pathlib import Path
 
 import pytest
 
-from app.cli import main
+from tests.renders import rendered as shared_render
 
 SEED = 11
 FRAMES = 8
 
 
 @pytest.fixture(scope="session")
-def rendered(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """``polarfuse sim render --scene glass-cart --frames-per-angle 8 --out R`` (seed 11)."""
-    out = tmp_path_factory.mktemp("acq") / "R"
-    rc = main(["sim", "render", "--scene", "glass-cart", "--frames-per-angle", str(FRAMES),
-               "--seed", str(SEED), "--out", str(out)])
-    assert rc == 0
-    return out
+def rendered() -> Path:
+    """The glass-cart session of seed 11 at 8 frames per angle (``sim render --scene glass-cart
+    --frames-per-angle 8 --seed 11``), shared: copy it before writing into it."""
+    return shared_render("glass-cart", seed=SEED, frames_per_angle=FRAMES)

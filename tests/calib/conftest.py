@@ -1,5 +1,6 @@
 """Rendered calib-board sessions shared by the calibration tests: each pose rendered once per
-test run, on demand (a pose costs several seconds; ``make test`` uses few)."""
+test run, on demand, through ``tests.renders`` (a pose costs several seconds; ``make test`` uses
+few)."""
 
 from __future__ import annotations
 
@@ -8,29 +9,17 @@ from pathlib import Path
 
 import pytest
 
-from drivers.fileio import shared_data_dir
+from tests.renders import rendered
 
 BoardSessions = Callable[..., list[Path]]
 
 
 @pytest.fixture(scope="session")
-def board_sessions(tmp_path_factory: pytest.TempPathFactory) -> BoardSessions:
-    from app.simrender import render_session
-
-    cache: dict[tuple[int, int], Path] = {}
-    cal = shared_data_dir() / "ml30s" / "ML30S_A1_Default.cal"
+def board_sessions() -> BoardSessions:
+    """``get(poses, seed=0)``: the calib-board session of each pose (shared: copy to change)."""
 
     def get(poses: list[int], *, seed: int = 0) -> list[Path]:
-        out = []
-        for pose in poses:
-            key = (seed, pose)
-            if key not in cache:
-                root = tmp_path_factory.mktemp(f"board-{seed}-{pose}")
-                render_session(root / "session", scene="calib-board", seed=seed, pose=pose,
-                               cal=cal)
-                cache[key] = root / "session"
-            out.append(cache[key])
-        return out
+        return [rendered("calib-board", seed=seed, pose=pose) for pose in poses]
 
     return get
 
