@@ -12,6 +12,38 @@ __all__ = ["shared_data_dir"]
 
 REPO = Path(__file__).resolve().parent.parent
 
+# Under pytest-xdist (``make test``) each module's tests run on one worker, so a module-scoped
+# fixture is built once. Two kinds of tests go to one worker together, one after another:
+# those that keep to wall-clock time (devices live on their wires, a UDP line rate, a Ctrl-C
+# landing mid-move, the GUI's bench and Xvfb), so two of them never starve each other; and
+# those that run make in firmware/, whose build folder two makes at once would share.
+REALTIME = (
+    "tests/acquire/test_live.py", "tests/drivers/test_reader.py", "tests/gui/",
+    "tests/lidar/test_cli_lidar.py", "tests/lidar/test_cli_refusals.py",
+    "tests/lidar/test_live.py", "tests/polarizer/test_cli.py", "tests/polarizer/test_pty.py",
+    "tests/sim/test_bench.py", "tests/sim/test_replay.py", "tests/sim/test_serve.py",
+    "tests/sim/test_wires.py",
+)
+FIRMWARE_MAKE = ("tests/firmware/test_firmware.py", "tests/flash/")
+
+
+def xdist_group_of(rel: str) -> str:
+    """The xdist group of the test module at ``rel`` (a repo-relative POSIX path)."""
+    if rel.startswith(REALTIME):
+        return "realtime"
+    if rel.startswith(FIRMWARE_MAKE):
+        return "firmware-make"
+    return rel
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if not config.pluginmanager.hasplugin("xdist"):
+        return
+    for item in items:
+        rel = item.path.resolve().relative_to(REPO).as_posix()
+        item.add_marker(pytest.mark.xdist_group(xdist_group_of(rel)))
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """The real recordings. A test that needs them fails, never skips, when they are absent."""
