@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from PySide6 import QtCore, QtWidgets
@@ -19,12 +19,16 @@ from app.gui.capture_page import CapturePage
 from app.gui.controllers import DeviceSet
 from app.gui.devices_page import DevicesPage
 from app.gui.fusion_page import FusionPage
-from app.gui.jobs import Job
 from app.gui.sessions_page import SessionsPage
-from app.gui.simbench import Endpoints, SimBench
+from app.gui.simbench import BenchEnded, BenchKeeper, Endpoints, SimBench
 from app.gui.window import MainWindow
 
 log = logging.getLogger(__name__)
+
+# sim replay's polarizer answers the recorded capture's conversation line by line: the live
+# controller's own HELLO/STREAM would depart from it, so only a capture opens it.
+REPLAY_POLARIZER = ("replay: the polarizer answers only the recorded capture's commands; "
+                    "Capture on the Capture page replays them (not opened live)")
 
 
 @dataclass
@@ -35,26 +39,34 @@ class Gui:
     bridge: EventBridge
     devices: DeviceSet
     log_handler: BridgeLogHandler
-    benches: list[SimBench] = field(default_factory=list)
+    keeper: BenchKeeper
 
-    def replay(self, session: Path) -> Job:
-        """Replay ``session`` through ``polarfuse sim replay`` and point every page at it (on a
-        job thread: the child takes seconds to start); the session becomes the one in use."""
-        def start() -> str:
-            bench = SimBench.replay(session)
-            endpoints = bench.start()
-            self.benches.append(bench)
-            table = session / "streams" / "lidar.cal"
-            self.devices.retarget(endpoints, cal=str(table) if table.is_file() else None)
+    def replay(self, session: Path) -> None:
+        """Replay ``session`` through ``polarfuse sim replay`` and point every page at it (the
+        child takes seconds to start: the keeper's thread starts it, see :class:`BenchKeeper`);
+        the session becomes the one in use. A ``JobDone("replay SESSION")`` follows."""
+        table = session / "streams" / "lidar.cal"
+
+        def retarget(endpoints: Endpoints) -> str:
+            self.devices.retarget(endpoints, cal=str(table) if table.is_file() else None,
+                                  leave={"polarizer": REPLAY_POLARIZER})
             return str(session)
 
         self.window.set_session(session)
-        return Job(f"replay {session}", start, emit=self.bridge.post).start()
+        self.keeper.start(f"replay {session}", SimBench.replay(session), retarget)
+
+    def bench_ended(self, ev: object) -> None:
+        """A replay played to its end: its devices are disconnected (grey, not red: nothing
+        failed) and the log says so."""
+        if isinstance(ev, BenchEnded):
+            log.info("%s: the recording has ended (sim replay exited %s); devices disconnected",
+                     ev.name, ev.returncode)
+            for name in self.devices.NAMES:
+                self.devices.disconnect(name)
 
     def close(self) -> None:
         self.devices.close()
-        for bench in self.benches:
-            bench.stop()
+        self.keeper.close()
         self.bridge.drain()
         self.bridge.stop()
         detach_log_handler(self.log_handler)
@@ -75,8 +87,9 @@ def build(endpoints: Endpoints, *, cal: str | None = None, sessions_dir: Path | 
     window.add_page(FusionPage(window), "Fusion")
     sessions_page = SessionsPage(window, folder=sessions_dir)
     window.add_page(sessions_page, "Sessions")
-    gui = Gui(window, bridge, devices, handler)
+    gui = Gui(window, bridge, devices, handler, BenchKeeper(emit=bridge.post))
     sessions_page.replay = gui.replay
+    bridge.other.connect(gui.bench_ended)
     if session is not None:
         window.set_session(session)
     if connect:

@@ -426,12 +426,18 @@ class DeviceSet:
         self.retry_s = retry_s
         self._make(endpoints, cal)
 
-    def retarget(self, endpoints: Any, *, cal: str | AngleTable | None = None) -> None:
+    def retarget(self, endpoints: Any, *, cal: str | AngleTable | None = None,
+                 leave: dict[str, str] | None = None) -> None:
         """Close every controller and make new ones for ``endpoints`` (a replay, other
-        devices), connected; the pages keep this object, so they follow."""
+        devices), connected but those in ``leave`` ({device: why}, shown as its light's
+        reason); the pages keep this object, so they follow."""
         self.close()
         self._make(endpoints, cal)
-        self.connect_all()
+        for name in self.NAMES:
+            if leave and name in leave:
+                self.emit(health.off(name, leave[name]))
+            else:
+                self.connect(name)
 
     def _make(self, endpoints: Any, cal: str | AngleTable | None) -> None:
         retry_s, emit = self.retry_s, self.emit

@@ -55,17 +55,22 @@ class Job:
 
     def _run(self) -> None:
         self.status = JobStatus.RUNNING
-        try:
-            result = self._fn(*self._args)
-        except EXPECTED_ERRORS as exc:
-            self.status = JobStatus.FAILED
-            log.warning("%s: %s", self.name, exc)
-            self._emit(JobDone(self.name, error=str(exc)))
-            return
-        except Exception as exc:  # a job must always report, never vanish
-            self.status = JobStatus.FAILED
-            log.exception("%s failed", self.name)
-            self._emit(JobDone(self.name, error=f"{type(exc).__name__}: {exc}"))
-            return
-        self.status = JobStatus.DONE
-        self._emit(JobDone(self.name, result=result))
+        self.status = run_reporting(self.name, self._fn, *self._args, emit=self._emit)
+
+
+def run_reporting(name: str, fn: Callable[..., Any], *args: Any,
+                  emit: Callable[[object], None]) -> JobStatus:
+    """``fn(*args)`` here, on the caller's thread; ``emit(JobDone)`` when it returns or raises
+    (what a :class:`Job` runs, for a thread of the caller's own)."""
+    try:
+        result = fn(*args)
+    except EXPECTED_ERRORS as exc:
+        log.warning("%s: %s", name, exc)
+        emit(JobDone(name, error=str(exc)))
+        return JobStatus.FAILED
+    except Exception as exc:  # a job must always report, never vanish
+        log.exception("%s failed", name)
+        emit(JobDone(name, error=f"{type(exc).__name__}: {exc}"))
+        return JobStatus.FAILED
+    emit(JobDone(name, result=result))
+    return JobStatus.DONE

@@ -10,6 +10,7 @@ from PySide6 import QtCore, QtWidgets
 
 from app.gui import sessions
 from app.gui.jobs import Job, JobDone
+from app.gui.simbench import BenchEnded
 from app.gui.window import MainWindow
 
 COLUMNS = ("Session", "Created", "Scene", "Devices", "Complete")
@@ -115,6 +116,11 @@ class SessionsPage(QtWidgets.QWidget):
 
     @QtCore.Slot(object)
     def _job_done(self, ev: object) -> None:
+        if isinstance(ev, BenchEnded) and ev.name.startswith("replay "):
+            name = Path(ev.name[len("replay "):]).name
+            self.result.setText(f"{name}: replay ended, the recording is over (Replay again "
+                                "to repeat it)")
+            return
         if isinstance(ev, JobDone) and ev.name.startswith("replay "):
             name = Path(ev.name[len("replay "):]).name
             self.result.setText(f"{name}: replaying on every page" if ev.ok else
