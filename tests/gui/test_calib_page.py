@@ -12,6 +12,7 @@ import pytest
 
 from app.cli import main
 from tests.gui import shots
+from tests.renders import rendered
 
 POSES = (0, 1, 2)
 WAIT_MS = 180_000
@@ -19,13 +20,11 @@ WAIT_MS = 180_000
 
 @pytest.fixture(scope="module")
 def boards(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A folder with the three poses rendered (once for this module), K.json and the true
-    calibration from the first pose's truth."""
-    from app.simrender import render_session
-
+    """A folder with the three poses (the shared renders, linked: the page only reads them),
+    beside it K.json and the true calibration from the first pose's truth."""
     root = tmp_path_factory.mktemp("boards")
     for pose in POSES:
-        render_session(root / f"pose{pose}", scene="calib-board", seed=0, pose=pose)
+        (root / f"pose{pose}").symlink_to(rendered("calib-board", seed=0, pose=pose))
     truth = json.loads((root / "pose0" / "truth.json").read_text())
     k_json = root.parent / f"{root.name}-K.json"
     k_json.write_text(json.dumps(truth["intrinsics"]))

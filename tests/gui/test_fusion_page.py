@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ import pytest
 from app.cli import main
 from app.gui import fusion_view as fv
 from tests.gui import shots
+from tests.renders import rendered
 
 
 def test_box_segments_are_the_twelve_edges_of_the_box():
@@ -26,10 +28,8 @@ def test_box_segments_are_the_twelve_edges_of_the_box():
 
 @pytest.mark.slow
 def test_fuse_and_read_the_range_off_the_widget(gui, qtbot, tmp_path, screenshots):
-    from app.simrender import render_session
-
     session = tmp_path / "door"
-    render_session(session, scene="glass-door", seed=0, lux=1e-2, frames_per_angle=4)
+    shutil.copytree(rendered("glass-door", seed=0, lux=1e-2, frames_per_angle=4), session)
     assert main(["sim", "truth-calib", str(session), "--out",
                  str(session / "calibration.json")]) == 0
     page = gui.window.page("Fusion")
@@ -79,5 +79,6 @@ def _check_layers(page, session):
     seen = int(((ply.fields["source"] == 0) & (ply.fields["visible"] > 0)).sum())
     assert seen <= len(scene.overlay_uv_px) <= n_lidar
     h, w = scene.s0.shape
-    assert (scene.overlay_uv_px >= -0.5).all() and (scene.overlay_uv_px[:, 0] < w).all()
+    assert (scene.overlay_uv_px >= -0.5).all()
+    assert (scene.overlay_uv_px[:, 0] < w).all() and (scene.overlay_uv_px[:, 1] < h).all()
     assert page.overlay.shown == 1
