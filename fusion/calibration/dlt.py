@@ -126,3 +126,54 @@ def residuals_m(m: np.ndarray, uv: np.ndarray, xyz: np.ndarray) -> np.ndarray:
     d = project_m(m, xyz) - uv
     r = np.hypot(d[:, 0], d[:, 1])
     return np.where(np.isfinite(r), r, np.inf)
+
+
+def dlt_batch(uv_px: np.ndarray, xyz_m: np.ndarray) -> np.ndarray:
+    """Normalised DLT of many small sets at once: M (B, 3, 4) from B sets of k ≥ 6 pairs,
+    ``uv_px`` (B, k, 2) and ``xyz_m`` (B, k, 3); each M scaled as :func:`normalise_m` scales
+    it against its own points. One batched SVD instead of B calls of :func:`dlt`."""
+    uv = np.asarray(uv_px, dtype=np.float64)
+    xyz = np.asarray(xyz_m, dtype=np.float64)
+    b, k = uv.shape[:2]
+    c2, c3 = uv.mean(axis=1, keepdims=True), xyz.mean(axis=1, keepdims=True)
+    # Hartley's similarity per set (:func:`_normaliser`): mean distance √2 and √3.
+    s2 = np.sqrt(2) / np.maximum(np.linalg.norm(uv - c2, axis=2).mean(axis=1), 1e-300)
+    s3 = np.sqrt(3) / np.maximum(np.linalg.norm(xyz - c3, axis=2).mean(axis=1), 1e-300)
+    uvn = (uv - c2) * s2[:, None, None]
+    xh = np.concatenate([(xyz - c3) * s3[:, None, None], np.ones((b, k, 1))], axis=2)
+    a = np.zeros((b, 2 * k, 12))
+    a[:, 0::2, 0:4] = xh
+    a[:, 0::2, 8:12] = -uvn[:, :, :1] * xh
+    a[:, 1::2, 4:8] = xh
+    a[:, 1::2, 8:12] = -uvn[:, :, 1:2] * xh
+    # The last entry of normalised M is the depth of the points' centroid, never 0 for points
+    # in front: fixed to 1, the least-squares rest is one batched 11 × 11 solve, a hundredth of
+    # the time of a batched SVD on small matrices. A singular batch falls back to the SVD.
+    try:
+        ata = np.swapaxes(a[:, :, :11], 1, 2)
+        x = np.linalg.solve(ata @ a[:, :, :11], -(ata @ a[:, :, 11:]))[:, :, 0]
+        pn = np.concatenate([x, np.ones((b, 1))], axis=1).reshape(b, 3, 4)
+    except np.linalg.LinAlgError:
+        pn = np.linalg.svd(a)[2][:, -1].reshape(b, 3, 4)
+    # M = T2⁻¹·Pn·T3, the similarities written out.
+    t3 = np.zeros((b, 4, 4))
+    t3[:, :3, :3] = s3[:, None, None] * np.eye(3)
+    t3[:, :3, 3] = -s3[:, None] * c3[:, 0]
+    t3[:, 3, 3] = 1.0
+    t2_inv = np.zeros((b, 3, 3))
+    t2_inv[:, :2, :2] = np.eye(2) / s2[:, None, None]
+    t2_inv[:, :2, 2] = c2[:, 0]
+    t2_inv[:, 2, 2] = 1.0
+    m = t2_inv @ pn @ t3
+    m /= np.linalg.norm(m[:, 2, :3], axis=1)[:, None, None]
+    depth = (xyz @ m[:, 2, :3, None])[:, :, 0] + m[:, 2, 3:]
+    return m * np.where(np.median(depth, axis=1) < 0, -1.0, 1.0)[:, None, None]
+
+
+def residuals_m_batch(m: np.ndarray, uv: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    """:func:`residuals_m` of many M (B, 3, 4) at once: pixel distances (B, N), inf behind."""
+    xh = m[:, :, :3] @ xyz.T + m[:, :, 3:]  # (B, 3, N): matmul, not einsum (BLAS)
+    z = xh[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.hypot(xh[:, 0] / z - uv[:, 0], xh[:, 1] / z - uv[:, 1])
+    return np.where((z > 0) & np.isfinite(r), r, np.inf)

@@ -12,9 +12,11 @@ from fusion.calibration.dlt import (
     compose,
     decompose,
     dlt,
+    dlt_batch,
     planarity,
     pose_given_k,
     residuals_m,
+    residuals_m_batch,
 )
 from fusion.calibration.model import DEFAULT_METHOD, METHODS, Calibration
 from fusion.calibration.refine import (
@@ -74,6 +76,28 @@ def _wls_m(uv: np.ndarray, xyz: np.ndarray, sigma: np.ndarray, *, passes: int = 
     return m
 
 
+def _samples(rng: np.random.Generator, n: int, b: int) -> np.ndarray:
+    """``b`` samples of :data:`MIN_PAIRS` distinct indices below ``n``, (b, 6): drawn with
+    replacement, the rows that repeat an index drawn again (rare once n ≫ 6)."""
+    idx = rng.integers(0, n, (b, MIN_PAIRS))
+    while True:
+        srt = np.sort(idx, axis=1)
+        dup = np.any(srt[:, 1:] == srt[:, :-1], axis=1)
+        if not dup.any():
+            return idx
+        idx[dup] = rng.integers(0, n, (int(dup.sum()), MIN_PAIRS))
+
+
+def _not_coplanar(pts: np.ndarray) -> np.ndarray:
+    """Which of the samples (B, k, 3) span 3-D: the scatter's determinant against its trace
+    cubed (λ₀λ₁λ₂ / (Σλ/3)³), 1e-9 about the off-plane spread of 1e-3 of :func:`planarity`,
+    without a batched SVD."""
+    c = pts - pts.mean(axis=1, keepdims=True)
+    scatter = np.swapaxes(c, 1, 2) @ c
+    tr = np.trace(scatter, axis1=1, axis2=2) / 3
+    return np.linalg.det(scatter) > 1e-9 * np.maximum(tr, 1e-300) ** 3
+
+
 def _ransac_dlt(
     uv: np.ndarray,
     xyz: np.ndarray,
@@ -82,31 +106,52 @@ def _ransac_dlt(
     seed: int,
     max_iter: int = 2000,
     confidence: float = 0.999,
+    batch: int = 32,
 ) -> np.ndarray:
-    """Inlier mask (N,) of the best minimal-DLT hypothesis (MSAC scoring, adaptive stop)."""
+    """Inlier mask (N,) of the best DLT hypothesis: LO-RANSAC with MSAC scoring.
+
+    Minimal 6-pair DLTs are drawn ``batch`` at a time, solved by one batched SVD
+    (:func:`dlt_batch`) and scored against every pair at once. The best of a batch, when it
+    beats the best so far, is polished (local optimisation): the DLT on its inliers, weighted
+    by 1/threshold, re-scored, twice. The adaptive stop takes the polished model's inlier
+    ratio: a minimal DLT on noisy pairs sees far fewer inliers than the model its all-inlier
+    sample stands for, and stopping on its own ratio ran the count into the hundreds.
+    """
     rng = np.random.default_rng(seed)
     n = len(uv)
+    thr2 = threshold_px**2
     best_cost = np.inf
     best = np.ones(n, bool)
     needed = max_iter
-    i = 0
-    thr2 = threshold_px**2
-    while i < min(needed, max_iter):
-        i += 1
-        idx = rng.choice(n, MIN_PAIRS, replace=False)
-        if planarity(xyz[idx])[0] < 1e-3:
+    drawn = 0
+    while drawn < min(needed, max_iter):
+        b = min(batch, max_iter - drawn)
+        drawn += b
+        idx = _samples(rng, n, b)
+        pts = xyz[idx]
+        ok = _not_coplanar(pts)
+        if not ok.any():
             continue
-        m = dlt(uv[idx], xyz[idx])
-        r2 = residuals_m(m, uv, xyz) ** 2
-        inl = r2 <= thr2
-        cost = float(np.sum(np.minimum(r2, thr2)))
+        r2 = residuals_m_batch(dlt_batch(uv[idx[ok]], pts[ok]), uv, xyz) ** 2
+        costs = np.minimum(r2, thr2).sum(axis=1)
+        j = int(np.argmin(costs))
+        if costs[j] >= best_cost:
+            continue
+        cost, inl = float(costs[j]), r2[j] <= thr2
+        for _ in range(2):
+            if inl.sum() < 2 * MIN_PAIRS:
+                break
+            r2_lo = residuals_m(dlt(uv[inl], xyz[inl], row_weights=1.0 / threshold_px[inl]),
+                                uv, xyz) ** 2
+            cost_lo = float(np.sum(np.minimum(r2_lo, thr2)))
+            if cost_lo >= cost:
+                break
+            cost, inl = cost_lo, r2_lo <= thr2
         if cost < best_cost and inl.sum() >= MIN_PAIRS:
             best_cost, best = cost, inl
-            w = inl.mean()
-            p_good = max(w**MIN_PAIRS, 1e-12)
+            p_good = max(inl.mean() ** MIN_PAIRS, 1e-12)
             needed = int(np.ceil(np.log(1 - confidence) / np.log1p(-p_good))) if p_good < 1 else 1
-            needed = max(needed, 20)
-    log.debug("RANSAC DLT: %d iterations, %d/%d inliers", i, int(best.sum()), n)
+    log.debug("RANSAC DLT: %d samples, %d/%d inliers", drawn, int(best.sum()), n)
     return best
 
 
