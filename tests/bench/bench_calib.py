@@ -20,9 +20,12 @@ ON_ONE_CORE = "1 core, single-threaded BLAS"
 POSES = 10
 
 
-def _board_pairs(n_poses: int = 4, seed: int = 0) -> tuple[Any, Any]:
+def _board_pairs(n_poses: int = 4, seed: int = 0, *, k_free: bool = False) -> tuple[Any, Any]:
     """200 pairs of a 0.8 x 0.56 m board at 1.6–2.8 m: 50 points per pose, pixels with
-    0.3 px of noise, LiDAR points with 2 mm, 5 % outliers."""
+    0.3 px of noise, LiDAR points with 2 mm, 5 % outliers, σ 0.4 px. ``k_free``: data the
+    solver without K can describe — no lens distortion (its model has none) and each pair's
+    σ its true pixel noise (the 2 mm are 0.6–1.1 px at these ranges; 0.4 px put a quarter of
+    the inliers outside the 4σ threshold, and the RANSAC draw decided which)."""
     import cv2
 
     from fusion.camera import Camera, project
@@ -30,10 +33,11 @@ def _board_pairs(n_poses: int = 4, seed: int = 0) -> tuple[Any, Any]:
 
     rng = np.random.default_rng(seed)
     cam = Camera(K=np.array([[885.0, 0, 360], [0, 964, 288], [0, 0, 1]]),
-                 dist=np.array([-0.2, 0.05, 0, 0, 0]), size=(720, 576))
+                 dist=np.array([0.0 if k_free else -0.2, 0.0 if k_free else 0.05, 0, 0, 0]),
+                 size=(720, 576))
     r_cl = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
     t_cl = np.array([-0.03, 0.12, -0.05])
-    uv, xyz = [], []
+    uv, xyz, sigma = [], [], []
     for _ in range(n_poses):
         rvec = np.radians(rng.uniform(-20, 20, 3))
         rb, _ = cv2.Rodrigues(rvec)
@@ -43,21 +47,24 @@ def _board_pairs(n_poses: int = 4, seed: int = 0) -> tuple[Any, Any]:
         p = c + local @ rb.T
         xyz.append(p + rng.normal(0, 0.002, p.shape))
         uv.append(project(p @ r_cl.T + t_cl, cam) + rng.normal(0, 0.3, (50, 2)))
+        depth_m = (p @ r_cl.T + t_cl)[:, 2]
+        sigma.append(np.hypot(0.3, cam.K[0, 0] * 0.002 / depth_m) if k_free else np.full(50, 0.4))
     uv_a, xyz_a = np.vstack(uv), np.vstack(xyz)
     bad = rng.random(len(uv_a)) < 0.05
     uv_a[bad] += rng.uniform(-40, 40, (int(bad.sum()), 2))
-    return Pairs(uv_a, xyz_a, sigma_px=np.full(len(uv_a), 0.4), source="bench"), cam
+    return Pairs(uv_a, xyz_a, sigma_px=np.concatenate(sigma), source="bench"), cam
 
 
 def _solver_case(k_given: bool) -> Measurement:
     from fusion.calibration import calibrate
 
-    pairs, cam = _board_pairs()
+    pairs, cam = _board_pairs(k_free=not k_given)
     camera = cam if k_given else None
     # Thread CPU time: the machine's other work does not count (the target is ≤ 20 ms).
     median = time_ms(lambda: calibrate(pairs, method="pnp-lm", camera=camera), repeat=15,
                      warmup=2, clock=time.thread_time_ns)
-    return Measurement(median, "ms", f"200 board pairs, 5 % outliers, {ON_ONE_CORE}, "
+    lens = "" if k_given else ", no lens distortion, true σ"
+    return Measurement(median, "ms", f"200 board pairs, 5 % outliers{lens}, {ON_ONE_CORE}, "
                        "thread CPU time")
 
 
