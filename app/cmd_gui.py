@@ -5,6 +5,12 @@
     polarfuse gui --replay SESSION                  # a recorded session (polarfuse sim replay)
     polarfuse gui --polarizer PORT --camera URL --lidar SOURCE   # hardware (any subset)
 
+Devices not given on the command line come from the bench file (``--bench FILE``, else
+``$POLARFUSE_BENCH``, else ``~/.config/polarfuse/bench.toml``: ``app.benchcfg``), as
+``polarfuse capture`` takes them; with no device given and none in the file, the sim bench runs.
+The file's ``[lidar] cal`` is the angle table and its ``[calibration]`` K and CALIB the pages'
+defaults. ``--sim`` and ``--replay`` use none of its devices.
+
 The sim bench is ``polarfuse sim serve`` in a child process, stopped when the window closes.
 Without a display (``$DISPLAY`` and ``$WAYLAND_DISPLAY`` unset, no ``QT_QPA_PLATFORM``) the
 command says so and exits 2.
@@ -18,6 +24,7 @@ import os
 import sys
 from pathlib import Path
 
+from app.benchcfg import BenchConfig, load_bench_config
 from app.cmd_sim import _scene_arg  # the one check of a scene name, as sim serve makes it
 from app.common import EXIT_USAGE, number_arg
 
@@ -45,6 +52,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--camera", metavar="URL", help="the camera (tcp://HOST:PORT)")
     p.add_argument("--lidar", metavar="SOURCE",
                    help="the LiDAR: a UDP port, udp://HOST:PORT, or a .pcap")
+    p.add_argument("--bench", default=None, metavar="FILE",
+                   help="bench file for the devices not given (default $POLARFUSE_BENCH or "
+                   "~/.config/polarfuse/bench.toml)")
     p.add_argument("--cal", default=None,
                    help="the LiDAR's .cal angle table (default: the shared ML30S-A1 table)")
     p.add_argument("--sessions", default=None, help="folder the Sessions page lists")
@@ -53,8 +63,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.set_defaults(func=cmd_gui)
 
 
-def _endpoints(args: argparse.Namespace) -> tuple[object, object]:
-    """(Endpoints, SimBench or None) from the options; raises ValueError on a bad mix."""
+def _endpoints(args: argparse.Namespace, cfg: BenchConfig) -> tuple[object, object]:
+    """(Endpoints, SimBench or None) from the options, the bench file filling the devices not
+    given; raises ValueError on a bad mix."""
     from app.gui.simbench import Endpoints, SimBench
 
     hardware = any((args.polarizer, args.camera, args.lidar))
@@ -66,10 +77,37 @@ def _endpoints(args: argparse.Namespace) -> tuple[object, object]:
             raise FileNotFoundError(f"--replay: {session}: no session manifest (session.json)")
         bench = SimBench.replay(session)
         return bench.start(), bench
-    if hardware:
-        return Endpoints(polarizer=args.polarizer, camera=args.camera, lidar=args.lidar), None
+    if not args.sim:
+        given = Endpoints(polarizer=args.polarizer or cfg.polarizer.port,
+                          camera=args.camera or cfg.camera.url,
+                          lidar=args.lidar or cfg.lidar.source)
+        if any((given.polarizer, given.camera, given.lidar)):
+            filled = [n for n, mine in (("polarizer", args.polarizer), ("camera", args.camera),
+                                        ("lidar", args.lidar)) if not mine and getattr(given, n)]
+            if filled:
+                log.info("%s from the bench file %s", ", ".join(filled), cfg.path)
+            return given, None
     bench = SimBench(scene=args.sim or "glass-cart", seed=args.seed)
     return bench.start(), bench
+
+
+def angle_table(args: argparse.Namespace, cfg: BenchConfig) -> str:
+    """The LiDAR's .cal: --cal, else a replayed session's own, else the bench file's (not for
+    the sim bench), else the shared ML30S-A1 table; FileNotFoundError naming a missing one."""
+    from sim.bench import default_cal_path
+
+    table = Path(args.replay or ".") / "streams" / "lidar.cal"
+    if args.cal:
+        cal = str(args.cal)
+    elif args.replay and table.is_file():
+        cal = str(table)
+    elif cfg.lidar.cal is not None and not args.sim:
+        cal = str(cfg.lidar.cal)
+    else:
+        cal = str(default_cal_path())
+    if not Path(cal).is_file():
+        raise FileNotFoundError(f"--cal: {cal}: no such angle table")
+    return cal
 
 
 def cmd_gui(args: argparse.Namespace) -> int:
@@ -77,19 +115,16 @@ def cmd_gui(args: argparse.Namespace) -> int:
         sys.stderr.write("polarfuse gui: no display ($DISPLAY and $WAYLAND_DISPLAY are unset); "
                          "run `make demo` for the headless demo\n")
         return EXIT_USAGE
-    from sim.bench import default_cal_path
-
-    table = Path(args.replay or ".") / "streams" / "lidar.cal"
-    cal = args.cal or (str(table) if args.replay and table.is_file() else str(default_cal_path()))
-    if not Path(cal).is_file():
-        raise FileNotFoundError(f"--cal: {cal}: no such angle table")
-    endpoints, bench = _endpoints(args)
+    cfg = load_bench_config(args.bench)
+    cal = angle_table(args, cfg)
+    endpoints, bench = _endpoints(args, cfg)
     try:
         from app.gui.app import run
 
         return run(endpoints, cal=cal,  # type: ignore[arg-type]
                    sessions_dir=Path(args.sessions) if args.sessions else None,
                    session=Path(args.replay) if args.replay else None,
+                   calib=cfg.calibration.calib, k_json=cfg.calibration.K,
                    quit_after_s=args.quit_after)
     finally:
         if bench is not None:

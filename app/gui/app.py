@@ -73,9 +73,11 @@ class Gui:
 
 
 def build(endpoints: Endpoints, *, cal: str | None = None, sessions_dir: Path | None = None,
-          session: Path | None = None, connect: bool = True) -> Gui:
+          session: Path | None = None, connect: bool = True, calib: Path | None = None,
+          k_json: Path | None = None) -> Gui:
     """The window with every page, its controllers made from ``endpoints`` (started when
-    ``connect``). A QApplication must exist."""
+    ``connect``); ``calib`` and ``k_json`` (the bench file's) prefill the Fusion page's
+    CALIB.json and the Calibration page's K.json. A QApplication must exist."""
     bridge = EventBridge()
     handler = attach_log_handler(bridge)
     devices = DeviceSet(endpoints, emit=bridge.post, cal=cal)
@@ -83,8 +85,8 @@ def build(endpoints: Endpoints, *, cal: str | None = None, sessions_dir: Path | 
     window.add_page(DevicesPage(devices, bridge), "Devices")
     window.add_page(CapturePage(window, devices, folder=sessions_dir or Path.cwd(), cal=cal),
                     "Capture")
-    window.add_page(CalibrationPage(window, folder=sessions_dir), "Calibration")
-    window.add_page(FusionPage(window), "Fusion")
+    window.add_page(CalibrationPage(window, folder=sessions_dir, k_json=k_json), "Calibration")
+    window.add_page(FusionPage(window, calib=calib), "Fusion")
     sessions_page = SessionsPage(window, folder=sessions_dir)
     window.add_page(sessions_page, "Sessions")
     gui = Gui(window, bridge, devices, handler, BenchKeeper(emit=bridge.post))

@@ -104,7 +104,8 @@ class CalibrationPage(QtWidgets.QWidget):
     """See the module docstring. State: ``poses`` (loaded), ``selection`` (what the user chose),
     ``solved`` (the last solve, None before one or after a change not yet solved)."""
 
-    def __init__(self, window: MainWindow, *, folder: Path | None = None) -> None:
+    def __init__(self, window: MainWindow, *, folder: Path | None = None,
+                 k_json: Path | None = None) -> None:
         super().__init__()
         self.window_ = window
         self.bridge = window.bridge
@@ -118,6 +119,8 @@ class CalibrationPage(QtWidgets.QWidget):
         self._solving = False
         self._dirty = False
         self._build(folder)
+        if k_json is not None:
+            self.k_json.setText(str(k_json))
         self.bridge.other.connect(self._event)
 
     # ------------------------------------------------------------------ layout

@@ -45,14 +45,14 @@ def describe(target: dict[str, Any] | None) -> str:
 
 
 class FusionPage(QtWidgets.QWidget):
-    def __init__(self, window: MainWindow) -> None:
+    def __init__(self, window: MainWindow, *, calib: Path | None = None) -> None:
         super().__init__()
         self.window_ = window
         self.summary: dict[str, Any] | None = None
         self.error = ""
         self.session = QtWidgets.QLabel("no session in use (Sessions → Open, or a capture)")
         self.session.setObjectName("fusion_session")
-        self.calib = QtWidgets.QLineEdit("")
+        self.calib = QtWidgets.QLineEdit("" if calib is None else str(calib))
         self.calib.setObjectName("fusion_calib")
         self.calib.setPlaceholderText("CALIB.json (default: SESSION/calibration.json)")
         self.fuse_btn = QtWidgets.QPushButton("Fuse")

@@ -166,3 +166,55 @@ def test_sessions_complete_and_incomplete(tmp_path):
                                               "manifest"]
     with pytest.raises(NotADirectoryError):
         sessions.scan(tmp_path / "nope")
+
+
+# ---------------------------------------------------------------- the bench file fills devices
+def _gui_args(*argv: str):
+    from app.cli import build_parser
+
+    return build_parser().parse_args(["gui", *argv])
+
+
+def _bench_file(tmp_path, text: str):
+    path = tmp_path / "bench.toml"
+    path.write_text(text)
+    (tmp_path / "A1.cal").write_bytes(b"")
+    return path
+
+
+def test_bench_file_fills_the_devices_not_given(tmp_path, monkeypatch):
+    from app.benchcfg import load_bench_config
+    from app.cmd_gui import _endpoints, angle_table
+
+    monkeypatch.delenv("POLARFUSE_BENCH", raising=False)
+    bench = _bench_file(tmp_path, '[polarizer]\nport = "/dev/ttyACM7"\n[camera]\n'
+                        'url = "tcp://10.0.0.5:9000"\n[lidar]\nsource = "udp://0.0.0.0:2368"\n'
+                        'cal = "A1.cal"\n[calibration]\ncalib = "CALIB.json"\n')
+    cfg = load_bench_config(bench)
+    # the camera given on the command line wins; the file gives the other two
+    args = _gui_args("--bench", str(bench), "--camera", "tcp://127.0.0.1:5000")
+    endpoints, child = _endpoints(args, cfg)
+    assert child is None
+    assert endpoints == Endpoints(polarizer="/dev/ttyACM7", camera="tcp://127.0.0.1:5000",
+                                  lidar="udp://0.0.0.0:2368")
+    # nothing given: every device from the file, no sim bench started
+    endpoints, child = _endpoints(_gui_args("--bench", str(bench)), cfg)
+    assert child is None and endpoints.polarizer == "/dev/ttyACM7"
+    assert angle_table(_gui_args("--bench", str(bench)), cfg) == str(tmp_path / "A1.cal")
+    assert cfg.calibration.calib == tmp_path / "CALIB.json"  # the Fusion page's default
+
+
+def test_bench_file_not_used_for_the_sim_and_refused_when_bad(tmp_path, monkeypatch):
+    from app.benchcfg import load_bench_config
+    from app.cli import main
+    from app.cmd_gui import angle_table
+    from sim.bench import default_cal_path
+
+    monkeypatch.delenv("POLARFUSE_BENCH", raising=False)
+    bench = _bench_file(tmp_path, '[lidar]\ncal = "A1.cal"\n')
+    cfg = load_bench_config(bench)
+    assert angle_table(_gui_args("--sim", "glass-door"), cfg) == str(default_cal_path())
+    bad = _bench_file(tmp_path, '[camera]\nurl = 5\n')
+    monkeypatch.setenv("QT_QPA_PLATFORM", "offscreen")
+    assert main(["gui", "--bench", str(bad)]) == 2
+    assert main(["gui", "--bench", str(tmp_path / "missing.toml")]) == 2
