@@ -1,10 +1,14 @@
 """The Wireshark dissector on the four real ML-30S captures, point by point against drivers.ml30s.
 
-One tshark run a capture (in parallel, the dissector decodes 512,000 points a capture through
-Lua): every datagram on the data and heartbeat ports is ours, none is malformed or draws an
-expert warning, each point packet's seq and device time equal the driver's, and for every frame
-the driver assembles, every slot it holds has the same frame, point index, fire number,
-distance, reflectivity, flags, FOV and calibration row in the dissector's output.
+Each capture is cut to a sample first (:func:`sampled_capture`): every datagram but the point
+packets, and the point packets of its first two frames and its last. The sample keeps what
+differs between frames (a partial first or last frame, the seq wrap between frames, the
+heartbeats, each capture's layout) while the dissector's Lua decodes about a quarter of the
+1.7 million points, which cost ~55 s of CPU a run whole. One tshark run a sample (in parallel):
+every datagram on the data and heartbeat ports is ours, none is malformed or draws an expert
+warning, each point packet's seq and device time equal the driver's, and for every frame the
+driver assembles from the sample, every slot it holds has the same frame, point index, fire
+number, distance, reflectivity, flags, FOV and calibration row in the dissector's output.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ from __future__ import annotations
 import subprocess
 from pathlib import Path
 
+import dpkt
 import numpy as np
 import pytest
 
@@ -32,12 +37,57 @@ FIELDS = ["frame.protocols", "udp.dstport", "_ws.malformed", "_ws.expert.severit
 pytestmark = pytest.mark.slow
 
 
+def _point_packet_seq(buf: bytes) -> tuple[str, int] | None:
+    """(sender, seq) of a record that is a point packet on the data port, else None."""
+    ip = dpkt.ethernet.Ethernet(buf).data
+    udp = ip.data if isinstance(ip, dpkt.ip.IP) else None
+    if not isinstance(udp, dpkt.udp.UDP) or udp.dport != DATA_PORT or len(udp.data) != PACKET_LEN:
+        return None
+    return f"{ip.src.hex()}:{udp.sport}", decode_packet(bytes(udp.data)).seq
+
+
+def sampled_capture(src: Path, out: Path) -> Path:
+    """``src`` with every record but the point packets, and the point packets of its first two
+    frames and its last (a frame per sender ends where seq does not grow, as the driver and the
+    dissector count). Records are copied as they are, timestamps included."""
+    with open(src, "rb") as f:
+        reader = dpkt.pcap.Reader(f)
+        linktype, snaplen = reader.datalink(), reader.snaplen
+        records = list(reader)
+    frame_of: list[int | None] = []
+    last: dict[str, tuple[int, int]] = {}  # sender -> (frame, seq)
+    for _, buf in records:
+        key = _point_packet_seq(buf)
+        if key is None:
+            frame_of.append(None)
+            continue
+        sender, seq = key
+        frame, prev = last.get(sender, (-1, 1 << 16))
+        frame += seq <= prev
+        last[sender] = (frame, seq)
+        frame_of.append(frame)
+    n_frames = max(n for n in frame_of if n is not None) + 1
+    keep = {0, 1, n_frames - 1}
+    with open(out, "wb") as f:
+        writer = dpkt.pcap.Writer(f, snaplen=snaplen, linktype=linktype)
+        for (ts, buf), frame in zip(records, frame_of, strict=True):
+            if frame is None or frame in keep:
+                writer.writepkt(buf, ts=ts)
+    return out
+
+
 @pytest.fixture(scope="module")
-def dissected(shared_data: Path) -> dict[str, list[dict[str, list[str]]]]:
-    paths = {name: shared_data / "ml30s" / f"{name}.pcap" for name in CAPTURES}
+def samples(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("captures")
+    return {name: sampled_capture(shared_data / "ml30s" / f"{name}.pcap", root / f"{name}.pcap")
+            for name in CAPTURES}
+
+
+@pytest.fixture(scope="module")
+def dissected(samples: dict[str, Path]) -> dict[str, list[dict[str, list[str]]]]:
     procs = {name: subprocess.Popen(tshark_command(p, FIELDS), stdout=subprocess.PIPE,
                                     stderr=subprocess.PIPE, text=True)
-             for name, p in paths.items()}
+             for name, p in samples.items()}
     out = {}
     for name, proc in procs.items():
         stdout, stderr = proc.communicate(timeout=900)
@@ -53,19 +103,18 @@ def _ours(rows: list[dict[str, list[str]]]) -> list[dict[str, list[str]]]:
 
 
 @pytest.mark.parametrize("name", CAPTURES)
-def test_every_datagram_on_our_ports_decodes_with_no_malformed_packet(name, dissected,
-                                                                       shared_data):
+def test_every_datagram_on_our_ports_decodes_with_no_malformed_packet(name, dissected, samples):
     rows = dissected[name]
-    expected = [d for d in read_udp(shared_data / "ml30s" / f"{name}.pcap")
+    expected = [d for d in read_udp(samples[name])
                 if d.dst[1] in (DATA_PORT, HEARTBEAT_PORT)]
     assert len(_ours(rows)) == len(expected) > 0
     assert [r for r in rows if r["_ws.malformed"] or r["_ws.expert.severity"]] == []
 
 
 @pytest.mark.parametrize("name", CAPTURES)
-def test_packet_seq_time_and_heartbeats_match_the_driver(name, dissected, shared_data):
+def test_packet_seq_time_and_heartbeats_match_the_driver(name, dissected, samples):
     ours = _ours(dissected[name])
-    datagrams = [d for d in read_udp(shared_data / "ml30s" / f"{name}.pcap")
+    datagrams = [d for d in read_udp(samples[name])
                  if d.dst[1] in (DATA_PORT, HEARTBEAT_PORT)]
     heartbeats = 0
     for row, d in zip(ours, datagrams, strict=True):
@@ -102,10 +151,10 @@ def _slots(rows: list[dict[str, list[str]]]) -> dict[int, dict[str, np.ndarray]]
 
 
 @pytest.mark.parametrize("name", CAPTURES)
-def test_every_point_of_every_frame_matches_the_driver(name, dissected, shared_data):
+def test_every_point_of_every_frame_matches_the_driver(name, dissected, samples):
     slots = _slots(dissected[name])
-    frames = list(PcapSource(shared_data / "ml30s" / f"{name}.pcap", table_from_file=False))
-    assert sorted(slots) == [f.frame_id for f in frames]
+    frames = list(PcapSource(samples[name], table_from_file=False))
+    assert sorted(slots) == [f.frame_id for f in frames] == [0, 1, 2]
     for frame in frames:
         got = slots[frame.frame_id]
         held = np.flatnonzero(~frame.missing)
@@ -125,3 +174,21 @@ def test_every_point_of_every_frame_matches_the_driver(name, dissected, shared_d
         seq = held // 320
         np.testing.assert_array_equal(got["fire"],
                                       seq * fires_per_packet + tables.fire_in_packet[held])
+
+
+@pytest.mark.parametrize("name", CAPTURES)
+def test_the_sample_is_the_first_two_and_the_last_frame_and_every_other_datagram(name, samples,
+                                                                                shared_data):
+    whole = shared_data / "ml30s" / f"{name}.pcap"
+    frames = list(PcapSource(whole, table_from_file=False))
+    kept = list(PcapSource(samples[name], table_from_file=False))
+    assert len(kept) == 3 and len(frames) > 3
+    for got, want in zip(kept, [frames[0], frames[1], frames[-1]], strict=True):
+        np.testing.assert_array_equal(got.missing, want.missing)
+        np.testing.assert_array_equal(got.distance, want.distance)
+
+    def others(path: Path) -> list[bytes]:
+        return [d.payload for d in read_udp(path)
+                if not (d.dst[1] == DATA_PORT and len(d.payload) == PACKET_LEN)]
+
+    assert others(samples[name]) == others(whole)
