@@ -1,96 +1,123 @@
-"""Vectorised float32 arctangent in numpy, for machines where numpy's own is scalar.
+"""Compiled per-pixel kernels: a float32 arctangent, Stokes from exposures, DoP and AoP.
 
 numpy's float32 ``arctan2`` is SIMD only with AVX-512 (its SVML path); on an AVX2 machine it runs
-one element at a time and takes most of the time of a DoP/AoP image. :func:`atan2` computes it
-from whole-array numpy operations, which are SIMD on every x86 machine:
+one element at a time and takes most of the time of a DoP/AoP image. Written as whole-array
+numpy operations instead, the Stokes + DoP + AoP of a PAL frame set is ~50 passes over memory of
+~0.09 ms each (in cache or not: numpy's per-pass cost on this machine kind), so it cannot go
+below ~4.5 ms; OpenCV's ``phase`` is one SIMD pass but only good to 1.7e-4 rad. These kernels,
+compiled with numba (cached on disk, so only the first run on a machine compiles them), do the
+whole computation in one pass per function, with the same arithmetic as the numpy version had.
+
+The arctangent (:func:`atan2`):
 
 - reduction to [−1, 1] without an octant swap: atan(|y|/|x|) = π/4 + atan(v),
   v = (|y| − |x|)/(|y| + |x|);
 - atan(v) ≈ v·P(v²), P of degree 6, fitted minimax on [0, 1] (error 2.5e-7 rad);
 - back to the half-plane and the sign: 3π/4 − atan(v) where x is negative (−0 included), and
-  the sign of y (±0 included), both as bit operations. Zeros over zeros, infinities over
-  infinities, NaN and sums past the float32 range are the few elements handed to numpy's own
-  arctan2.
+  the sign of y (±0 included). Zeros over zeros, infinities over infinities, NaN and sums past
+  the float32 range are the few elements computed by the float64 ``atan2`` instead.
 
 Against numpy's float64 ``arctan2`` the error is ≤ 1e-6 rad over the whole plane (signed zeros,
-tiny and huge values, infinities; NaN where numpy gives NaN). The work goes in blocks of
-:data:`BLOCK` elements, so that the dozen temporaries of a block stay in the core's cache.
+tiny and huge values, infinities; NaN where numpy gives NaN). Every kernel is single-threaded: a
+caller that wants cores splits the image.
 """
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
 # v·P(v²) ≈ atan(v) on [−1, 1], minimax (Lawson's iteratively re-weighted least squares on 4000
 # Chebyshev nodes), max error 2.47e-7 rad; highest power first, for Horner's rule.
 _ATAN_COEFFS = (0.00681178, -0.03360419, 0.07962364, -0.1323334, 0.19807815, -0.33317368,
                 0.99999611)
-# Elements per block: 64 Ki float32 is 256 KiB per temporary; fewer, larger blocks lose to the
-# cache, more, smaller ones to the per-call cost of each ufunc (measured: 16 Ki 4.1 ms, 64 Ki
-# 2.8 ms, 128 Ki 2.7 ms, 256 Ki 3.0 ms, the whole 720 × 576 frame at once 6.4 ms).
-BLOCK = 65536
+
+# error_model="numpy": a float division by zero gives inf/NaN as numpy does, not an exception.
+# cache=True: compiled code is kept beside the module (or in the user's cache when that is not
+# writable), so a process pays ~1 s of compilation only the first time on a machine.
+_jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+_inline = numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+
+_F32 = np.float32
 
 
-_SIGN = np.uint32(0x80000000)
+def _constants(scale: float) -> tuple[np.float32, ...]:
+    """The polynomial's coefficients times ``scale``, then π/4·scale and π/2·scale, float32."""
+    c = _F32(scale)
+    return (*(_F32(k) * c for k in _ATAN_COEFFS), _F32(0.25 * np.pi * scale),
+            _F32(0.5 * np.pi) * c)
 
 
-class _Work:
-    """Scratch arrays for one block, reused from block to block."""
+@_inline
+def _atan2_fast(y, x, k):
+    """scale·atan2(y, x) for float32 y, x, with ``k`` from :func:`_constants`; NaN where
+    |y| + |x| is zero, infinite or NaN (:func:`_atan2_special` gives those)."""
+    ax = abs(x)
+    ay = abs(y)
+    s = ay + ax
+    # + (s − s): 0 for a finite sum, NaN for an infinite one, so that every special element
+    # (0/0, ∞/∞, a NaN, a sum past float32's range) comes out NaN and one test finds them all.
+    v = (ay - ax) / s + (s - s)
+    z = v * v
+    p = z * k[0]
+    p = (p + k[1]) * z
+    p = (p + k[2]) * z
+    p = (p + k[3]) * z
+    p = (p + k[4]) * z
+    p = (p + k[5]) * z
+    p = (p + k[6]) * v  # atan(v) ∈ [−π/4, π/4]
+    # atan2(|y|, x) = π/4 + p for x ≥ 0 and 3π/4 − p for x < 0 (−0 too).
+    q = k[7]
+    if math.copysign(1.0, x) < 0.0:
+        p = -p
+        q = -q
+    r = abs((p + k[8]) - q)  # the last rounding can leave −1e-8 for y = 0, x > 0
+    return math.copysign(r, y)
 
-    def __init__(self, n: int) -> None:
-        self.ax = np.empty(n, np.float32)
-        self.ay = np.empty(n, np.float32)
-        self.v = np.empty(n, np.float32)
-        self.s = np.empty(n, np.float32)
+
+@_inline
+def _is_special(y, x):
+    s = abs(y) + abs(x)
+    return not (s != 0.0 and s - s == 0.0)
 
 
-def _block(y: np.ndarray, x: np.ndarray, out: np.ndarray, w: _Work, scale: float) -> None:
-    """``out`` = scale·atan2(y, x) for one block (1-D float32 arrays of one length).
+@_inline
+def _atan2_special(y, x, scale):
+    return np.float32(math.atan2(np.float64(y), np.float64(x)) * scale)
 
-    Masked ufuncs (``where=``) and ``copysign`` are not SIMD in numpy, so the half-plane and
-    the sign are set with bit operations on the float32 patterns.
-    """
-    n = len(out)
-    ax, ay, v, s = w.ax[:n], w.ay[:n], w.v[:n], w.s[:n]
-    np.abs(x, out=ax)
-    np.abs(y, out=ay)
-    # atan(|y|/|x|) = π/4 + atan(v), v = (|y| − |x|)/(|y| + |x|) ∈ [−1, 1]: no octant swap.
-    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
-        np.add(ay, ax, out=s)
-        np.subtract(ay, ax, out=v)
-        np.divide(v, s, out=v)
-    # max() propagates NaN (0/0, ∞/∞, a NaN input) and sees a sum past the float32 range.
-    special = not (np.isfinite(v.max()) and np.isfinite(s.max()))
-    np.multiply(v, v, out=s)
-    c = np.float32(scale)
-    np.multiply(s, np.float32(_ATAN_COEFFS[0]) * c, out=out)
-    for k in _ATAN_COEFFS[1:-1]:
-        np.add(out, np.float32(k) * c, out=out)
-        np.multiply(out, s, out=out)
-    np.add(out, np.float32(_ATAN_COEFFS[-1]) * c, out=out)
-    np.multiply(out, v, out=out)  # p = atan(v) ∈ [−π/4, π/4]
-    # atan2(|y|, x) = π/4 + p for x ≥ 0 and 3π/4 − p for x < 0 (−0 too): flip p's sign bit with
-    # x's, and the offset π/2 − q with q = ±π/4 carrying x's sign bit.
-    bits, sx = out.view(np.uint32), s.view(np.uint32)
-    np.bitwise_and(x.view(np.uint32), _SIGN, out=sx)
-    np.bitwise_xor(bits, sx, out=bits)
-    np.bitwise_or(sx, np.float32(0.25 * np.pi * scale).view(np.uint32), out=sx)
-    np.add(out, np.float32(0.5 * np.pi) * c, out=out)
-    np.subtract(out, s, out=out)
-    # r ∈ [0, π]·scale; the last rounding can leave −1e-8 for y = 0, x > 0.
-    np.abs(out, out=out)
-    # OR in y's sign bit.
-    sign = v.view(np.uint32)
-    np.bitwise_and(y.view(np.uint32), _SIGN, out=sign)
-    np.bitwise_or(bits, sign, out=bits)
-    if special:
-        # Both zero (0/0), both infinite (∞/∞), a NaN, or |y| + |x| past the float32 range:
-        # those few elements from numpy's own arctan2, in float64.
-        with np.errstate(over="ignore"):
-            np.add(ay, ax, out=s)
-        bad = ~np.isfinite(s) | (s == 0)
-        yb, xb = y[bad].astype(np.float64), x[bad].astype(np.float64)
-        out[bad] = (np.arctan2(yb, xb) * scale).astype(np.float32)
+
+BLOCK = 2048  # elements per chunk: a chunk with a special one is scanned again from L1
+
+
+@_inline
+def _specials(y, x, idx):
+    """Indices of the elements of y (and x), at most ``idx.size``, that :func:`_atan2_fast`
+    leaves NaN, into ``idx``; returns how many. Found without a branch: with one, LLVM computes the
+    float64 atan2 for every element and throws most away (16 ms a frame)."""
+    m = 0
+    for i in range(y.size):
+        idx[m] = i
+        m += _is_special(y[i], x[i])
+    return m
+
+
+@_jit
+def _atan2_kernel(y, x, out, k, scale):
+    idx = np.empty(BLOCK, np.int64)
+    for start in range(0, out.size, BLOCK):
+        # Slices and a loop from 0: LLVM leaves a loop over range(start, stop) scalar (5×).
+        yc, xc, oc = y[start:start + BLOCK], x[start:start + BLOCK], out[start:start + BLOCK]
+        # The loop stays SIMD as long as its only test is the NaN flag (an or-reduction).
+        special = False
+        for i in range(oc.size):
+            r = _atan2_fast(yc[i], xc[i], k)
+            oc[i] = r
+            special |= r != r
+        if special:
+            for i in idx[:_specials(yc, xc, idx)]:
+                oc[i] = _atan2_special(yc[i], xc[i], scale)
 
 
 def atan2(y: np.ndarray, x: np.ndarray, *, scale: float = 1.0,
@@ -118,9 +145,122 @@ def atan2(y: np.ndarray, x: np.ndarray, *, scale: float = 1.0,
         out = np.empty(yy.shape, np.float32)
     elif out.shape != yy.shape or out.dtype != np.float32 or not out.flags.c_contiguous:
         raise ValueError(f"out must be a C-contiguous float32 array of shape {yy.shape}")
-    fy, fx, fo = yy.reshape(-1), xx.reshape(-1), out.reshape(-1)
-    w = _Work(min(BLOCK, fo.size))
-    for i in range(0, fo.size, BLOCK):
-        j = min(i + BLOCK, fo.size)
-        _block(fy[i:j], fx[i:j], fo[i:j], w, scale)
+    _atan2_kernel(yy.reshape(-1), xx.reshape(-1), out.reshape(-1), _constants(scale),
+                  float(scale))
     return out
+
+
+@_inline
+def _aop_deg(r):
+    """AoP from r = (90/π)·atan2(S2, −S1): 90° − r, with the rounding at the ends folded to 0°."""
+    a = np.float32(90.0) - r
+    if a >= 180.0 or a < 0.0:
+        a = np.float32(0.0)
+    return a
+
+
+@_jit
+def _dop_aop_kernel(s0, s1, s2, floor, dop, aop, k, scale):
+    """DoP and AoP (degrees) of flat float32 Stokes planes; S0 ≤ ``floor`` is NaN in both.
+
+    atan2(S2, −S1) = 180° − atan2(S2, S1) (mod 360°), so AoP = 90° − ½·atan2(S2, −S1), which
+    lands in [0°, 180°] without a branch.
+    """
+    nan = np.float32(np.nan)
+    idx = np.empty(BLOCK, np.int64)
+    for start in range(0, s0.size, BLOCK):
+        end = start + BLOCK
+        a0, a1, a2, dc, tc = s0[start:end], s1[start:end], s2[start:end], dop[start:end], \
+            aop[start:end]
+        special = False
+        for i in range(a0.size):
+            a, b, c = a0[i], a1[i], a2[i]
+            mag = np.float32(math.sqrt(b * b + c * c))
+            # min(√(S1² + S2²), S0)/S0 is min(DoP, 1) where S0 > 0; a NaN in either stays NaN.
+            d = (a if mag > a else mag) / a
+            r = _atan2_fast(c, -b, k)
+            special |= r != r
+            t = _aop_deg(r)
+            if a <= floor:  # NaN S0 compares False and gives NaN by itself
+                d = nan
+                t = nan
+            dc[i] = d
+            tc[i] = t
+        if special:
+            for i in idx[:_specials(a2, a1, idx)]:
+                if not a0[i] <= floor:
+                    tc[i] = _aop_deg(_atan2_special(a2[i], -a1[i], scale))
+
+
+def dop_aop_into(s0: np.ndarray, s1: np.ndarray, s2: np.ndarray, *, s0_floor: float,
+                 dop: np.ndarray, aop_deg: np.ndarray) -> None:
+    """Fill ``dop`` and ``aop_deg`` from Stokes planes: the arithmetic of
+    :func:`fusion.polarization.dop_aop`, which checks the arguments (all 1-D, C-contiguous,
+    float32, one length)."""
+    _dop_aop_kernel(s0, s1, s2, np.float32(s0_floor), dop, aop_deg, _constants(90.0 / np.pi),
+                    90.0 / np.pi)
+
+
+@_jit
+def _stokes_kernel(stack, pinv, saturation, check, out, flags):
+    """out[k] = Σᵢ pinv[k, i]·stack[i] per pixel in float32 (each exposure rounded to float32
+    first), a row at a time so that the planes' partial sums stay in the core's cache; NaN in
+    all planes where an exposure is at or above ``saturation`` (when ``check``; a NaN exposure
+    makes the pixel's maximum NaN, which compares below)."""
+    n, h, w = stack.shape
+    nan = np.float32(np.nan)
+    for r in range(h):
+        o0, o1, o2 = out[0, r], out[1, r], out[2, r]
+        p0, p1, p2 = pinv[0, 0], pinv[1, 0], pinv[2, 0]
+        row = stack[0, r]
+        for c in range(w):
+            v = np.float32(row[c])
+            o0[c] = p0 * v
+            o1[c] = p1 * v
+            o2[c] = p2 * v
+        for i in range(1, n):
+            p0, p1, p2 = pinv[0, i], pinv[1, i], pinv[2, i]
+            row = stack[i, r]
+            for c in range(w):
+                v = np.float32(row[c])
+                o0[c] += p0 * v
+                o1[c] += p1 * v
+                o2[c] += p2 * v
+        if check:
+            # Saturated: some exposure ≥ saturation and none NaN (numpy's maximum of the
+            # exposures would be NaN, which compares below), as flags, so that it stays SIMD.
+            hit, nan_in = flags[0], flags[1]
+            for c in range(w):
+                hit[c] = False
+                nan_in[c] = False
+            for i in range(n):
+                row = stack[i, r]
+                for c in range(w):
+                    hit[c] |= row[c] >= saturation
+                    nan_in[c] |= row[c] != row[c]
+            for c in range(w):
+                if hit[c] and not nan_in[c]:
+                    o0[c] = nan
+                    o1[c] = nan
+                    o2[c] = nan
+
+
+def stokes_into(stack: np.ndarray, pinv: np.ndarray, *, saturation: float | None,
+                out: np.ndarray) -> None:
+    """Fill ``out`` (3, H, W) float32 with ``pinv`` (3, N) float32 applied to ``stack``
+    (N, H, W, any real dtype) per pixel: the arithmetic of :func:`fusion.polarization.stokes`,
+    which checks the arguments."""
+    flags = np.empty((2, stack.shape[2]), np.bool_)
+    check = saturation is not None
+    level = 0.0 if saturation is None else float(saturation)
+    threshold: float | np.generic = level
+    if check and np.issubdtype(stack.dtype, np.integer):
+        # Compared in the images' own integer type, which keeps the test SIMD (1.3 ms a PAL
+        # frame set as float64): v ≥ s ⟺ v ≥ ⌈s⌉ for an integer v.
+        info = np.iinfo(stack.dtype)
+        if not level <= info.max:  # above every value, or NaN: nothing saturates
+            check = False
+            threshold = stack.dtype.type(0)
+        else:
+            threshold = stack.dtype.type(info.min if level <= info.min else math.ceil(level))
+    _stokes_kernel(stack, pinv, threshold, check, out, flags)

@@ -40,13 +40,12 @@ paper's Gaussian filter or with an edge-preserving guided filter steered by S0; 
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Sequence
 from typing import Literal
 
 import numpy as np
-
-from fusion import fastmath
 
 log = logging.getLogger(__name__)
 
@@ -170,18 +169,37 @@ def stokes(
     n, h, w = stack.shape
     if len(angles_deg) != n:
         raise ValueError(f"angles_deg has {len(angles_deg)} angles for {n} images")
-    pinv = stokes_solver(angles_deg, extinction_ratio=extinction_ratio, transmission=transmission)
+    pinv = _solver_f32(angles_deg, extinction_ratio, transmission)
     if saturation is None and np.issubdtype(stack.dtype, np.integer):
         saturation = float(np.iinfo(stack.dtype).max)
-    flat = stack.reshape(n, h * w)
-    # float32 throughout: the bench budget is one matmul over the stack, and float32 carries
-    # 24 bits, far more than a 16-bit DN needs.
-    s = (pinv.astype(np.float32) @ flat.astype(np.float32, copy=False)).reshape(3, h, w)
-    if saturation is not None:
-        saturated = stack.max(axis=0) >= saturation
-        if saturated.any():
-            np.copyto(s, np.float32(np.nan), where=saturated[None])
+    # One compiled pass (fusion.fastmath): a float32 BLAS product with N = 3 or 4 is memory
+    # bound and took 2.4 ms for a PAL frame set, and the saturation mask another pass.
+    from fusion import fastmath  # numba's import (~0.5 s) only where Stokes are computed
+
+    s = np.empty((3, h, w), np.float32)
+    fastmath.stokes_into(stack, pinv, saturation=saturation, out=s)
     return s
+
+
+def _solver_f32(angles_deg: Sequence[float] | np.ndarray, extinction_ratio: float | None,
+                transmission: float) -> np.ndarray:
+    """:func:`stokes_solver` as float32, remembered per set of angles: its two SVDs cost 0.15 ms,
+    a tenth of a PAL frame set's Stokes, and a session solves the same angles frame after
+    frame."""
+    angles = np.asarray(angles_deg, dtype=np.float64)
+    if angles.ndim != 1:  # not a key; stokes_solver refuses it, naming the angles
+        return stokes_solver(angles_deg, extinction_ratio=extinction_ratio,
+                             transmission=transmission).astype(np.float32)
+    return _cached_solver_f32(tuple(angles.tolist()), extinction_ratio, transmission)
+
+
+@functools.lru_cache(maxsize=64)
+def _cached_solver_f32(angles_deg: tuple[float, ...], extinction_ratio: float | None,
+                       transmission: float) -> np.ndarray:
+    pinv = stokes_solver(angles_deg, extinction_ratio=extinction_ratio,
+                         transmission=transmission).astype(np.float32)
+    pinv.flags.writeable = False  # shared between calls
+    return pinv
 
 
 def dop_aop(stokes: np.ndarray, *, s0_floor: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -207,33 +225,15 @@ def dop_aop(stokes: np.ndarray, *, s0_floor: float = 0.0) -> tuple[np.ndarray, n
     if not s0_floor >= 0:
         # Below 0 a pixel with S0 ≤ 0 would get a negative or infinite DoP.
         raise ValueError(f"s0_floor must be >= 0, got {s0_floor!r}")
-    s = s.astype(np.float32, copy=False)
-    s0, s1, s2 = s[0], s[1], s[2]
-    import cv2  # its SIMD magnitude is one pass where numpy's hypot is several
+    from fusion import fastmath
 
-    dop = cv2.magnitude(s1, s2)
-    # min(√(S1² + S2²), S0)/S0 is min(DoP, 1) wherever S0 > 0 (elsewhere the floor masks it),
-    # and numpy's minimum against an array is SIMD where against a scalar it is not.
-    np.minimum(dop, s0, out=dop)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        dop /= s0
-    # NaN Stokes propagate by themselves; only the floor needs a mask (NaN S0 compares False).
-    unmeasured = s0 <= s0_floor
-    any_unmeasured = bool(unmeasured.any())
-    if any_unmeasured:
-        np.copyto(dop, np.float32(np.nan), where=unmeasured)
-    # atan2(S2, −S1) = 180° − atan2(S2, S1) (mod 360°), so AoP = 90° − ½·atan2(S2, −S1), which
-    # lands in [0°, 180°] without a branch; only the rounding at the ends folds back to 0°.
-    # The arctangent is fusion.fastmath's: numpy's float32 one is scalar without AVX-512.
-    aop = fastmath.atan2(s2, np.negative(s1), scale=90.0 / np.pi)
-    np.subtract(np.float32(90.0), aop, out=aop)
-    # Rounding can also leave −1e-5° for an angle of 0°.
-    folded = aop >= 180.0
-    folded |= aop < 0.0
-    if folded.any():  # a masked copy costs a pass even where its mask is empty: test first
-        np.copyto(aop, np.float32(0.0), where=folded)
-    if any_unmeasured:
-        np.copyto(aop, np.float32(np.nan), where=unmeasured)
+    s = np.ascontiguousarray(s, dtype=np.float32)
+    dop = np.empty(s.shape[1:], np.float32)
+    aop = np.empty(s.shape[1:], np.float32)
+    # One compiled pass: as whole-array numpy operations this was ~30 passes over the image,
+    # with numpy's float32 arctangent scalar without AVX-512 (fusion.fastmath).
+    fastmath.dop_aop_into(s[0].reshape(-1), s[1].reshape(-1), s[2].reshape(-1),
+                          s0_floor=float(s0_floor), dop=dop.reshape(-1), aop_deg=aop.reshape(-1))
     return dop, aop
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import os
 import time
 from collections.abc import Callable
 
@@ -40,6 +41,55 @@ def _stokes_case() -> Measurement:
     median = cpu_ms(lambda: dop_aop(stokes(images, angles)))
     return Measurement(median, "ms",
                        f"4 x 720x576 float32, {ON_ONE_CORE}, {CPU_TIME}, {simd_level()}")
+
+
+def _polanalyser_case() -> Measurement:
+    """The same figure by polanalyser (Stokes by its pseudo-inverse, its DoLP and AoLP), when it
+    is importable (it is not a dependency: e.g. ``pip install --target DIR polanalyser`` and
+    DIR on PYTHONPATH)."""
+    try:
+        import polanalyser as pa
+    except ImportError as e:
+        return Measurement(float("nan"), "ms", f"polanalyser not importable ({e})")
+    rng = np.random.default_rng(0)
+    images = rng.uniform(0, 255, (4, 576, 720)).astype(np.float32)
+    angles_rad = np.deg2rad([0.0, 44.9, 90.1, 135.0])
+
+    def run() -> None:
+        s = pa.calcLinearStokes(images, angles_rad)
+        pa.cvtStokesToDoLP(s)
+        pa.cvtStokesToAoLP(s)
+
+    return Measurement(cpu_ms(run), "ms", f"4 x 720x576 float32, {ON_ONE_CORE}, {CPU_TIME}, "
+                       f"polanalyser {getattr(pa, '__version__', '')}".rstrip())
+
+
+_COMPILE_SCRIPT = """
+import time
+t0 = time.process_time()
+import numpy as np
+from fusion.polarization import dop_aop, stokes
+for dtype in (np.float32, np.uint8, np.uint16):
+    dop_aop(stokes(np.ones((4, 8, 8), dtype), [0.0, 45.0, 90.0, 135.0]))
+print((time.process_time() - t0) * 1e3)
+"""
+
+
+def _kernel_compile_case(cold: bool) -> Measurement:
+    """CPU time of a fresh process's first Stokes + DoP + AoP (float32, uint8, uint16 images):
+    with an empty numba cache (the first run on a machine compiles the kernels) or with the
+    cache that run left (every later process loads them)."""
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        runs = [subprocess.run([sys.executable, "-c", _COMPILE_SCRIPT], env=env, check=True,
+                               capture_output=True, text=True) for _ in range(1 if cold else 4)]
+    ms = float(runs[0].stdout) if cold else min(float(r.stdout) for r in runs[1:])
+    what = "empty numba cache: compiles" if cold else "numba cache filled: loads"
+    return Measurement(ms, "ms", f"process CPU time, import + first calls, {what}")
 
 
 def _atan2_case(which: str) -> Measurement:
@@ -81,6 +131,10 @@ def cases() -> list[Case]:
     out = [
         Case("stokes+dop+aop 4x720x576 float32", _stokes_case),
         Case("stokes+dop+aop 4x720x576 uint8", _stokes_u8_case),
+        Case("stokes+dop+aop 4x720x576 float32 (polanalyser, for comparison)",
+             _polanalyser_case),
+        Case("stokes kernels first run (compile)", functools.partial(_kernel_compile_case, True)),
+        Case("stokes kernels later runs (cached)", functools.partial(_kernel_compile_case, False)),
         Case("atan2 720x576 float32 (fusion.fastmath)", functools.partial(_atan2_case, "fusion")),
         Case("atan2 720x576 float32 (numpy, for comparison)",
              functools.partial(_atan2_case, "numpy")),
