@@ -483,6 +483,7 @@ class Polarizer:
                 device_us=int(ev.fields.get("us", "0")),
                 elapsed_s=self._engine.monotonic_s() - move.started_s,
                 distance_usteps=move.distance_usteps,
+                device_ms=ev.device_ms,
             )
         elif ev.kind in ("STOPPED", "FAULT"):
             move.error = self._event_error(ev, f"move to {move.target_text}")

@@ -72,6 +72,8 @@ class MoveResult:
     device_us : the move's duration on the device clock (first step to last), µs.
     elapsed_s : from sending ``MOVE`` to the ``DONE`` event, on the link's clock, seconds.
     distance_usteps : signed microsteps the move planned (0 when already there or a retry).
+    device_ms : the device's clock when it sent ``DONE`` (its ``t=``, ms since reset), None when
+        the line had none: a stamp the device made, so the same in a recording and its replay.
     """
 
     target_deg: float
@@ -79,6 +81,7 @@ class MoveResult:
     device_us: int
     elapsed_s: float
     distance_usteps: int
+    device_ms: int | None = None
 
     def as_dict(self) -> dict[str, object]:
         return {
