@@ -14,8 +14,11 @@ directly.
 
 **Frame selection** (:func:`frame_verdict`) is a pure function of recorded timestamps and the
 settings: the frame's arrival time minus the camera timing model's delivery latency and exposure
-gives its exposure start; the move's end is the host time its ``DONE`` line arrived (an upper
-bound of the true end, later by the link's latency). Nothing a real card cannot send (the sim's
+gives its exposure start; the move's end is the device's own stamp in its ``DONE`` (``t=``)
+mapped to host time through the clock offset measured at connect (``app.device_clock``; an
+upper bound of the true end), not the time the host read the line, so the decision is the same
+in a recording and in its replay however loaded the host is. Frames that arrive while the move
+runs are held until its ``DONE`` is in, then judged. Nothing a real card cannot send (the sim's
 true angles, its ``moving`` flag) is read. :func:`select_frames` replays the decision offline from
 a session's index and moves.
 
@@ -47,6 +50,7 @@ from typing import Any
 
 import numpy as np
 
+from app.device_clock import DeviceClock, measure
 from drivers.clock import Clock
 from drivers.errors import DeviceError, DeviceTimeout, DriverError, LinkLost
 from drivers.fileio import atomic_write_bytes
@@ -66,6 +70,7 @@ INDEX = "streams/camera/index.csv"
 INDEX_HEADER = "seq,t_ns,angle_start_deg,angle_end_deg,moving,verdict,file"
 _NOT_HOMED = 9  # firmware/errors.csv: "not homed"
 _PNG_LEVEL = 0  # stored PNG: 19 ms a frame here against 80-100 ms at level 1, for 34 % more bytes
+_CLOCK_SLACK_NS = 5_000_000_000  # a DONE's mapped stamp this far outside [sent, read]: not used
 _LIST_EVERY_S = 0.5  # longest a written frame waits to be listed in the manifest
 
 
@@ -219,6 +224,9 @@ class BenchDevices:
     info : the devices' descriptions for the manifest (``devices``).
     control : requests to a simulated bench (``sim serve``'s unplug, replug, reset), for tests
         and the GUI; never used by the sequence.
+    polarizer_clock : the polarizer's clock mappings a replay reports (the recording's, one per
+        connection in order, as ``DeviceClock.as_dict``, re-based onto the replay's timeline);
+        None: measured at each connect.
     """
 
     clock: Clock
@@ -229,29 +237,45 @@ class BenchDevices:
     light: Callable[[bool], None] | None = None
     info: dict[str, Any] = field(default_factory=dict)
     control: Callable[[dict[str, Any]], None] | None = None
+    polarizer_clock: Callable[[], list[dict[str, Any]]] | None = None
 
 
 @dataclass
 class MoveRecord:
-    """One move of the sequence as the host saw it (manifest ``moves``), host ns."""
+    """One move of the sequence as the host saw it (manifest ``moves``), host ns.
+
+    sent_ns : when ``MOVE`` was sent. done_ns : the move's end, from the device's stamp of its
+    ``DONE`` (``device_ms``) through the connection's clock mapping; the host's read time of the
+    line (``done_read_ns``) only when the device gave no stamp. device_us : the move's duration
+    on the device clock.
+    """
 
     angle_deg: float
     sent_ns: int
     done_ns: int | None = None
     reached_deg: float | None = None
     device_us: int = 0
+    device_ms: int | None = None
+    done_read_ns: int | None = None
+
+    def started_ns(self) -> int:
+        """Host time no earlier than the shaft's first step: the device's end less its own
+        duration (a device stamp, as ``done_ns``); the send time when there is no stamp."""
+        if self.done_ns is None or self.device_ms is None:
+            return self.sent_ns
+        return self.done_ns - self.device_us * 1000
 
 
 def frame_verdict(t_ns: int, *, timing: CameraTiming, move: MoveRecord, settle_s: float) -> str:
     """Whether a frame stamped ``t_ns`` was exposed while the shaft stood still after ``move``.
 
-    Returns "before" (exposed wholly before the move was sent), "moving" (its exposure overlaps
+    Returns "before" (exposed wholly before the move began), "moving" (its exposure overlaps
     the move, or the move's end is not known yet), "settling" (it began within ``settle_s`` of
     the end) or "still".
     """
     start = timing.exposure_start_ns(t_ns)
     end = start + round(timing.exposure_s * 1e9)
-    if end <= move.sent_ns:
+    if end <= move.started_ns():
         return "before"
     if move.done_ns is None or start < move.done_ns:
         return "moving"
@@ -265,12 +289,12 @@ def select_frames(frames: Sequence[tuple[int, int]], moves: Sequence[MoveRecord]
     """The frames a capture keeps, from recorded (seq, t_ns) and moves alone.
 
     Per move, the first ``frames_per_angle`` frames (in arrival order) that are "still" after it
-    and arrived before the next move was sent. A move retried after a fault replaces the one
+    and were stamped before the next move began. A move retried after a fault replaces the one
     before it at that angle.
     """
     kept: dict[str, list[int]] = {}
     for i, mv in enumerate(moves):
-        next_sent = moves[i + 1].sent_ns if i + 1 < len(moves) else None
+        next_sent = moves[i + 1].started_ns() if i + 1 < len(moves) else None
         chosen = []
         for seq, t_ns in frames:
             if next_sent is not None and t_ns > next_sent:
@@ -377,6 +401,8 @@ class CaptureController:
         self._done_frames = 0
         self._listed_ns = 0
         self._cal: AngleTable | None = None
+        self.device_clocks: list[DeviceClock] = []
+        self._held: list[tuple[Frame, MoveRecord]] = []
 
     # ------------------------------------------------------------------ model interface
     def stop(self) -> None:
@@ -492,6 +518,7 @@ class CaptureController:
             ident = self.pol.identify()
         except DriverError as exc:
             raise CaptureError("polarizer", str(exc)) from exc
+        self._connect_clock()
         self._emit("identified", message=f"{ident.firmware} serial {ident.serial}")
         self._prepare()
         self._home_if_needed()
@@ -500,6 +527,23 @@ class CaptureController:
             self._dark_capture()
         self._sequence()
         self._finish_lidar()
+
+    def _connect_clock(self) -> None:
+        """The device's clock on the host's for this connection (``app.device_clock``): as a
+        replay reports the recording's, else measured. Measured either way, so a replay is sent
+        the same commands as the recording holds."""
+        assert self.pol is not None and self.pol.identity is not None
+        boot = self.pol.identity.boot_count
+        dc = measure(self.pol, self.clock, boot=boot)
+        if self.devices.polarizer_clock is not None:
+            reported = self.devices.polarizer_clock()
+            i = len(self.device_clocks)
+            if i < len(reported) and int(reported[i].get("boot", -1)) == boot:
+                given = DeviceClock.from_dict(reported[i], measured=False)
+                log.info("polarizer clock: the bench's offset %+.3f ms from the measured one",
+                         (given.host_ns(dc.ref_ms) - dc.host_ns(dc.ref_ms)) / 1e6)
+                dc = given
+        self.device_clocks.append(dc)
 
     def _home_if_needed(self) -> None:
         assert self.pol is not None
@@ -582,9 +626,9 @@ class CaptureController:
         if self._t_seq0_ns is None:
             self._t_seq0_ns = mv.sent_ns
 
-        def on_done(_h: MoveHandle) -> None:
-            if mv.done_ns is None:  # stamped where the DONE line was read, on the one clock
-                mv.done_ns = self.clock.time_ns()
+        def on_done(h: MoveHandle) -> None:
+            if mv.done_ns is None:
+                self._stamp_done(mv, h.result)
 
         handle = self.pol.start_move(angle, on_done=on_done)
         self.moves.append(mv)
@@ -607,21 +651,51 @@ class CaptureController:
         except MoveStopped as exc:
             raise CaptureError("polarizer", str(exc)) from exc
         if mv.done_ns is None:
-            mv.done_ns = self.clock.time_ns()
+            self._stamp_done(mv, res)
         mv.reached_deg, mv.device_us = res.reached_deg, res.device_us
         return res
 
+    def _stamp_done(self, mv: MoveRecord, res: MoveResult | None) -> None:
+        """The move's end on the one clock: the DONE's device stamp through this connection's
+        mapping; the host's read time only when there is no stamp, or the mapping does not agree
+        with the move (a device clock that restarted unseen)."""
+        read_ns = self.clock.time_ns()
+        mv.done_read_ns = read_ns
+        dc = self.device_clocks[-1] if self.device_clocks else None
+        if res is None or res.device_ms is None or dc is None:
+            mv.done_ns = read_ns
+            return
+        mapped = dc.host_ns(res.device_ms)
+        # Wide: a replay's host may send a move seconds later than the recording did (its
+        # stamps stay on the recorded timeline); a restarted device clock is hours off.
+        if not mv.sent_ns - _CLOCK_SLACK_NS <= mapped <= read_ns + _CLOCK_SLACK_NS:
+            log.warning("polarizer clock: DONE t=%d maps to %+.1f ms from its read time; "
+                        "using the read time", res.device_ms, (mapped - read_ns) / 1e6)
+            mv.done_ns = read_ns
+            return
+        mv.device_ms, mv.device_us = res.device_ms, res.device_us
+        mv.done_ns = mapped
+
     def _drain(self, mv: MoveRecord) -> None:
-        """Take every frame already delivered (the move is running), and LiDAR frames."""
+        """Take every frame already delivered (the move is running), and LiDAR frames.
+
+        The frames are held, not judged: a loaded host may read a frame before the DONE that
+        came first, and only the DONE's stamp says whether the frame was still.
+        """
         assert self.camera is not None
         while True:
             try:
                 frame = self.camera.read(timeout_s=0.0)
             except DeviceTimeout:
                 break
-            # While the move runs no frame can be still; should one be, it is not counted.
-            self._record(frame, mv, kept_so_far=self.settings.frames_per_angle)
+            self._held.append((frame, mv))
         self._drain_lidar()
+
+    def _flush_held(self) -> None:
+        """Record the held frames against their move's end, if it came (never kept)."""
+        held, self._held = self._held, []
+        for frame, mv in held:
+            self._record(frame, mv, kept_so_far=self.settings.frames_per_angle)
 
     def _read_frame(self) -> Frame:
         assert self.camera is not None
@@ -647,10 +721,13 @@ class CaptureController:
         n = self.settings.frames_per_angle
         kept: list[Frame] = []
         self.in_progress = f"taking frames at {mv.angle_deg:g} deg"
+        held = [f for f, m in self._held if m is mv]
+        self._held = [(f, m) for f, m in self._held if m is not mv]
+        self._flush_held()  # frames of an earlier attempt that a fault cut short
         while len(kept) < n:
             if self.should_stop():
                 raise Stopped()
-            frame = self._read_frame()
+            frame = held.pop(0) if held else self._read_frame()
             if self._record(frame, mv, kept_so_far=len(kept)) == "kept":
                 kept.append(frame)
                 self._done_frames += 1
@@ -703,6 +780,7 @@ class CaptureController:
         self.in_progress = "reconnecting to the polarizer"
         try:
             self.pol.reconnect(timeout_s=self.settings.reconnect_timeout_s)
+            self._connect_clock()
             self._home_if_needed()
         except DriverError as again:
             raise CaptureError("polarizer", f"{exc}; reconnecting failed: {again}") from again
@@ -807,6 +885,8 @@ class CaptureController:
         """
         w = self.writer
         try:
+            with contextlib.suppress(Exception):
+                self._flush_held()  # delivered, so indexed, even when the capture stops
             self._close_lidar()
             if self.camera is not None:
                 with contextlib.suppress(Exception):
@@ -848,6 +928,7 @@ class CaptureController:
                      angles_reached_deg=self.reached, frames_kept=self.kept,
                      moves=[asdict(m) for m in self.moves], faults=self.faults,
                      counts=self.counts, lidar_stats=self._lidar_summary(), cycle_s=cycle,
+                     polarizer_clock=[dc.as_dict() for dc in self.device_clocks],
                      black_level_dn=black,
                      black_level_file="capture/dark.tiff" if "black_level_dn" in self.summary
                      else None,

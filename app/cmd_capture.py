@@ -131,6 +131,26 @@ class ChildBench:
         self.proc.stdin.write((json.dumps(request) + "\n").encode())
         self.proc.stdin.flush()
 
+    def ask(self, request: dict[str, Any], key: str, *, timeout_s: float = 10.0) -> Any:
+        """One request on stdin and ``key`` of its answer on stdout (lines before it, answers
+        to ``control`` requests nobody read, are passed over)."""
+        import time
+
+        self.control(request)
+        assert self.proc.stdout is not None
+        deadline = time.monotonic() + timeout_s
+        with selectors.DefaultSelector() as sel:
+            sel.register(self.proc.stdout, selectors.EVENT_READ)
+            while (left := deadline - time.monotonic()) > 0 and sel.select(timeout=left):
+                raw = self.proc.stdout.readline()
+                if not raw:
+                    break
+                with contextlib.suppress(json.JSONDecodeError):
+                    answer = json.loads(raw)
+                    if isinstance(answer, dict) and key in answer:
+                        return answer[key]
+        raise LinkLost(f"{self.what}: no answer to {request!r}")
+
     def stop(self) -> None:
         if self.proc.stdin is not None:
             with contextlib.suppress(OSError):
@@ -225,6 +245,9 @@ def open_bench(args: argparse.Namespace, cfg: BenchConfig) -> Iterator[BenchDevi
         devices = wire_bench(polarizer=line["polarizer"], camera=line["camera"],
                              lidar=f"udp://127.0.0.1:{port}", cal=cal, info=info)
         devices.control = child.control
+        if args.replay is not None:  # the recording's clock mappings, on the replay's timeline
+            devices.polarizer_clock = lambda: list(child.ask({"cmd": "clock"},
+                                                             "polarizer_clock"))
         yield devices
     finally:
         child.stop()

@@ -271,10 +271,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
     stop = _stop_on_signals()
     port = args.lidar_port or _free_udp_port()
     out_lock = threading.Lock()
+    with contextlib.suppress(ValueError):  # as serve: no SIGTTIN stop in a terminal's background
+        signal.signal(signal.SIGTTIN, signal.SIG_IGN)
     with Replay(args.session, speed=args.speed, lidar_dest=("127.0.0.1", port),
                 camera_port=args.camera_port, pty_link=args.link,
                 start_delay_s=args.start_delay) as rep:
         _write_line(rep.start(), out_lock)
+        threading.Thread(target=_serve_control, args=(rep.control, out_lock),
+                         name="replay control", daemon=True).start()
         while not stop.wait(0.1) and not rep.wait(0):
             pass
         stats = rep.stats()

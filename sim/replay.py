@@ -19,13 +19,22 @@ than the recording), the whole timeline moves to agree, so no device answers out
 the others; what is already sent stays as it was sent. Bytes the pty server writes late (a
 loaded machine) move the timeline with them, so the frames after a move's DONE keep their
 recorded distance from it as sent; what the host adds on its side (its read latency) is beyond
-the replay's reach. At ``speed`` ≠ 1 the timeline is scaled but a capture's timing model (the
-40 ms exposure, the settle time) is not, so only a replay at speed 1 keeps a capture's frames.
+the replay's reach, and is why the frames are stamped apart from the timeline's shifts:
+
+**Stamps.** A frame is stamped ``base + (t - t_first)/speed + shift`` with the shift as it stood
+when the capture asked for the polarizer's clock (``control({"cmd": "clock"})``, after its
+identify), and the clock mappings the recording used (manifest ``polarizer_clock``) are reported
+re-based by the same amount. Then a capture maps each ``DONE``'s device stamp and each frame's
+stamp exactly as the recording did, and keeps the same frames however late its host reads them;
+only when they are published still follows the host. At ``speed`` ≠ 1 the timeline is scaled
+but a capture's timing model (the 40 ms exposure, the settle time) is not, so only a replay at
+speed 1 keeps a capture's frames.
 
 Python API (what ``capture --replay`` and the GUI use): ``Replay(session, lidar_dest=(host,
 port), ...)``, ``start()`` → the connection line ``{"polarizer", "lidar": {"host", "port"},
 "camera"}`` as ``sim serve`` prints it, ``wait(timeout_s)`` → True once everything was served,
-``stats()``, ``stop()``; a context manager.
+``stats()``, ``control(request)`` (``{"cmd": "clock"}`` → the recorded polarizer clock
+mappings re-based, ``{"cmd": "status"}`` → ``stats()``), ``stop()``; a context manager.
 """
 
 from __future__ import annotations
@@ -70,6 +79,7 @@ class ReplayClock:
         self._start_delay_ns = round(start_delay_s * 1e9)
         self.base_ns = 0
         self.shift_ns = 0
+        self.stamp_shift_ns: int | None = None  # frozen at the capture's clock request
         self._lock = threading.Lock()
 
     def start(self) -> None:
@@ -78,6 +88,20 @@ class ReplayClock:
     def wall_ns(self, t_rec_ns: int) -> int:
         with self._lock:
             return self.base_ns + round((t_rec_ns - self.t_first_ns) / self.speed) + self.shift_ns
+
+    def freeze_stamps(self) -> int:
+        """From now on stamps keep the shift as it is now (module docstring); returns it."""
+        with self._lock:
+            if self.stamp_shift_ns is None:
+                self.stamp_shift_ns = self.shift_ns
+            return self.stamp_shift_ns
+
+    def stamp_ns(self, t_rec_ns: int) -> int:
+        """The stamp a thing recorded at ``t_rec_ns`` carries: its wall time until the stamps
+        are frozen, then on the frozen timeline."""
+        with self._lock:
+            shift = self.shift_ns if self.stamp_shift_ns is None else self.stamp_shift_ns
+            return self.base_ns + round((t_rec_ns - self.t_first_ns) / self.speed) + shift
 
     def align(self, t_rec_ns: int, now_ns: int, *, late_only: bool = False,
               tolerance_ns: int = _LATE_TOLERANCE_NS) -> None:
@@ -267,7 +291,9 @@ class Replay:
             if self.pty is not None:
                 self.pty.stop()
             raise
-        self.frame_server = FrameServer(sock=srv)
+        # A recording is served whole: a client that lags gets its frames late, not fewer.
+        self.frame_server = FrameServer(sock=srv, backlog=len(self.frames) + 1)
+        self.recorded_clock = list(s.manifest.get("polarizer_clock") or [])
         self._udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._udp.bind(("127.0.0.1", 0))
         self._stop = threading.Event()
@@ -301,8 +327,8 @@ class Replay:
                 continue
             if not self.clock.wait_until(t_ns, self._stop):
                 return
-            wall = self.clock.wall_ns(t_ns)
-            self.frame_server.publish(Frame(img, wall, seq, {"recorded_t_ns": t_ns}))
+            stamp = self.clock.stamp_ns(t_ns)
+            self.frame_server.publish(Frame(img, stamp, seq, {"recorded_t_ns": t_ns}))
             self.sent["camera_frames"] += 1
 
     def _lidar_loop(self) -> None:
@@ -337,6 +363,24 @@ class Replay:
                 "polarizer_exchanges_recorded": len(dev.exchanges) if dev else 0,
                 "polarizer_departures": dev.departed if dev else 0,
                 "timeline_shift_ms": self.clock.shift_ns / 1e6}
+
+    def control(self, request: dict[str, Any]) -> dict[str, Any]:
+        """One request (module docstring); ``{"ok": False, "error"}`` for one not known."""
+        cmd = request.get("cmd") if isinstance(request, dict) else None
+        if cmd == "clock":
+            self.clock.freeze_stamps()
+            rebased = []
+            for c in self.recorded_clock:
+                try:
+                    at_ns = int(c["offset_ns"]) + int(c["ref_ms"]) * 1_000_000
+                    rebased.append({**c, "offset_ns": int(c["offset_ns"])
+                                    + self.clock.stamp_ns(at_ns) - at_ns})
+                except (KeyError, TypeError, ValueError):
+                    log.warning("replay: polarizer_clock entry %r left out", c)
+            return {"ok": True, "polarizer_clock": rebased}
+        if cmd == "status":
+            return {"ok": True, **self.stats()}
+        return {"ok": False, "error": f"unknown request {request!r}; cmd is clock or status"}
 
     def stop(self) -> None:
         self._stop.set()
