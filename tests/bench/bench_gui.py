@@ -1,10 +1,11 @@
-"""Figures of the desktop app: the 3D view on this machine's software renderer, and the GUI
-thread's event-loop latency with the live sim bench and the 3D view turning.
+"""Figures of the desktop app: the 3D view on this machine (no GPU), and the GUI thread's
+event-loop latency with the live sim bench and the 3D view turning.
 
-Each runs in a child interpreter on a private Xvfb (xcb + Mesa llvmpipe; ``tests.gui.gl_probe``),
-allowed every core as the app would be (llvmpipe rasterises on threads). The cloud is 1.3 M
-points, about a 25-frame session's raw accumulated cloud; while the view turns it draws a
-decimated 60 k of them and the whole cloud once still.
+Each runs in a child interpreter on a private Xvfb (xcb; ``tests.gui.gl_probe``), allowed every
+core as the app would be. The cloud is 1.3 M points, about a 25-frame session's raw accumulated
+cloud; while the view turns it draws a uniform sample of 60 k of them on the GUI thread, and
+once still its worker renders all of them and the GUI thread only shows the image. The machine
+is shared: each figure is an upper bound under the load of the moment.
 """
 
 from __future__ import annotations
@@ -21,7 +22,11 @@ from tests.gui.xvfb import REPO, gl_env, xvfb, xvfb_path
 CLOUD_POINTS = 1_300_000
 ORBIT_S = 8.0
 LIVE_S = 60.0
-ON = "Xvfb + llvmpipe, 800×600, all cores"
+
+
+def _on() -> str:
+    """What a figure ran on, with the 1-minute load average when it was taken."""
+    return f"Xvfb, 800×600, all cores, load {os.getloadavg()[0]:.1f}"
 
 
 def _unpin() -> None:
@@ -54,23 +59,29 @@ def cases() -> list[Case]:
         return []
     return [
         Case("gui 3D view turning, 1.3 M-point cloud, fps",
-             lambda: Measurement(_orbit()["fps"], "fps", ON)),
+             lambda: Measurement(_orbit()["fps"], "fps", _on())),
         Case("gui 3D view turning, points drawn",
-             lambda: Measurement(_orbit()["drawn_moving"], "points", ON)),
+             lambda: Measurement(_orbit()["drawn_moving"], "points", _on())),
         Case("gui 3D view still, points drawn",
-             lambda: Measurement(_orbit()["drawn_still"], "points", ON)),
+             lambda: Measurement(_orbit()["drawn_still"], "points", _on())),
         Case("gui 3D view still, one paint of the still cloud",
-             lambda: Measurement(_orbit()["still_paint_ms"], "ms", ON)),
+             lambda: Measurement(_orbit()["still_paint_ms"], "ms", _on())),
+        Case("gui 3D view still, whole-cloud render on the worker",
+             lambda: Measurement(_orbit()["still_render_ms"], "ms", _on())),
         Case("gui 3D view turning, longest paint",
-             lambda: Measurement(_orbit()["max_paint_ms"], "ms", ON)),
+             lambda: Measurement(_orbit()["max_paint_ms"], "ms", _on())),
+        Case("gui 3D view set_cloud of 1.3 M points, GUI thread",
+             lambda: Measurement(_orbit()["set_cloud_ms"], "ms", _on())),
+        Case("gui 3D view set_cloud to turn, turning, still: longest event-loop stall",
+             lambda: Measurement(_orbit()["max_loop_latency_ms"], "ms", _on())),
         Case(f"gui live bench {LIVE_S:g} s + 3D turning, longest event-loop stall",
-             lambda: Measurement(_live()["loop_latency_max_ms"], "ms", ON)),
+             lambda: Measurement(_live()["loop_latency_max_ms"], "ms", _on())),
         Case(f"gui live bench {LIVE_S:g} s + 3D turning, event-loop stall p99",
-             lambda: Measurement(_live()["loop_latency_p99_ms"], "ms", ON)),
+             lambda: Measurement(_live()["loop_latency_p99_ms"], "ms", _on())),
         Case(f"gui live bench {LIVE_S:g} s, camera frames dropped by the capture",
-             lambda: Measurement(_live()["camera_dropped"], "frames", ON)),
+             lambda: Measurement(_live()["camera_dropped"], "frames", _on())),
         Case(f"gui live bench {LIVE_S:g} s, camera frames captured",
-             lambda: Measurement(_live()["camera_frames"], "frames", ON)),
+             lambda: Measurement(_live()["camera_frames"], "frames", _on())),
         Case(f"gui live bench {LIVE_S:g} s + 3D turning, LiDAR packets lost",
-             lambda: Measurement(_live()["lidar_lost"], "packets", ON)),
+             lambda: Measurement(_live()["lidar_lost"], "packets", _on())),
     ]

@@ -12,6 +12,7 @@ thread's event-loop latency, camera frames dropped by the capture, LiDAR packets
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -49,7 +50,7 @@ def screens(out: Path, sessions_dir: Path | None = None) -> dict[str, object]:
         view = page.lidar.cloud
         result["cloud_view"] = type(view).__name__
         if isinstance(view, CloudView):
-            fb = shots.to_array(view.gl.grabFramebuffer())
+            fb = shots.to_array(view.grab().toImage())
             result["cloud_nonblack"] = float((fb.max(axis=2) > 30).mean())
             result["cloud_points"] = view.drawn_points
         pixels = shots.save(g.window, out / "devices_gl.png")
@@ -142,7 +143,7 @@ def live(seconds: float) -> dict[str, object]:
 
 
 def orbit(n_points: int, seconds: float) -> dict[str, object]:
-    from app.gui.views import CloudView, colours_by
+    from app.gui.views import CloudView
 
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
     view = CloudView()
@@ -150,31 +151,45 @@ def orbit(n_points: int, seconds: float) -> dict[str, object]:
     view.show()
     rng = np.random.default_rng(0)
     xyz = (rng.normal(size=(n_points, 3)) * [4.0, 3.0, 1.0] + [0.0, 6.0, 0.0]).astype(np.float32)
-    view.set_cloud(xyz, colours_by(xyz[:, 2]))
+    latency = LoopLatency()  # from the cloud's arrival on: set_cloud is GUI-thread work too
+    t_set = time.perf_counter()
+    view.set_cloud(xyz, values=xyz[:, 2])  # coloured and sampled on the view's worker
+    set_cloud_s = time.perf_counter() - t_set
+    while view.points_in("cloud") < n_points and time.perf_counter() - t_set < 30:
+        _pump(app, 0.02)
+    ready_s = time.perf_counter() - t_set
     _pump(app, 0.5)
-    latency = LoopLatency()
     frames = 0
     paints: list[float] = []
     drawn_moving = []
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         view.orbit(2.0, 0.0)
-        p0 = time.perf_counter()
-        view.gl.repaint()
-        paints.append(time.perf_counter() - p0)
+        view.repaint()  # synchronous: the frame's whole render and blit
+        paints.append(view.last_paint_s)
         drawn_moving.append(view.drawn_points)
         app.processEvents()
         frames += 1
     fps = frames / (time.perf_counter() - t0)
+    t_still = time.perf_counter()  # still: the worker renders the whole cloud, the GUI shows it
+    while time.perf_counter() - t_still < 30 and (view.is_moving() or
+                                                  view.drawn_points < min(n_points,
+                                                                          view.max_points_still)):
+        _pump(app, 0.05)
+    still_wait_s = time.perf_counter() - t_still
+    view.repaint()
     latency.timer.stop()
-    _pump(app, 0.6)  # still: the whole cloud comes back
-    p0 = time.perf_counter()
-    view.gl.repaint()
-    still_paint_s = time.perf_counter() - p0
+    shot = shots.save(view, Path(os.environ.get("GL_PROBE_SHOT", "/dev/null/x.png"))) \
+        if os.environ.get("GL_PROBE_SHOT") else shots.to_array(view.grab().toImage())
     return {"fps": fps, "points": n_points, "drawn_moving": int(np.median(drawn_moving)),
             "drawn_still": view.drawn_points, "max_paint_ms": 1000 * max(paints),
-            "still_paint_ms": 1000 * still_paint_s,
+            "median_paint_ms": 1000 * float(np.median(paints)),
+            "still_paint_ms": 1000 * view.last_paint_s,
+            "still_render_ms": 1000 * view.last_still_s,
+            "still_after_ms": 1000 * still_wait_s, "set_cloud_ms": 1000 * set_cloud_s,
+            "cloud_ready_ms": 1000 * ready_s,
             "max_loop_latency_ms": latency.worst_ms(),
+            "nonblack": float((shot.max(axis=2) > 30).mean()),
             "platform": app.platformName()}
 
 
