@@ -20,11 +20,12 @@ from PySide6 import QtCore, QtWidgets
 from app.gui import calib_model as cm
 from app.gui import sessions
 from app.gui.jobs import Job, JobDone
-from app.gui.views import CloudView, ImagePanel, colours_by, make_cloud_view
+from app.gui.views import CloudView, ImagePanel, make_cloud_view
 from app.gui.window import MainWindow
 from fusion.camera import Camera
 
 LOAD, SOLVE, SAVE = "calibration load", "calibration solve", "calibration save"
+CORNER_RGBA = np.array([1.0, 0.1, 0.1, 1.0], np.float32)  # the board's corners in the cloud
 POSE_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf")
 
 
@@ -480,14 +481,11 @@ class CalibrationPage(QtWidgets.QWidget):
         return np.asarray(self.solved.run.run.calibration.project(view.found.pairs.xyz_m))
 
     def _show_cloud(self, view: cm.PoseView) -> None:
-        import pyqtgraph.opengl as gl
-
         assert isinstance(self.cloud, CloudView)
-        self.cloud.set_cloud(view.cloud.xyz_m, colours_by(view.cloud.intensity, cmap="viridis"))
-        self.cloud.clear_items()
-        if isinstance(view.found, cm.PosePairs):
-            self.cloud.add_item(gl.GLScatterPlotItem(pos=view.found.pairs.xyz_m.astype(
-                np.float32), color=(1.0, 0.1, 0.1, 1.0), size=8.0, pxMode=True))
+        self.cloud.set_cloud(view.cloud.xyz_m, values=view.cloud.intensity, cmap="viridis")
+        corners = (view.found.pairs.xyz_m if isinstance(view.found, cm.PosePairs)
+                   else np.zeros((0, 3)))
+        self.cloud.set_points("corners", corners, np.tile(CORNER_RGBA, (len(corners), 1)))
 
     # ------------------------------------------------------------------ saving
     @QtCore.Slot()

@@ -169,27 +169,30 @@ class FusionPage(QtWidgets.QWidget):
                                     fill=self.layers["fill"].isChecked())
         self.drawn_points = len(xyz)
         if isinstance(self.cloud, CloudView):
-            self._draw_gl(scene, xyz, rgba)
+            self._draw_layers(scene, xyz, rgba)
 
-    def _draw_gl(self, scene: fv.FusedScene, xyz: np.ndarray, rgba: np.ndarray) -> None:
-        import pyqtgraph.opengl as gl
-
+    def _draw_layers(self, scene: fv.FusedScene, xyz: np.ndarray, rgba: np.ndarray) -> None:
         assert isinstance(self.cloud, CloudView)
-        self.cloud.set_cloud(xyz, rgba)
-        self.cloud.clear_items()
-        if self.layers["glass"].isChecked() and len(scene.glass_corners_m):
-            loop = np.vstack([scene.glass_corners_m, scene.glass_corners_m[:1]])
-            self.cloud.add_item(gl.GLLinePlotItem(pos=loop, color=GLASS_RGBA, width=3,
-                                                  mode="line_strip"))
+        view = self.cloud
+        view.set_cloud(xyz, rgba)
+        shown = set(view.layer_names())
+        if len(scene.glass_corners_m) >= 3:
+            view.set_polygon("glass", scene.glass_corners_m, colour=GLASS_RGBA, fill_alpha=0.2)
+            view.show_layer("glass", self.layers["glass"].isChecked())
+        elif "glass" in shown:
+            view.remove_layer("glass")
         t = scene.target
-        if self.layers["target"].isChecked() and t is not None:
-            self.cloud.add_item(gl.GLLinePlotItem(
-                pos=fv.box_segments(np.asarray(t["center_lidar"]), np.asarray(t["size_m"])),
-                color=TARGET_RGBA, width=2, mode="lines"))
-            top = np.asarray(t["center_lidar"], float)
-            top[2] += float(t["size_m"][2]) / 2 + 0.1  # the label just above the box
-            self.cloud.add_item(gl.GLTextItem(pos=top, text=fv.target_label(t),
-                                              color=(255, 80, 80, 255)))
+        if t is not None:
+            centre, size = np.asarray(t["center_lidar"], float), np.asarray(t["size_m"], float)
+            view.set_lines("target", fv.box_segments(centre, size), colour=TARGET_RGBA)
+            top = centre + np.array([0.0, 0.0, size[2] / 2 + 0.1])  # the label above the box
+            view.set_label("target_range", top, fv.target_label(t), colour=TARGET_RGBA)
+            for name in ("target", "target_range"):
+                view.show_layer(name, self.layers["target"].isChecked())
+        else:
+            for name in ("target", "target_range"):
+                if name in shown:
+                    view.remove_layer(name)
 
     def report_path(self) -> Path | None:
         return None if self.summary is None else Path(self.summary["out"]) / "report.html"

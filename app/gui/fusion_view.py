@@ -118,14 +118,14 @@ def layer_points(scene: FusedScene, *, channel: str, lidar: bool = True, fill: b
 
 
 def box_segments(center_m: np.ndarray, size_m: np.ndarray) -> np.ndarray:
-    """(24, 3) end points of the 12 edges of an axis-aligned box (LiDAR frame), in pairs, as
-    ``GLLinePlotItem(mode="lines")`` draws them."""
+    """(12, 2, 3) the edges of an axis-aligned box (LiDAR frame), as ``CloudView.set_lines``
+    takes them."""
     c = np.asarray(center_m, np.float64).reshape(3)
     half = np.asarray(size_m, np.float64).reshape(3) / 2
     corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * half + c
     edges = [(i, j) for i in range(8) for j in range(i + 1, 8)
              if bin(i ^ j).count("1") == 1]  # corners that differ along one axis
-    return np.array([corners[k] for e in edges for k in e])
+    return np.array([[corners[i], corners[j]] for i, j in edges])
 
 
 def target_label(target: dict[str, Any] | None) -> str:

@@ -66,6 +66,7 @@ def test_calibrate_from_boards_drop_pick_and_save(page, qtbot, boards, tmp_path,
     uv0 = page.poses[page.pose_list.currentRow()].found.pairs.uv_px
     assert np.allclose(shown, uv0 + 0.5)
     assert len(page.pano_corners.getData()[0]) == len(uv0)
+    assert page.cloud.points_in("corners") == len(uv0)  # and on the cloud
 
     # the page's solve is the command's: same pairs, same functions, same matrix
     cli_out = tmp_path / "cli.json"

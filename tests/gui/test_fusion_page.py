@@ -19,11 +19,11 @@ from tests.renders import rendered
 
 def test_box_segments_are_the_twelve_edges_of_the_box():
     seg = fv.box_segments(np.array([1.0, 5.0, -0.5]), np.array([0.7, 1.0, 0.5]))
-    assert seg.shape == (24, 3)
-    lengths = np.sort(np.linalg.norm(seg[1::2] - seg[0::2], axis=1))
+    assert seg.shape == (12, 2, 3)
+    lengths = np.sort(np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1))
     assert np.allclose(lengths, np.repeat([0.5, 0.7, 1.0], 4))
-    assert np.allclose(seg.min(axis=0), [0.65, 4.5, -0.75])
-    assert np.allclose(seg.max(axis=0), [1.35, 5.5, -0.25])
+    assert np.allclose(seg.reshape(-1, 3).min(axis=0), [0.65, 4.5, -0.75])
+    assert np.allclose(seg.reshape(-1, 3).max(axis=0), [1.35, 5.5, -0.25])
 
 
 @pytest.mark.slow
@@ -48,11 +48,11 @@ def test_fuse_and_read_the_range_off_the_widget(gui, qtbot, tmp_path, screenshot
     assert page.report_path() is not None and page.report_path().is_file()
 
     qtbot.waitUntil(lambda: page.scene is not None, timeout=60_000)
-    _check_layers(page, session)
+    _check_layers(page, session, qtbot)
     shots.save(gui.window, screenshots / "fusion.png")
 
 
-def _check_layers(page, session):
+def _check_layers(page, session, qtbot):
     from drivers.cloudio import read_cloud
 
     scene = page.scene
@@ -66,6 +66,13 @@ def _check_layers(page, session):
     page.layers["fill"].setChecked(True)
     assert page.drawn_points == n_fill
     page.layers["lidar"].setChecked(True)
+    view = page.cloud
+    qtbot.waitUntil(lambda: view.points_in("cloud") == len(ply), timeout=10_000)
+    for name, layers in (("glass", ("glass",)), ("target", ("target", "target_range"))):
+        assert all(view.is_shown(n) for n in layers)
+        page.layers[name].setChecked(False)
+        assert not any(view.is_shown(n) for n in layers)
+        page.layers[name].setChecked(True)
     for channel in fv.CHANNELS:
         page.channel.setCurrentText(channel)
         assert page.drawn_points == len(ply)
