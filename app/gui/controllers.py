@@ -188,7 +188,43 @@ class DeviceController:
         raise NotImplementedError
 
 
-class CameraController(DeviceController):
+class StreamController(DeviceController):
+    """A device read as a stream of items (camera frames, LiDAR frames) from a source with
+    ``read(timeout_s)`` and ``close()``: one read loop for both."""
+
+    def __init__(self, endpoint: str, *, emit: Emit, retry_s: float = 1.0) -> None:
+        super().__init__(endpoint, emit=emit, retry_s=retry_s)
+        self._src: Any = None
+
+    def execute(self) -> None:
+        """Read until stopped: each item to ``_take``, a quiet spell to ``_report`` (the light
+        says how long since the last item); a recording played to its end is reported and
+        the thread waits for the stop, keeping the last item on screen."""
+        while not self.should_stop():
+            try:
+                item = self._src.read(STATE_PERIOD_S)
+            except DeviceTimeout:
+                self._report(time.monotonic())
+                continue
+            except EndOfStream:
+                self._lost(f"{self.endpoint}: end of recording")
+                self._stop.wait()
+                return
+            self._take(item)
+
+    def shutdown(self) -> None:
+        src, self._src = self._src, None
+        if src is not None:
+            src.close()
+
+    def _take(self, item: Any) -> None:
+        raise NotImplementedError
+
+    def _report(self, now: float) -> None:
+        raise NotImplementedError
+
+
+class CameraController(StreamController):
     """Reads every frame (the display may skip some; the capture must not), reports the
     source's own counters (sequence gaps and queue drops are dropped frames), averages the last
     ``average`` frames and stretches the mean."""
@@ -202,7 +238,6 @@ class CameraController(DeviceController):
         self.stretch = dict(stretch or {})
         self.frames = 0
         self.dropped = 0
-        self._src: Any = None
         self._times: collections.deque[int] = collections.deque(maxlen=26)
         self._recent = RecentCount()
         self._last_rx = time.monotonic()
@@ -218,15 +253,6 @@ class CameraController(DeviceController):
         self._times.clear()
         self._last_rx = time.monotonic()
         log.info("camera %s connected", self.endpoint)
-
-    def execute(self) -> None:
-        while not self.should_stop():
-            try:
-                frame = self._src.read(STATE_PERIOD_S)
-            except DeviceTimeout:
-                self._report(time.monotonic())
-                continue
-            self._take(frame)
 
     def _take(self, frame: Frame) -> None:
         now = time.monotonic()
@@ -250,12 +276,10 @@ class CameraController(DeviceController):
 
     def shutdown(self) -> None:
         self._dropped_before = self.dropped
-        if self._src is not None:
-            self._src.close()
-            self._src = None
+        super().shutdown()
 
 
-class LidarController(DeviceController):
+class LidarController(StreamController):
     """Listens on the LiDAR's UDP port (or replays a pcap at its pace) through
     ``drivers.ml30s.open_source`` and hands on each frame with the packet accounting."""
 
@@ -266,7 +290,6 @@ class LidarController(DeviceController):
         super().__init__(source, emit=emit, retry_s=retry_s)
         self.cal = load_calibration(cal) if isinstance(cal, str) else cal
         self.frames = 0
-        self._src: Any = None
         self._recent = RecentCount()
         self._last_state = 0.0
         # (time, packets received) over the last RATE_WINDOW_S: packets come in bursts of a
@@ -281,19 +304,6 @@ class LidarController(DeviceController):
         self._last_rx = time.monotonic()
         self._counts.clear()
         log.info("lidar %s listening", self.endpoint)
-
-    def execute(self) -> None:
-        while not self.should_stop():
-            try:
-                frame = self._src.read(STATE_PERIOD_S)
-            except DeviceTimeout:
-                self._report(time.monotonic())
-                continue
-            except EndOfStream:  # a recording played to its end: say so, keep the last frame
-                self._lost(f"{self.endpoint}: end of recording")
-                self._stop.wait()
-                return
-            self._take(frame)
 
     def _take(self, frame: LidarFrame) -> None:
         self.frames += 1
@@ -322,11 +332,6 @@ class LidarController(DeviceController):
         self.emit(health.lidar_state(url=self.endpoint, packets_per_s=pps, counters=c,
                                      lost_recent=self._recent.update(now, lost),
                                      since_last_s=now - self._last_rx))
-
-    def shutdown(self) -> None:
-        if self._src is not None:
-            self._src.close()
-            self._src = None
 
 
 class PolarizerController(DeviceController):
