@@ -70,19 +70,31 @@ def polarizer_state(*, port: str, deg: float | None, moving: bool, homed: bool,
     return DeviceState("polarizer", Health.GREEN, summary, f"{port}: homed, no fault", values)
 
 
+def _stream_rule(device: str, url: str, summary: str, values: dict[str, Any], *,
+                 since_last_s: float, unit: str, lost_recent: int, lost: str
+                 ) -> DeviceState | None:
+    """The rule a stream's light shares (camera frames, LiDAR packets): red when no ``unit``
+    came for ``STALE_S``, amber with ``lost`` when any was lost in the last ``WINDOW_S``, None
+    when neither (the device's own checks follow)."""
+    if since_last_s > STALE_S:
+        return DeviceState(device, Health.RED, summary,
+                           f"{url}: no {unit} for {since_last_s:.1f} s", values)
+    if lost_recent:
+        return DeviceState(device, Health.AMBER, summary, f"{url}: {lost}", values)
+    return None
+
+
 def camera_state(*, url: str, fps: float, dropped_recent: int, dropped_total: int,
                  frames: int, since_last_s: float,
                  nominal_fps: float = CAMERA_NOMINAL_FPS) -> DeviceState:
     """The camera's light from its frame counters (``dropped_*``: gaps in the sequence)."""
     summary = f"{fps:4.1f} fps, {dropped_total} dropped"
     values = {"url": url, "fps": fps, "dropped": dropped_total, "frames": frames}
-    if since_last_s > STALE_S:
-        return DeviceState("camera", Health.RED, summary,
-                           f"{url}: no frame for {since_last_s:.1f} s", values)
-    if dropped_recent:
-        return DeviceState("camera", Health.AMBER, summary,
-                           f"{url}: {dropped_recent} frames dropped in the last "
-                           f"{WINDOW_S:g} s", values)
+    bad = _stream_rule("camera", url, summary, values, since_last_s=since_last_s, unit="frame",
+                       lost_recent=dropped_recent,
+                       lost=f"{dropped_recent} frames dropped in the last {WINDOW_S:g} s")
+    if bad is not None:
+        return bad
     if fps < MIN_RATE_SHARE * nominal_fps:
         return DeviceState("camera", Health.AMBER, summary,
                            f"{url}: {fps:.1f} fps, below {nominal_fps:g}", values)
@@ -102,15 +114,13 @@ def lidar_state(*, url: str, packets_per_s: float, lost_recent: int, counters: d
     summary = f"{packets_per_s:5.0f} pkt/s, {lost_total} lost, {frames} frames"
     values = {"url": url, "packets_per_s": packets_per_s, "frames": frames, **pk,
               "frames_lost": counters.get("frames_lost", 0)}
-    if since_last_s > STALE_S:
-        return DeviceState("lidar", Health.RED, summary,
-                           f"{url}: no packet for {since_last_s:.1f} s", values)
-    if lost_recent:
-        return DeviceState("lidar", Health.AMBER, summary,
-                           f"{url}: {lost_recent} packets lost in the last {WINDOW_S:g} s "
-                           f"(missing {pk.get('missing', 0)}, malformed "
-                           f"{pk.get('malformed', 0)}, duplicated {pk.get('duplicated', 0)}, "
-                           f"out of order {pk.get('out_of_order', 0)})", values)
+    bad = _stream_rule("lidar", url, summary, values, since_last_s=since_last_s, unit="packet",
+                       lost_recent=lost_recent,
+                       lost=f"{lost_recent} packets lost in the last {WINDOW_S:g} s (missing "
+                       f"{pk.get('missing', 0)}, malformed {pk.get('malformed', 0)}, duplicated "
+                       f"{pk.get('duplicated', 0)}, out of order {pk.get('out_of_order', 0)})")
+    if bad is not None:
+        return bad
     rcvbuf = int(counters.get("rcvbuf_bytes", MIN_RCVBUF_BYTES))
     if rcvbuf < MIN_RCVBUF_BYTES:
         return DeviceState("lidar", Health.AMBER, summary,
