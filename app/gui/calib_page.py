@@ -20,7 +20,7 @@ from PySide6 import QtCore, QtWidgets
 from app.gui import calib_model as cm
 from app.gui import sessions
 from app.gui.jobs import Job, JobDone
-from app.gui.views import CloudView, ImagePanel, make_cloud_view
+from app.gui.views import CloudView, ImagePanel
 from app.gui.window import MainWindow
 from fusion.camera import Camera
 
@@ -164,7 +164,7 @@ class CalibrationPage(QtWidgets.QWidget):
         self.pano = ImagePanel(cmap="viridis")
         self.pano.setObjectName("calib_panorama")
         self.pano_corners = _marks(self.pano, symbol="o", colour="#ff2020", size=4)
-        self.cloud = make_cloud_view()
+        self.cloud = CloudView()  # software-rendered: draws on every platform, offscreen too
         self.bars = ResidualBars()
         self._arrange(browse)
         self.load_btn.clicked.connect(self.load)

@@ -16,7 +16,7 @@ from PySide6 import QtCore, QtGui, QtWidgets
 
 from app.gui import fusion_view as fv
 from app.gui.jobs import Job, JobDone
-from app.gui.views import CloudView, ImagePanel, make_cloud_view
+from app.gui.views import CloudView, ImagePanel
 from app.gui.window import MainWindow
 
 JOB, LAYERS = "fuse", "fusion layers"
@@ -80,7 +80,7 @@ class FusionPage(QtWidgets.QWidget):
             box.setChecked(True)
             box.toggled.connect(self.redraw)
         self.channel.currentTextChanged.connect(self.redraw)
-        self.cloud = make_cloud_view()
+        self.cloud = CloudView()  # software-rendered: draws on every platform, offscreen too
         self.overlay = ImagePanel()
         self.overlay.setObjectName("fusion_overlay")
         self.drawn_points = 0
@@ -181,18 +181,21 @@ class FusionPage(QtWidgets.QWidget):
             view.show_layer("glass", self.layers["glass"].isChecked())
         elif "glass" in shown:
             view.remove_layer("glass")
-        t = scene.target
-        if t is not None:
-            centre, size = np.asarray(t["center_lidar"], float), np.asarray(t["size_m"], float)
-            view.set_lines("target", fv.box_segments(centre, size), colour=TARGET_RGBA)
-            top = centre + np.array([0.0, 0.0, size[2] / 2 + 0.1])  # the label above the box
-            view.set_label("target_range", top, fv.target_label(t), colour=TARGET_RGBA)
-            for name in ("target", "target_range"):
+        centre, size = fv.target_box(scene.target)
+        drawn = []
+        if centre is not None:
+            if size is not None:
+                view.set_lines("target", fv.box_segments(centre, size), colour=TARGET_RGBA)
+                drawn.append("target")
+            top = centre + np.array([0.0, 0.0, (0.0 if size is None else size[2] / 2) + 0.1])
+            view.set_label("target_range", top, fv.target_label(scene.target),
+                           colour=TARGET_RGBA)  # just above the box
+            drawn.append("target_range")
+        for name in ("target", "target_range"):
+            if name in drawn:
                 view.show_layer(name, self.layers["target"].isChecked())
-        else:
-            for name in ("target", "target_range"):
-                if name in shown:
-                    view.remove_layer(name)
+            elif name in shown:
+                view.remove_layer(name)
 
     def report_path(self) -> Path | None:
         return None if self.summary is None else Path(self.summary["out"]) / "report.html"

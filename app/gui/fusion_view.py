@@ -128,6 +128,20 @@ def box_segments(center_m: np.ndarray, size_m: np.ndarray) -> np.ndarray:
     return np.array([[corners[i], corners[j]] for i, j in edges])
 
 
+def target_box(target: dict[str, Any] | None) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(centre (3,), size (3,)) metres of ``target.json``'s target, each None where the file
+    has none or part of it is null (a target seen only in part has no full extent)."""
+
+    def vec(key: str) -> np.ndarray | None:
+        raw = None if target is None else target.get(key)
+        if raw is None or len(raw) != 3 or any(v is None for v in raw):
+            return None
+        v = np.asarray(raw, np.float64)
+        return v if np.isfinite(v).all() else None
+
+    return vec("center_lidar"), vec("size_m")
+
+
 def target_label(target: dict[str, Any] | None) -> str:
     """The target's range as the box's label: ``5.031 ± 0.012 m``, or its bounds."""
     if target is None:

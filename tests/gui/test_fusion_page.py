@@ -68,7 +68,11 @@ def _check_layers(page, session, qtbot):
     page.layers["lidar"].setChecked(True)
     view = page.cloud
     qtbot.waitUntil(lambda: view.points_in("cloud") == len(ply), timeout=10_000)
-    for name, layers in (("glass", ("glass",)), ("target", ("target", "target_range"))):
+    # the box only where target.json gives the whole extent; the range label always
+    boxed = fv.target_box(scene.target)[1] is not None
+    assert ("target" in view.layer_names()) == boxed and "target_range" in view.layer_names()
+    for name, layers in (("glass", ("glass",)),
+                         ("target", ("target", "target_range") if boxed else ("target_range",))):
         assert all(view.is_shown(n) for n in layers)
         page.layers[name].setChecked(False)
         assert not any(view.is_shown(n) for n in layers)
@@ -89,3 +93,9 @@ def _check_layers(page, session, qtbot):
     assert (scene.overlay_uv_px >= -0.5).all()
     assert (scene.overlay_uv_px[:, 0] < w).all() and (scene.overlay_uv_px[:, 1] < h).all()
     assert page.overlay.shown == 1
+
+
+def test_target_box_without_a_full_extent():
+    assert fv.target_box(None) == (None, None)
+    centre, size = fv.target_box({"center_lidar": [0.0, 5.0, -0.7], "size_m": [0.7, 1.0, None]})
+    assert np.allclose(centre, [0.0, 5.0, -0.7]) and size is None
