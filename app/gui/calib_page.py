@@ -61,7 +61,9 @@ class ResidualBars(pg.PlotWidget):
         self.setMinimumHeight(170)
         self.showGrid(y=True, alpha=0.3)
         self.setLabel("left", "error", units="px")
-        self.setLabel("bottom", "pair, grouped by pose")
+        self.setLabel("bottom", "pair, grouped by pose (one colour per pose)")
+        self.setTitle("bars: error on the fit · ×: held out (its pose left out of the fit) · "
+                      "dashed: τ", size="9pt")
         self.setMenuEnabled(False)
         self.bars: pg.BarGraphItem | None = None
         self.held = pg.ScatterPlotItem(symbol="x", size=7, pen=pg.mkPen("#d62728"))
@@ -196,6 +198,8 @@ class CalibrationPage(QtWidgets.QWidget):
         views.addWidget(self.pano, 1, 0, 1, 2)
         views.setRowStretch(0, 3)
         views.setRowStretch(1, 1)
+        views.setColumnStretch(0, 3)
+        views.setColumnStretch(1, 2)
         middle = QtWidgets.QHBoxLayout()
         middle.addLayout(left, 1)
         middle.addLayout(views, 4)
@@ -290,11 +294,11 @@ class CalibrationPage(QtWidgets.QWidget):
             item.setText(f"{name}: no board in the {view.found.sensor} ({view.found.why})")
             item.setFlags(item.flags() & ~QtCore.Qt.ItemFlag.ItemIsUserCheckable)
             return
-        text = f"{name}: {len(view.found.pairs)} pairs"
+        text = f"{name} · {len(view.found.pairs)} pairs"
         if self.solved is not None and i in self.solved.pose_index:
             e = cm.per_pose_errors(self.solved)[self.solved.pose_index.index(i)]
-            text += (f", fit {e['fit_e_avg_px']:.2f} px, held out "
-                     f"{e['heldout_e_avg_px']:.2f} px (max {e['heldout_e_max_px']:.2f})")
+            text += (f" · fit {e['fit_e_avg_px']:.2f} · held out {e['heldout_e_avg_px']:.2f} px "
+                     f"(max {e['heldout_e_max_px']:.2f})")
         elif i in self.selection.dropped_poses:
             text += ", left out"
         item.setText(text)

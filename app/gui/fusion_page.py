@@ -144,7 +144,7 @@ class FusionPage(QtWidgets.QWidget):
             return
         self.summary = ev.result
         self.target.setText(describe(ev.result.get("target")))
-        self.details.setPlainText("\n".join(f"{k}: {v}" for k, v in ev.result.items()))
+        self.details.setPlainText(fv.summary_text(ev.result))
         self.report_btn.setEnabled(True)
         out, session = Path(ev.result["out"]), Path(ev.result["session"])
         Job(LAYERS, fv.load_layers, out, session, self._calib,

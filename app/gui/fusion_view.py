@@ -128,6 +128,24 @@ def box_segments(center_m: np.ndarray, size_m: np.ndarray) -> np.ndarray:
     return np.array([[corners[i], corners[j]] for i, j in edges])
 
 
+def summary_text(summary: dict[str, Any]) -> str:
+    """``fuse_session``'s summary in lines an operator reads: the pane, the target, the times,
+    where the files went."""
+    g = summary.get("glass") or {}
+    t = summary.get("target")
+    lines = [f"glass: {g.get('pane_points', 0)} points on the pane, plane rms "
+             f"{1000 * float(g.get('rms_m') or 0):.1f} mm, {g.get('blind_slots', 0)} slots blind "
+             "behind it" if g else "glass: none found"]
+    if t is not None:
+        near, far = t.get("range_interval_m") or (None, None)
+        lines.append(f"target: {target_label(t)} ({t.get('case')}), interval "
+                     f"{near}–{far} m, centre {t.get('center_lidar')} m (LiDAR frame)")
+    times = summary.get("timings_s") or {}
+    lines.append("times: " + ", ".join(f"{k} {v:.1f} s" for k, v in times.items()))
+    lines.append(f"written to {summary.get('out')}")
+    return "\n".join(lines)
+
+
 def target_box(target: dict[str, Any] | None) -> tuple[np.ndarray | None, np.ndarray | None]:
     """(centre (3,), size (3,)) metres of ``target.json``'s target, each None where the file
     has none or part of it is null (a target seen only in part has no full extent)."""

@@ -80,7 +80,10 @@ def test_calibrate_from_boards_drop_pick_and_save(page, qtbot, boards, tmp_path,
     assert rotation_angle_deg(cal.R, true.R) < 0.5
     assert np.linalg.norm(np.ravel(cal.t) - np.ravel(true.t)) < 0.03  # metres
     n_all = len(page.solved.refs)
-    shots.save(page.window(), screenshots / "calibration.png")
+    qtbot.wait(500)  # the 3D view's still render
+    pixels = shots.save(page.window(), screenshots / "calibration.png")
+    for widget, least in ((page.image, 100), (page.cloud, 20), (page.bars, 5), (page.pano, 10)):
+        assert shots.distinct_colours(shots.region(page.window(), widget, pixels)) > least
 
     # drop the worst pair: one fewer, and that one gone
     worst = int(np.argmax(page.solved.run.fit_px))

@@ -49,7 +49,13 @@ def test_fuse_and_read_the_range_off_the_widget(gui, qtbot, tmp_path, screenshot
 
     qtbot.waitUntil(lambda: page.scene is not None, timeout=60_000)
     _check_layers(page, session, qtbot)
-    shots.save(gui.window, screenshots / "fusion.png")
+    page.channel.setCurrentText("intensity")
+    qtbot.wait(500)  # the view's still render
+    pixels = shots.save(gui.window, screenshots / "fusion.png")
+    # the screenshot shows the cloud with its layers and the overlay, not blank panels
+    assert shots.distinct_colours(shots.region(gui.window, page.cloud, pixels)) > 50
+    assert shots.distinct_colours(shots.region(gui.window, page.overlay, pixels)) > 200
+    assert "target at" in page.target.text() and "glass:" in page.details.toPlainText()
 
 
 def _check_layers(page, session, qtbot):
@@ -99,3 +105,15 @@ def test_target_box_without_a_full_extent():
     assert fv.target_box(None) == (None, None)
     centre, size = fv.target_box({"center_lidar": [0.0, 5.0, -0.7], "size_m": [0.7, 1.0, None]})
     assert np.allclose(centre, [0.0, 5.0, -0.7]) and size is None
+
+
+def test_summary_text_reads_as_lines():
+    text = fv.summary_text({"glass": {"pane_points": 4168, "rms_m": 0.0102, "blind_slots": 7},
+                            "target": {"range_m": 4.7353, "range_sigma_m": 0.0103,
+                                       "range_interval_m": [4.71, 4.76], "case": "contact",
+                                       "center_lidar": [0.0, 4.7, -0.7]},
+                            "timings_s": {"cloud": 2.98}, "out": "/x/fusion"})
+    assert text.splitlines() == [
+        "glass: 4168 points on the pane, plane rms 10.2 mm, 7 slots blind behind it",
+        "target: 4.735 ± 0.010 m (contact), interval 4.71–4.76 m, centre [0.0, 4.7, -0.7] m "
+        "(LiDAR frame)", "times: cloud 3.0 s", "written to /x/fusion"]

@@ -48,7 +48,9 @@ def test_replay_a_session_through_sim_replay(qtbot, cal_path, screenshots):
         qtbot.waitUntil(lambda: devices.lidar.last_panorama is not None
                         and devices.camera.view.shown > 0, timeout=WAIT_MS)
         g.window.tabs.setCurrentWidget(devices)
-        shots.save(g.window, screenshots / "replay.png")
+        pixels = shots.save(g.window, screenshots / "replay.png")
+        assert shots.distinct_colours(shots.region(g.window, devices.camera.view, pixels)) > 50
+        assert shots.distinct_colours(shots.region(g.window, devices.lidar.pano, pixels)) > 5
         cam, lidar = g.devices.camera, g.devices.lidar
         qtbot.waitUntil(lambda: "replay ended" in page.result.text(), timeout=WAIT_MS)
         # every recorded frame reached the app (the display may skip; the controllers do not)
