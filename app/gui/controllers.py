@@ -272,7 +272,7 @@ class CameraController(StreamController):
         self.emit(health.camera_state(
             url=self.endpoint, fps=fps_of(list(self._times)),
             dropped_recent=self._recent.update(now, self.dropped), dropped_total=self.dropped,
-            frames=self.frames, since_last_s=now - self._last_rx))
+            frames=self.frames, since_last_s=now - self._last_rx, none_yet=not self._times))
 
     def shutdown(self) -> None:
         self._dropped_before = self.dropped

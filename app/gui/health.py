@@ -71,27 +71,31 @@ def polarizer_state(*, port: str, deg: float | None, moving: bool, homed: bool,
 
 
 def _stream_rule(device: str, url: str, summary: str, values: dict[str, Any], *,
-                 since_last_s: float, unit: str, lost_recent: int, lost: str
+                 since_last_s: float, unit: str, lost_recent: int, lost: str, none_yet: bool
                  ) -> DeviceState | None:
     """The rule a stream's light shares (camera frames, LiDAR packets): red when no ``unit``
-    came for ``STALE_S``, amber with ``lost`` when any was lost in the last ``WINDOW_S``, None
-    when neither (the device's own checks follow)."""
+    came for ``STALE_S``, amber while none has come since connecting (``none_yet``: not green
+    at 0 per second) and with ``lost`` when any was lost in the last ``WINDOW_S``, None when
+    neither (the device's own checks follow)."""
     if since_last_s > STALE_S:
         return DeviceState(device, Health.RED, summary,
                            f"{url}: no {unit} for {since_last_s:.1f} s", values)
+    if none_yet:
+        return DeviceState(device, Health.AMBER, summary,
+                           f"{url}: connected, waiting for the first {unit}", values)
     if lost_recent:
         return DeviceState(device, Health.AMBER, summary, f"{url}: {lost}", values)
     return None
 
 
 def camera_state(*, url: str, fps: float, dropped_recent: int, dropped_total: int,
-                 frames: int, since_last_s: float,
-                 nominal_fps: float = CAMERA_NOMINAL_FPS) -> DeviceState:
+                 frames: int, since_last_s: float, nominal_fps: float = CAMERA_NOMINAL_FPS,
+                 none_yet: bool = False) -> DeviceState:
     """The camera's light from its frame counters (``dropped_*``: gaps in the sequence)."""
     summary = f"{fps:4.1f} fps, {dropped_total} dropped"
     values = {"url": url, "fps": fps, "dropped": dropped_total, "frames": frames}
     bad = _stream_rule("camera", url, summary, values, since_last_s=since_last_s, unit="frame",
-                       lost_recent=dropped_recent,
+                       lost_recent=dropped_recent, none_yet=none_yet,
                        lost=f"{dropped_recent} frames dropped in the last {WINDOW_S:g} s")
     if bad is not None:
         return bad
@@ -115,7 +119,7 @@ def lidar_state(*, url: str, packets_per_s: float, lost_recent: int, counters: d
     values = {"url": url, "packets_per_s": packets_per_s, "frames": frames, **pk,
               "frames_lost": counters.get("frames_lost", 0)}
     bad = _stream_rule("lidar", url, summary, values, since_last_s=since_last_s, unit="packet",
-                       lost_recent=lost_recent,
+                       lost_recent=lost_recent, none_yet=int(pk.get("received", 0)) == 0,
                        lost=f"{lost_recent} packets lost in the last {WINDOW_S:g} s (missing "
                        f"{pk.get('missing', 0)}, malformed {pk.get('malformed', 0)}, duplicated "
                        f"{pk.get('duplicated', 0)}, out of order {pk.get('out_of_order', 0)})")

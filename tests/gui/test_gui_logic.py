@@ -218,3 +218,16 @@ def test_bench_file_not_used_for_the_sim_and_refused_when_bad(tmp_path, monkeypa
     monkeypatch.setenv("QT_QPA_PLATFORM", "offscreen")
     assert main(["gui", "--bench", str(bad)]) == 2
     assert main(["gui", "--bench", str(tmp_path / "missing.toml")]) == 2
+
+
+def test_a_stream_connected_with_nothing_yet_is_amber_not_green():
+    cam = health.camera_state(url="tcp://x:1", fps=0.0, dropped_recent=0, dropped_total=0,
+                              frames=0, since_last_s=0.2, none_yet=True)
+    assert cam.health is health.Health.AMBER and "waiting for the first frame" in cam.reason
+    c = {"packets": {"received": 0}, "frames": 0, "rcvbuf_bytes": 8 << 20}
+    lid = health.lidar_state(url="u", packets_per_s=0, lost_recent=0, counters=c,
+                             since_last_s=0.2)
+    assert lid.health is health.Health.AMBER and "waiting for the first packet" in lid.reason
+    late = health.lidar_state(url="u", packets_per_s=0, lost_recent=0, counters=c,
+                              since_last_s=2.0)
+    assert late.health is health.Health.RED  # and red once it has waited too long
