@@ -22,6 +22,7 @@ from app.gui.window import MainWindow
 JOB, LAYERS = "fuse", "fusion layers"
 GLASS_RGBA = (0.3, 0.8, 1.0, 1.0)
 TARGET_RGBA = (1.0, 0.2, 0.2, 1.0)
+LABEL_RGBA = (1.0, 0.95, 0.3, 1.0)  # yellow reads over the cloud and the pane, red did not
 
 
 def run_fuse(session: Path, calib: Path, out: Path) -> dict[str, Any]:
@@ -189,7 +190,7 @@ class FusionPage(QtWidgets.QWidget):
                 drawn.append("target")
             top = centre + np.array([0.0, 0.0, (0.0 if size is None else size[2] / 2) + 0.1])
             view.set_label("target_range", top, fv.target_label(scene.target),
-                           colour=TARGET_RGBA)  # just above the box
+                           colour=LABEL_RGBA)  # just above the box
             drawn.append("target_range")
         for name in ("target", "target_range"):
             if name in drawn:

@@ -53,6 +53,7 @@ def _settled(page) -> bool:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # five solves of three poses, each with three held-out refits
 def test_calibrate_from_boards_drop_pick_and_save(page, qtbot, boards, tmp_path, screenshots):
     from app.io_calib import load_calibration
     from fusion.calibration import rotation_angle_deg

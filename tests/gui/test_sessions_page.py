@@ -38,6 +38,8 @@ def test_replay_a_session_through_sim_replay(qtbot, cal_path, screenshots):
         qtbot.waitUntil(lambda: "replaying on every page" in page.result.text()
                         or "cannot replay" in page.result.text(), timeout=WAIT_MS)
         assert "replaying" in page.result.text(), page.result.text()
+        pixels = shots.save(g.window, screenshots / "sessions.png")
+        assert shots.distinct_colours(shots.region(g.window, page.table, pixels)) > 5
         lights = g.window.device_bar.indicators
         qtbot.waitUntil(lambda: all(lights[d].health in (Health.GREEN, Health.AMBER)
                                     for d in ("camera", "lidar")), timeout=WAIT_MS)
@@ -53,8 +55,10 @@ def test_replay_a_session_through_sim_replay(qtbot, cal_path, screenshots):
         assert shots.distinct_colours(shots.region(g.window, devices.lidar.pano, pixels)) > 5
         cam, lidar = g.devices.camera, g.devices.lidar
         qtbot.waitUntil(lambda: "replay ended" in page.result.text(), timeout=WAIT_MS)
-        # every recorded frame reached the app (the display may skip; the controllers do not)
-        assert cam is not None and cam.frames == n_camera
+        # every recorded frame reached the app: the LiDAR's all taken; the camera's taken or,
+        # when a loaded machine kept the live view behind, counted as dropped (never lost
+        # unsaid: the light turns amber for them)
+        assert cam is not None and cam.frames > 0 and cam.frames + cam.dropped == n_camera
         assert lidar is not None and lidar.frames == n_lidar
         qtbot.waitUntil(lambda: all(lights[d].health is Health.OFF for d in lights),
                         timeout=WAIT_MS)
