@@ -58,6 +58,9 @@ class PoseView:
     cloud : the accumulated LiDAR cloud (one point per slot with a return).
     panorama : (Hp, Wp) uint8 reflectivity; pano_map : `lidar panorama`'s slot map
         {slot, u, v, azimuth_deg, elevation_deg, reflectivity}.
+    pano_corners_px : (N, 2) where the board's LiDAR corners fall on the panorama (NaN: no
+        slot); s0_levels : S0's display levels (1st, 99.5th percentile). Both made with the
+        rest on the job thread, so showing a pose computes nothing on the GUI thread.
     """
 
     session: Path
@@ -66,6 +69,8 @@ class PoseView:
     cloud: Cloud
     panorama: np.ndarray
     pano_map: dict[str, np.ndarray]
+    pano_corners_px: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2)))
+    s0_levels: tuple[float, float] = (0.0, 1.0)
 
     @property
     def ok(self) -> bool:
@@ -100,7 +105,11 @@ def load_pose(session: str | Path, *, camera: Camera | None = None) -> PoseView:
     found = pose_pairs(root, camera=camera)
     cloud = accumulate(fi.dirs_lidar, fi.range_m, fi.intensity)
     img, slot_map = panorama(fi.dirs_lidar, fi.intensity, fi.range_m > 0, px_per_deg=PX_PER_DEG)
-    return PoseView(root, found, _s0(fi.images), cloud, img, slot_map)
+    s0 = _s0(fi.images)
+    view = PoseView(root, found, s0, cloud, img, slot_map)
+    lo, hi = (float(v) for v in np.percentile(s0, [1.0, 99.5]))
+    return dataclasses.replace(view, pano_corners_px=corners_on_panorama(view),
+                               s0_levels=(lo, hi if hi > lo else lo + 1.0))
 
 
 @dataclass(frozen=True)

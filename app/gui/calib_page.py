@@ -466,12 +466,11 @@ class CalibrationPage(QtWidgets.QWidget):
         view = self.poses[i] if 0 <= i < len(self.poses) else None
         if view is None:
             return
-        self.image.show_image(view.s0, levels=(float(np.percentile(view.s0, 1)),
-                                               float(np.percentile(view.s0, 99.5))))
+        self.image.show_image(view.s0, levels=view.s0_levels)
         self.pano.show_image(view.panorama, levels=(0, 255))
         uv = view.found.pairs.uv_px if isinstance(view.found, cm.PosePairs) else np.zeros((0, 2))
         self.image_corners.setData(*_at_centres(uv).T)
-        pano_uv = cm.corners_on_panorama(view)
+        pano_uv = view.pano_corners_px
         self.pano_corners.setData(*_at_centres(pano_uv[np.isfinite(pano_uv).all(1)]).T)
         self.image_projected.setData(*_at_centres(self.projected(i)).T)
         if isinstance(self.cloud, CloudView):
