@@ -271,16 +271,28 @@ def _warn_torn(key: tuple[str, int, int], msg: str, *args: object) -> None:
 class _Records:
     """A run of capture records: their bytes and where each lies (arrays of n records).
 
-    data : the records' link-layer frames, back to back with whatever lies between them.
+    data : the records' link-layer frames, back to back with whatever lies between them (the
+        buffer the file was read into: a pcap's chunk is a bytearray, never written again).
     off, incl : int64 offset and captured length of each frame in ``data``.
     t_ns : int64 capture time; linktype : int64 link type of each record.
     """
 
-    data: bytes
+    data: bytes | bytearray
     off: np.ndarray
     incl: np.ndarray
     t_ns: np.ndarray
     linktype: np.ndarray
+
+
+def _read_into(f: BinaryIO, view: memoryview) -> int:
+    """Fill ``view`` from ``f`` as far as the file goes; the bytes read."""
+    got = 0
+    while got < len(view):
+        k = f.readinto(view[got:])  # type: ignore[attr-defined]
+        if not k:
+            break
+        got += k
+    return got
 
 
 def _classic_chunks(
@@ -305,12 +317,16 @@ def _classic_chunks(
     n = 0
     tail = b""
     while True:
-        block = f.read(chunk_bytes)
-        buf = tail + block if tail else block
+        # The last chunk's torn record first, then the file read straight in behind it: one
+        # fresh buffer a chunk (read() then tail + block was two, each 4 MiB of page faults
+        # and copying, 0.15 ms a frame of replay).
+        buf = bytearray(len(tail) + chunk_bytes)
+        buf[: len(tail)] = tail
+        got = _read_into(f, memoryview(buf)[len(tail) :])
         arr = np.frombuffer(buf, dtype=np.uint8)
         heads: list[np.ndarray] = []  # (k, 4) sec, frac, incl, orig and the record's offset
         starts: list[np.ndarray] = []
-        pos, end = 0, len(buf)
+        pos, end = 0, len(tail) + got
         while pos + 16 <= end:
             incl = unpack(buf, pos)[2]
             if incl > SNAPLEN * 4:
@@ -339,8 +355,8 @@ def _classic_chunks(
                 np.full(len(off), linktype, dtype=np.int64),
             )  # fmt: skip
             n += len(off)
-        tail = buf[pos:]
-        if not block:
+        tail = bytes(buf[pos:end])
+        if not got:
             break
     if len(tail) >= 16:
         incl = unpack(tail, 0)[2]
@@ -472,14 +488,14 @@ class UdpBatch:
     dst_port: np.ndarray
     start: np.ndarray
     length: np.ndarray
-    data: bytes
+    data: bytes | bytearray
 
     def __len__(self) -> int:
         return len(self.t_ns)
 
     def payload(self, i: int) -> bytes:
         s = int(self.start[i])
-        return self.data[s : s + int(self.length[i])]
+        return bytes(memoryview(self.data)[s : s + int(self.length[i])])
 
     def datagram(self, i: int) -> UdpDatagram:
         """Datagram ``i`` as a :class:`UdpDatagram`."""
@@ -530,7 +546,7 @@ def _udp_batch(rec: _Records) -> UdpBatch:
     )  # fmt: skip
     for i in np.flatnonzero(ip < 0).tolist():
         o, n = int(off[i]), int(incl[i])
-        got = _ip_offset(int(rec.linktype[i]), rec.data[o : o + n])
+        got = _ip_offset(int(rec.linktype[i]), bytes(rec.data[o : o + n]))
         ip[i] = -1 if got is None else got
     ok = (ip >= 0) & (incl >= ip + _IP_HDR)
     ip = np.where(ok, ip, 0)

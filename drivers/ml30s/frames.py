@@ -279,10 +279,13 @@ class FrameAssembler:
         if prev is not None and prev.layout == cur.layout and k > 0:
             s, t = h.seq[i : i + k], t[:k]
             held = prev.filled[s]
-            # A slot prev holds: a repeat if the bytes match (checked where they might).
+            # A slot prev holds: a repeat if the bytes match, checked only where the device
+            # times match too (a repeat's do; a packet of the next sweep's do not), which
+            # spares gathering and comparing whole packets for every run (0.05 ms a frame).
+            maybe = held & (t == prev.t_dev[s])
             same = np.zeros(k, dtype=bool)
-            if held.any():
-                same[held] = (prev.buf[s[held]] == pk[i : i + k][held]).all(axis=1)
+            if maybe.any():
+                same[maybe] = (prev.buf[s[maybe]] == pk[i : i + k][maybe]).all(axis=1)
             span = np.maximum(t, prev.t_max) - np.minimum(t, prev.t_min)
             ok = ~same & (held | (span >= FRAME_PERIOD_NS))
             k = k if ok.all() else int(ok.argmin())
@@ -533,42 +536,23 @@ def decode_frame(
     st, point_index = tables if tables is not None else (
         slot_tables(layout), np.arange(layout.n_slots, dtype=np.int32)
     )  # fmt: skip
-    words = point_words(packets).reshape(-1)
-    raw = words >> 13
-    flags = np.bitwise_and(words, 0x1FFF, out=np.empty(len(words), np.uint16), casting="unsafe")
-    dist64 = raw * RANGE_UNIT_M
-    # Per packet to per slot by broadcasting: np.repeat copies element by element.
-    missing = np.broadcast_to(~filled[:, None], (len(filled), POINTS_PER_PACKET)).reshape(-1)
-    if cal is not None:
-        plus = layout.model in (MODEL_ML30S_PLUS, MODEL_ML30S_PLUS_EP1)
-        if plus_correction and plus and layout.echo == 1:
-            azi, ele = cal.angles_rad(layout, exact_pi=exact_pi)
-            xyz = plus_far_correction(dist64, azi, ele, st.fov, per_group=layout.per_group).astype(
-                np.float32
-            )
-        else:
-            # One multiply per frame, in float64 so float32 rounding is the only error; by
-            # axis, as a (3, N) multiply runs in long loops where an (N, 1) × (N, 3) one
-            # runs three elements at a time.
-            xyz = np.empty((layout.n_slots, 3), dtype=np.float32)
-            scratch = np.empty_like(dist64)
-            for axis, unit in enumerate(cal.directions_by_axis(layout, exact_pi=exact_pi)):
-                xyz[:, axis] = np.multiply(unit, dist64, out=scratch)
-    else:
-        xyz = np.full((layout.n_slots, 3), np.nan, dtype=np.float32)
-    t_ns = (t_dev_ns[:, None] + st.time_offset_ns.reshape(-1, POINTS_PER_PACKET)).reshape(-1)
-    complete = bool(filled.all())
-    if not complete:
-        t_ns[missing] = 0
+    from drivers.ml30s.fastdecode import decode_slots  # numba's import only where it decodes
+
+    words = point_words(packets)
+    plus = layout.model in (MODEL_ML30S_PLUS, MODEL_ML30S_PLUS_EP1)
+    far = cal is not None and plus_correction and plus and layout.echo == 1
+    axes = cal.directions_by_axis(layout, exact_pi=exact_pi) if cal is not None else None
+    xyz, distance, reflectivity, flags, missing, valid, t_ns = decode_slots(
+        words, filled, t_dev_ns, axes, st.time_offset_ns)
+    if far:
+        assert cal is not None
+        azi, ele = cal.angles_rad(layout, exact_pi=exact_pi)
+        dist64 = (words.reshape(-1) >> 13) * RANGE_UNIT_M
+        xyz = plus_far_correction(dist64, azi, ele, st.fov, per_group=layout.per_group).astype(
+            np.float32)
     return LidarFrame(
-        xyz=xyz,
-        distance=dist64.astype(np.float32),
-        reflectivity=flags.astype(np.uint8),  # the low byte
-        flags=flags,
-        point_index=point_index,
-        missing=missing,
-        valid=(raw > 0) if complete else (raw > 0) & ~missing,
-        t_ns=t_ns,
+        xyz=xyz, distance=distance, reflectivity=reflectivity, flags=flags,
+        point_index=point_index, missing=missing, valid=valid, t_ns=t_ns,
         frame_id=frame_id,
         meta={"device": layout.model, "layout": layout, "t_dev_ns": int(t_dev_ns[filled].min())},
     )
