@@ -271,13 +271,13 @@ def _warn_torn(key: tuple[str, int, int], msg: str, *args: object) -> None:
 class _Records:
     """A run of capture records: their bytes and where each lies (arrays of n records).
 
-    data : the records' link-layer frames, back to back with whatever lies between them (the
-        buffer the file was read into: a pcap's chunk is a bytearray, never written again).
+    data : the records' link-layer frames, back to back with whatever lies between them (for
+        a pcap, a view of the buffer the chunk was read into).
     off, incl : int64 offset and captured length of each frame in ``data``.
     t_ns : int64 capture time; linktype : int64 link type of each record.
     """
 
-    data: bytes | bytearray
+    data: bytes | memoryview
     off: np.ndarray
     incl: np.ndarray
     t_ns: np.ndarray
@@ -296,7 +296,8 @@ def _read_into(f: BinaryIO, view: memoryview) -> int:
 
 
 def _classic_chunks(
-    f: BinaryIO, head: bytes, name: str, key: tuple[str, int, int], chunk_bytes: int
+    f: BinaryIO, head: bytes, name: str, key: tuple[str, int, int], chunk_bytes: int,
+    reuse: bool,
 ) -> Iterator[_Records]:
     magic_le = int.from_bytes(head[:4], "little")
     if magic_le in (MAGIC_US, MAGIC_NS):
@@ -316,17 +317,26 @@ def _classic_chunks(
     words = np.dtype(endian + "u4")
     n = 0
     tail = b""
+    store: bytearray | None = None
     while True:
         # The last chunk's torn record first, then the file read straight in behind it: one
-        # fresh buffer a chunk (read() then tail + block was two, each 4 MiB of page faults
-        # and copying, 0.15 ms a frame of replay).
-        buf = bytearray(len(tail) + chunk_bytes)
+        # buffer a chunk (read() then tail + block was two), or with ``reuse`` one for the
+        # whole file: a fresh 4 MiB buffer costs its page faults every chunk, 0.1 ms a frame
+        # of replay in system time.
+        need = len(tail) + chunk_bytes
+        if store is not None and len(store) >= need:
+            buf = store
+        else:
+            buf = bytearray(need)
+            store = buf if reuse else None
         buf[: len(tail)] = tail
-        got = _read_into(f, memoryview(buf)[len(tail) :])
-        arr = np.frombuffer(buf, dtype=np.uint8)
+        got = _read_into(f, memoryview(buf)[len(tail) : need])
+        end = len(tail) + got
+        data = memoryview(buf)[:end]
+        arr = np.frombuffer(data, dtype=np.uint8)
         heads: list[np.ndarray] = []  # (k, 4) sec, frac, incl, orig and the record's offset
         starts: list[np.ndarray] = []
-        pos, end = 0, len(tail) + got
+        pos = 0
         while pos + 16 <= end:
             incl = unpack(buf, pos)[2]
             if incl > SNAPLEN * 4:
@@ -351,7 +361,7 @@ def _classic_chunks(
             h = np.concatenate(heads).astype(np.int64)
             off = np.concatenate(starts) + 16
             yield _Records(
-                buf, off, h[:, 2], h[:, 0] * 1_000_000_000 + h[:, 1] * scale,
+                data, off, h[:, 2], h[:, 0] * 1_000_000_000 + h[:, 1] * scale,
                 np.full(len(off), linktype, dtype=np.int64),
             )  # fmt: skip
             n += len(off)
@@ -435,7 +445,9 @@ def _pcapng_chunks(
         )  # fmt: skip
 
 
-def _record_chunks(path: str | os.PathLike[str], *, chunk_bytes: int) -> Iterator[_Records]:
+def _record_chunks(
+    path: str | os.PathLike[str], *, chunk_bytes: int, reuse: bool = False
+) -> Iterator[_Records]:
     name = str(path)
     with open(path, "rb", buffering=0) as f:
         st = os.fstat(f.fileno())
@@ -445,7 +457,7 @@ def _record_chunks(path: str | os.PathLike[str], *, chunk_bytes: int) -> Iterato
             raise ValueError(f"{name}: empty or truncated capture file")
         magic = int.from_bytes(head, "little")
         if magic in (MAGIC_US, MAGIC_NS) or int.from_bytes(head, "big") in (MAGIC_US, MAGIC_NS):
-            yield from _classic_chunks(f, head, name, key, chunk_bytes)
+            yield from _classic_chunks(f, head, name, key, chunk_bytes, reuse)
         elif magic == PCAPNG_SHB:
             f.seek(0)
             yield from _pcapng_chunks(io.BufferedReader(f, 1 << 20), name, key)
@@ -488,7 +500,7 @@ class UdpBatch:
     dst_port: np.ndarray
     start: np.ndarray
     length: np.ndarray
-    data: bytes | bytearray
+    data: bytes | memoryview
 
     def __len__(self) -> int:
         return len(self.t_ns)
@@ -573,7 +585,7 @@ def _udp_batch(rec: _Records) -> UdpBatch:
 
 
 def read_udp_batches(
-    path: str | os.PathLike[str], *, chunk_bytes: int | None = None
+    path: str | os.PathLike[str], *, chunk_bytes: int | None = None, reuse: bool = False
 ) -> Iterator[UdpBatch]:
     """The IPv4 UDP datagrams of a pcap (µs or ns) or pcapng file, a chunk of the file at a time.
 
@@ -581,6 +593,10 @@ def read_udp_batches(
     ----------
     path : the capture file.
     chunk_bytes : how much of the file one batch covers (default :data:`CHUNK_BYTES`).
+    reuse : read every chunk of a pcap into one buffer: a batch's ``data`` (and what
+        :meth:`UdpBatch.stack` returns) is then valid only until the next batch is asked for,
+        so a caller that keeps nothing of a batch (it copies what it keeps) saves the page
+        faults of a fresh buffer per chunk.
 
     Raises
     ------
@@ -588,7 +604,7 @@ def read_udp_batches(
     FileNotFoundError : no such file.
     """
     records = skipped = 0
-    for rec in _record_chunks(path, chunk_bytes=chunk_bytes or CHUNK_BYTES):
+    for rec in _record_chunks(path, chunk_bytes=chunk_bytes or CHUNK_BYTES, reuse=reuse):
         batch = _udp_batch(rec)
         records += len(rec.off)
         skipped += len(rec.off) - len(batch)

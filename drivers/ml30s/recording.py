@@ -53,7 +53,8 @@ def recording_frames(
     stop : checked between runs of datagrams; True ends the replay (without the open frames).
     """
     sender = _address(keep.device_ip)
-    for batch in read_udp_batches(path):
+    # reuse: nothing of a batch outlives it (push_batch and push copy what they keep).
+    for batch in read_udp_batches(path, reuse=True):
         if stop():
             return
         beat = (batch.dst_port == HEARTBEAT_PORT) & (keep.port != HEARTBEAT_PORT)

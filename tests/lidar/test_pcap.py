@@ -10,6 +10,7 @@ from pathlib import Path
 
 import dpkt
 import dpkt.pcapng as ng
+import numpy as np
 import pytest
 
 from drivers.pcap import PcapWriter, UdpDatagram, read_udp
@@ -208,11 +209,32 @@ def test_chunked_reading_gives_every_record_across_chunk_edges(shared_data: Path
     whole = [b.datagram(i) for b in read_udp_batches(src) for i in range(len(b))]
     # Chunks smaller than a record and not a multiple of any record size.
     for chunk in (1000, 70001):
-        got = [
-            b.datagram(i) for b in read_udp_batches(src, chunk_bytes=chunk) for i in range(len(b))
-        ]
-        assert got == whole
+        for reuse in (False, True):  # one buffer for the file, each batch read before the next
+            got = [
+                b.datagram(i)
+                for b in read_udp_batches(src, chunk_bytes=chunk, reuse=reuse)
+                for i in range(len(b))
+            ]
+            assert got == whole, (chunk, reuse)
     assert len(whole) == 1529 + 1  # every point packet and the heartbeat (spec §5)
+
+
+def test_reused_buffer_batches_hold_until_the_next(a1, tmp_path: Path) -> None:
+    """With ``reuse`` a batch's payload views stay what they were until the next batch is read,
+    and a torn last record is still cut off."""
+    from drivers.pcap import read_udp_batches
+
+    torn = tmp_path / "torn.pcap"
+    torn.write_bytes(a1.pcap.read_bytes()[:300_001])
+    fresh = [b.stack(np.arange(len(b)), 1304).copy() for b in read_udp_batches(torn,
+                                                                             chunk_bytes=65536)]
+    reused = []
+    for b in read_udp_batches(torn, chunk_bytes=65536, reuse=True):
+        reused.append(b.stack(np.arange(len(b)), 1304).copy())
+    assert len(reused) == len(fresh) > 2
+    for a, b in zip(fresh, reused, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert sum(len(a) for a in fresh) == (300_001 - 24) // (16 + 1346)
 
 
 def test_replay_in_bulk_equals_one_push_per_datagram(a1, tmp_path: Path, rng) -> None:
