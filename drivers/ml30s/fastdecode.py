@@ -71,7 +71,19 @@ def decode_slots(
     out = (np.empty((n, 3), np.float32), np.empty(n, np.float32), np.empty(n, np.uint8),
            np.empty(n, np.uint16), np.empty(n, np.bool_), np.empty(n, np.bool_),
            np.empty(n, np.int64))
-    # Without a table the products are NaN: NaN directions give NaN xyz for every slot.
-    dirs = axes if axes is not None else np.full((3, n), np.nan)
-    _decode(words, filled, t_dev_ns, dirs, time_offset_ns, *out)
+    if axes is None:
+        # Without a table the products are NaN: NaN directions give NaN xyz for every slot.
+        # Read-only as a table's are, so both take the one compiled specialisation.
+        axes = np.full((3, n), np.nan)
+        axes.setflags(write=False)
+    _decode(words, filled, t_dev_ns, axes, time_offset_ns, *out)
     return out
+
+
+def ready() -> None:
+    """Load the compiled kernel now (or, on a machine's first run, compile it: ~1 s), not at
+    the first frame: a live receiver must not stall reading while packets arrive."""
+    axes = np.zeros((3, POINTS_PER_PACKET))
+    axes.setflags(write=False)
+    decode_slots(np.zeros((1, POINTS_PER_PACKET), np.uint32), np.ones(1, np.bool_),
+                 np.zeros(1, np.int64), axes, np.zeros(POINTS_PER_PACKET, np.int64))

@@ -183,6 +183,11 @@ class UdpSource(SourceBase):
         self.url = f"udp://{host or '0.0.0.0'}:{self.port}"
         self.rcvbuf_bytes = granted_rcvbuf_bytes(self._sock)
         try:
+            # The decoder's compiled kernel loaded before the reader starts (the socket is
+            # bound, so what the device sends meanwhile waits in its buffer).
+            from drivers.ml30s.fastdecode import ready
+
+            ready()
             self._writer = PcapWriter(record) if record is not None else None
         except BaseException:
             self._sock.close()

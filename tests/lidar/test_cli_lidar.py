@@ -17,6 +17,15 @@ from sim.ml30s_calserver import CalServer
 
 from .conftest import Capture
 
+
+@pytest.fixture(autouse=True, scope="module")
+def _decoder_compiled() -> None:
+    """The frame decoder's kernel compiled (a fresh machine's first use, ~1 s) before any
+    receiver here starts the clock on its packets; every later process loads it from disk."""
+    from drivers.ml30s.fastdecode import ready
+
+    ready()
+
 REPO = Path(__file__).resolve().parents[2]
 
 
