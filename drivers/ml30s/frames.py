@@ -259,15 +259,17 @@ class FrameAssembler:
 
         Each must be valid, of the open frame's layout, with a higher seq and no earlier device
         time than the packet before it, keep the frame under a frame period, and be neither a
-        repeat of nor a fit for the frame held before it. With that frame held, the run ends at
-        the packet whose placement delivers it.
+        repeat of nor a fit for the frame held before it (the caller delivers that frame after
+        the run, once the open one holds ``hold_packets``).
         """
         cur, prev = self._cur, self._prev
         if cur is None or not h.fast[i] or h.layout[h.kind[i]] != cur.layout:
             return 0
+        # The run may go past the packet whose placement delivers the held frame: push would
+        # place each later one in the open frame too (it fits, and is checked below as neither
+        # a repeat of nor a fit for the held frame, which only makes the run shorter), and
+        # that frame is delivered after the run, before anything else can happen.
         w = min(len(pk) - i, cur.layout.packets - 1 - cur.last_seq)
-        if prev is not None:
-            w = min(w, self.hold_packets - cur.stats.received)
         t = h.t_ns[i : i + w]
         if w <= 0 or h.seq[i] <= cur.last_seq or t[0] < cur.t_dev[cur.last_seq]:
             return 0

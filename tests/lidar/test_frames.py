@@ -161,6 +161,31 @@ def test_batches_give_the_frames_and_counts_of_single_pushes(capture: Capture, r
     assert ref_asm.totals.duplicated >= 5 and ref_asm.totals.out_of_order >= 5  # exercised
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(6))
+def test_batches_equal_single_pushes_with_late_packets_past_the_held_frame(a1: Capture, seed):
+    """Packets delayed by up to 70 places (into the next frame, before and after the point where
+    the held frame is delivered), repeats up to 200 places later and drops: ``push_batch`` in
+    uneven batches gives what one ``push`` per datagram gives."""
+    rng = np.random.default_rng(seed)
+    arrivals = list(a1.payloads())
+    for _ in range(25):
+        i = int(rng.integers(0, len(arrivals) - 70))
+        arrivals.insert(i + int(rng.integers(1, 70)), arrivals.pop(i))
+    for _ in range(8):
+        i = int(rng.integers(0, len(arrivals)))
+        arrivals.insert(int(rng.integers(i, min(len(arrivals), i + 200))), arrivals[i])
+    for _ in range(15):
+        del arrivals[int(rng.integers(0, len(arrivals)))]
+    hold = int(rng.choice([1, 8, 32, 100]))
+    cal = load_calibration(a1.cal)
+    ref, ref_asm = _run(cal, arrivals, hold_packets=hold)
+    got, asm = _run(cal, arrivals, batch=int(rng.integers(50, 700)), hold_packets=hold)
+    _assert_same_frames(got, ref)
+    assert asm.totals == ref_asm.totals and asm.frames_lost == ref_asm.frames_lost
+    assert ref_asm.totals.out_of_order > 0 and ref_asm.totals.duplicated > 0  # exercised
+
+
 def test_duplicate_packet_counted_once(a1: Capture) -> None:
     clean = a1.payloads()[:320]
     arrivals = [*clean[:10], clean[5], *clean[10:]]
