@@ -71,14 +71,16 @@ import numpy as np
 from fusion.polarization import dop_aop, stokes
 for dtype in (np.float32, np.uint8, np.uint16):
     dop_aop(stokes(np.ones((4, 8, 8), dtype), [0.0, 45.0, 90.0, 135.0]))
+from drivers.ml30s.fastdecode import ready
+ready()
 print((time.process_time() - t0) * 1e3)
 """
 
 
 def _kernel_compile_case(cold: bool) -> Measurement:
-    """CPU time of a fresh process's first Stokes + DoP + AoP (float32, uint8, uint16 images):
-    with an empty numba cache (the first run on a machine compiles the kernels) or with the
-    cache that run left (every later process loads them)."""
+    """CPU time of a fresh process's first Stokes + DoP + AoP (float32, uint8, uint16 images)
+    and ML-30S frame decoder: with an empty numba cache (the first run on a machine compiles
+    the kernels) or with the cache that run left (every later process loads them)."""
     import subprocess
     import sys
     import tempfile
@@ -133,8 +135,10 @@ def cases() -> list[Case]:
         Case("stokes+dop+aop 4x720x576 uint8", _stokes_u8_case),
         Case("stokes+dop+aop 4x720x576 float32 (polanalyser, for comparison)",
              _polanalyser_case),
-        Case("stokes kernels first run (compile)", functools.partial(_kernel_compile_case, True)),
-        Case("stokes kernels later runs (cached)", functools.partial(_kernel_compile_case, False)),
+        Case("stokes + lidar kernels first run (compile)",
+             functools.partial(_kernel_compile_case, True)),
+        Case("stokes + lidar kernels later runs (cached)",
+             functools.partial(_kernel_compile_case, False)),
         Case("atan2 720x576 float32 (fusion.fastmath)", functools.partial(_atan2_case, "fusion")),
         Case("atan2 720x576 float32 (numpy, for comparison)",
              functools.partial(_atan2_case, "numpy")),
