@@ -7,6 +7,9 @@ STAMP  := $(VENV)/.installed
 APT_PY := libusb-1.0-0
 # The Qt xcb platform's libraries, and Xvfb for the GL views' tests and benches.
 APT_GUI := libxcb-icccm4 libxcb-keysyms1 xvfb xauth
+# One pytest worker a core; tests/conftest.py puts each module, and the wall-clock tests
+# together, on one worker (xdist_group). PYTEST_XDIST= runs the suite in one process.
+PYTEST_XDIST ?= -n auto --dist loadgroup
 
 .PHONY: run demo test test-fast bench lint venv clean
 
@@ -34,12 +37,12 @@ test: $(STAMP)
 	@sh .ci/system-deps tshark  # the Wireshark dissector's tests (drivers/wireshark/)
 	@sh .ci/system-deps chromium
 	$(MAKE) -C firmware test
-	$(PY) -m pytest
+	$(PY) -m pytest $(PYTEST_XDIST)
 
 # The edit loop: every test not marked slow (each over ~3 s), in well under a minute.
 test-fast: $(STAMP)
 	@sh .ci/system-deps $(APT_GUI)
-	$(PY) -m pytest -m "not slow"
+	$(PY) -m pytest -m "not slow" $(PYTEST_XDIST)
 
 bench: $(STAMP)
 	@sh .ci/system-deps $(APT_GUI)
