@@ -38,6 +38,7 @@ polarizer and camera gain gives: S0 = (I0 + I45 + I90 + I135)/2, S1 = I0 − I90
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections.abc import Callable, Sequence
@@ -310,25 +311,90 @@ def poisson_f32(lam: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return out.reshape(np.shape(lam))
 
 
-def normal_f32(shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
-    """Standard normal draws as float32, by Box–Muller on float32 uniforms: 1.4× the speed of
-    ``rng.standard_normal(dtype=float32)`` here. The 24-bit uniforms cut the tails at 5.8 σ
-    (a share of 8e-9 of the samples), far beyond anything a frame's statistics can see."""
+_SPARSE_SHARE = 1 / 16  # thinned events while they number fewer than this share of the pixels
+
+
+@dataclass
+class PolarizedPart:
+    """The part of a frame's mean electrons that the analyzer's angle changes, drawn as events.
+
+    Per pixel the mean is ``λ(c, s) = max(B0 + c·B1 + s·B2, 0)`` for the field's mean
+    ``(c, s) = (⟨cos 2θ⟩, ⟨sin 2θ⟩)``, ``|(c, s)| ≤ 1``. It never goes below
+    ``floor = max(B0 − h, 0)``, ``h = hypot(B1, B2)``, nor above ``floor + 2h``. So a Poisson draw
+    of λ is, exactly, a draw of ``floor`` (fixed: one ``PoissonCdf``) plus a draw of ``λ − floor``;
+    and that is a Poisson process of the fixed means ``2h`` thinned per event with probability
+    ``(λ − floor) / 2h``. The fixed process is a Poisson total spread over the pixels in
+    proportion to ``2h`` (its cumulative sum made once): at night a few thousand events a frame,
+    each thinned where it landed, instead of a pass per term of a CDF over every pixel.
+    """
+
+    B: tuple[np.ndarray, np.ndarray, np.ndarray]
+    floor: np.ndarray
+    floor_cdf: PoissonCdf
+    two_h: np.ndarray
+    cum: np.ndarray
+    width: int
+
+    @classmethod
+    def build(cls, B0: np.ndarray, B1: np.ndarray, B2: np.ndarray) -> PolarizedPart:
+        h = np.hypot(B1, B2)
+        floor = np.maximum(B0 - h, 0.0).astype(np.float32)
+        two_h = (2 * h).astype(np.float32)
+        cum = np.cumsum(two_h.ravel(), dtype=np.float64)
+        return cls((B0.ravel(), B1.ravel(), B2.ravel()), floor, PoissonCdf(floor), two_h.ravel(),
+                   cum, B0.shape[1])
+
+    @property
+    def sparse(self) -> bool:
+        return bool(self.cum.size) and float(self.cum[-1]) <= _SPARSE_SHARE * self.cum.size
+
+    def draw(self, cs: Sequence[tuple[float, float]], rng: np.random.Generator) -> np.ndarray:
+        """One frame's electrons, float32 (H, W); ``cs`` per field: even rows, odd rows."""
+        k = self.floor_cdf.draw(rng)
+        total = float(self.cum[-1])
+        n_events = int(rng.poisson(total))
+        at = np.searchsorted(self.cum, rng.random(n_events) * total, side="right")
+        np.minimum(at, self.cum.size - 1, out=at)  # a uniform that rounds up to the total
+        parity = (at // self.width) & 1
+        c = np.where(parity == 0, cs[0][0], cs[1][0])
+        s = np.where(parity == 0, cs[0][1], cs[1][1])
+        B0, B1, B2 = (b[at].astype(np.float64) for b in self.B)
+        lam = np.maximum(B0 + c * B1 + s * B2, 0.0)
+        keep = rng.random(n_events) * self.two_h[at] < lam - self.floor.ravel()[at]
+        flat = k.reshape(-1)
+        np.add.at(flat, at[keep], np.float32(1.0))
+        return k
+
+
+_NORMAL_BINS = 1 << 16
+
+
+@functools.lru_cache(maxsize=8)
+def _normal_table(scale: float) -> np.ndarray:
+    """The midpoint quantiles of the normal's 65,536 equal-probability bins × ``scale``."""
+    from scipy.special import ndtri
+
+    return (ndtri((np.arange(_NORMAL_BINS) + 0.5) / _NORMAL_BINS) * scale).astype(np.float32)
+
+
+def normal_f32(shape: tuple[int, ...], rng: np.random.Generator, *,
+               scale: float = 1.0) -> np.ndarray:
+    """Normal draws of standard deviation ``scale`` as float32: each a 16-bit uniform integer
+    looked up in a table of the normal's 65,536 equal-probability bins (the bin's midpoint
+    quantile), 2.6× the speed of a float32 Box–Muller here. The two outermost bins (beyond
+    ±4.33 σ, a share of 3e-5) are drawn exactly from the normal's tails, so the tails are not cut;
+    inside, a draw is off its exact quantile by at most half a bin (≤ 2e-5 σ at the centre)."""
     n = math.prod(shape)
-    h = (n + 1) // 2
-    out = np.empty(2 * h, np.float32)
-    r = rng.random(h, dtype=np.float32)
-    np.subtract(np.float32(1.0), r, out=r)  # (0, 1]: log is finite
-    np.log(r, out=r)
-    r *= np.float32(-2.0)
-    np.sqrt(r, out=r)
-    phase = rng.random(h, dtype=np.float32)
-    phase *= np.float32(2 * math.pi)
-    np.cos(phase, out=out[:h])
-    np.sin(phase, out=out[h:])
-    out[:h] *= r
-    out[h:] *= r
-    return out[:n].reshape(shape)
+    idx = rng.integers(0, _NORMAL_BINS, size=n, dtype=np.uint16)
+    out = np.take(_normal_table(float(scale)), idx)
+    edge = np.flatnonzero(idx + np.uint16(1) <= 1)  # bins 0 and 65535 (the sum wraps)
+    if edge.size:
+        from scipy.special import ndtri
+
+        u = (1.0 - rng.random(edge.size)) / _NORMAL_BINS  # (0, 1/65536]: the lower tail's
+        z = ndtri(u)
+        out[edge] = (np.where(idx[edge] == 0, z, -z) * scale).astype(np.float32)
+    return out.reshape(shape)
 
 
 @dataclass
@@ -389,6 +455,7 @@ class CameraSim:
         # The shot noise's CDF for the last analyzer state: frames of a still polarizer reuse it.
         self._shot: tuple[tuple[tuple[float, float], ...], PoissonCdf] | None = None
         self._last_key: tuple[tuple[float, float], ...] | None = None
+        self._polarized: PolarizedPart | None = None  # a moving analyzer's draws, made once
         self._render()
         # The settled AGC: the frame's mean signal (analyzer at 0°) brought to the target.
         p = self.params
@@ -523,26 +590,33 @@ class CameraSim:
         # its rounding); the constant parts were folded together once in _noisy_terms.
         e = self._shot_noise(fields, rng)
         # The optical-black clamp removes the mean dark level; its shot noise and DSNU remain.
-        e -= np.float32(p.dark_e)
-        e += normal_f32(e.shape, rng) * np.float32(p.read_e)
-        e += self._column_f32
+        e += normal_f32(e.shape, rng, scale=p.read_e)
+        e += self._column_f32  # the column pattern less the optical-black clamp's dark level
         e *= np.float32(g)
         v = np.minimum(e, np.float32(219.0 * p.white_clip), out=e)
         if p.gamma != 1.0:
             v = 219.0 * np.sign(v) * (np.abs(v) / 219.0) ** p.gamma
         v = luma(v)
         y = v + np.float32(p.black_dn)
-        y += normal_f32(y.shape, rng) * np.float32(p.adc_sigma_dn)
+        y += normal_f32(y.shape, rng, scale=p.adc_sigma_dn)
         return np.clip(np.rint(y, out=y), 1, 254, out=y).astype(np.uint8)
 
     def _shot_noise(self, fields: Sequence[FieldAngles], rng: np.random.Generator) -> np.ndarray:
         """Photo- and dark electrons drawn for one frame (H, W) float32. While the analyzer
-        stands still, its second frame tables the CDF (``PoissonCdf``) for the frames after it;
-        a frame of a new state is drawn without the table (most of a move's frames differ)."""
+        stands still, its second frame tables the CDF (``PoissonCdf``) for the frames after it.
+        A frame of a new state (most of a move's frames differ) is drawn as
+        :class:`PolarizedPart` (at night), or by ``poisson_f32`` (a strongly polarized scene,
+        where the thinned events would be many)."""
         key = tuple((f.mean_cos2, f.mean_sin2) for f in fields)
         if self._shot is not None and self._shot[0] == key:
             return self._shot[1].draw(rng)
         B0, B1, B2 = self._noisy_terms()
+        if self._last_key != key:
+            if self._polarized is None:
+                self._polarized = PolarizedPart.build(B0, B1, B2)
+            if self._polarized.sparse:
+                self._last_key, self._shot = key, None
+                return self._polarized.draw(key, rng)
         lam = np.empty(B0.shape, np.float32)
         for parity, f in enumerate(fields):
             rows = slice(parity, None, 2)
@@ -559,11 +633,11 @@ class CameraSim:
     def _noisy_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(A0·PRNU + dark, A1·PRNU, A2·PRNU) as float32 (H, W), made on first use."""
         if self._noisy is None:
-            pr = self.prnu_map
+            p, pr = self.params, self.prnu_map
             self._noisy = ((self.A[0] * pr + self.dark_map_e).astype(np.float32),
                            (self.A[1] * pr).astype(np.float32),
                            (self.A[2] * pr).astype(np.float32))
-            self._column_f32 = self.column_e.astype(np.float32)[None, :]
+            self._column_f32 = (self.column_e - p.dark_e).astype(np.float32)[None, :]
         return self._noisy
 
     def truth_arrays(self) -> dict[str, np.ndarray]:

@@ -11,6 +11,7 @@ frame's render on one pinned core, in this process, is the figure without the se
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import resource
@@ -119,6 +120,15 @@ def _frame_ms(key: str) -> float:
         _frame["wall"] = time_ms(lambda: cam.frame_dn(fields), repeat=60)
         _frame["cpu"] = time_ms(lambda: cam.frame_dn(fields), repeat=60,
                                 clock=time.thread_time_ns)
+        # While the polarizer turns every frame sees another angle (0.3 deg a field here).
+        turning = itertools.count()
+
+        def moving() -> None:
+            k = next(turning)
+            cam.frame_dn([field_angles(lambda t: 10.0 + 15.0 * t, 0.04 * k),
+                          field_angles(lambda t: 10.0 + 15.0 * t, 0.04 * k + 0.02)])
+
+        _frame["moving_cpu"] = time_ms(moving, repeat=60, clock=time.thread_time_ns)
     return _frame[key]
 
 
@@ -150,6 +160,9 @@ def cases() -> list[Case]:
             _frame_ms("wall"), "ms", "1 core (pinned), glass-cart 1e-3 lx")),
         Case("sim camera: one frame (CPU)", lambda: Measurement(
             _frame_ms("cpu"), "ms", "1 core (pinned), glass-cart 1e-3 lx")),
+        Case("sim camera: one frame while the polarizer moves (CPU)", lambda: Measurement(
+            _frame_ms("moving_cpu"), "ms", "1 core (pinned), glass-cart 1e-3 lx, a new angle "
+            "every frame")),
         Case("sim serve: camera frame time (wall, mean)",
              lambda: Measurement(_figure("render_ms"), "ms", on2)),
         Case("sim serve: camera frame time (wall, p95)",

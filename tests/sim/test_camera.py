@@ -322,7 +322,7 @@ def test_fast_poisson_draws_follow_the_poisson_law(tabled):
 
 
 def test_fast_normal_draws_are_standard_normal():
-    # The read and ADC noise come from normal_f32 (Box–Muller on float32 uniforms). Moments and
+    # The read and ADC noise come from normal_f32 (a table of the normal's quantiles). Moments and
     # the CDF at nine points against the standard normal, within 5 σ of their sampling noise.
     from sim.camera import normal_f32
 
@@ -335,5 +335,54 @@ def test_fast_normal_draws_are_standard_normal():
     for x in (-3.0, -2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0, 3.0):
         p = norm.cdf(x)
         assert np.mean(z <= x) == pytest.approx(p, abs=5 * math.sqrt(p * (1 - p) / n))
-    # Neighbours (the two halves of one Box–Muller pair sit n/2 apart) are uncorrelated.
+    # Draws n/2 apart are uncorrelated.
     assert abs(np.corrcoef(z[: n // 2], z[n // 2 : 2 * (n // 2)])[0, 1]) < 5 / math.sqrt(n / 2)
+
+
+def test_moving_analyzer_draws_follow_the_poisson_law_of_their_angle():
+    # A frame of a new analyzer state comes from PolarizedPart: a fixed floor from a table plus
+    # thinned events. Per pixel kind (a dim and a bright mean, a hot pixel, one whose floor
+    # clips at zero, an unpolarized one) and per field (even rows one angle, odd rows another),
+    # the draws' histogram must match the Poisson pmf of max(B0 + c·B1 + s·B2, 0) within 5
+    # binomial σ per count.
+    from scipy.stats import poisson
+
+    from sim.camera import PolarizedPart
+
+    kinds = np.array([  # B0, B1, B2
+        [0.7, 0.02, -0.01], [2.5, -0.03, 0.02], [30.0, 0.01, 0.01], [0.01, 0.02, 0.0],
+        [1.0, 0.0, 0.0]])
+    w = 20_000
+    B = [np.tile(np.repeat(kinds[:, j], w // len(kinds)), (2, 1)).astype(np.float32)
+         for j in range(3)]
+    part = PolarizedPart.build(*B)
+    assert part.sparse
+    cs = ((0.6, -0.8), (-0.28, 0.96))  # on the unit circle: the analyzer standing in a field
+    rng = np.random.default_rng(5)
+    draws = np.stack([part.draw(cs, rng) for _ in range(50)])  # (50, 2, w)
+    assert draws.dtype == np.float32
+    n_per = 50 * (w // len(kinds))
+    for parity, (c, s) in enumerate(cs):
+        for i, (b0, b1, b2) in enumerate(kinds):
+            lam = max(b0 + c * b1 + s * b2, 0.0)
+            cols = slice(i * (w // len(kinds)), (i + 1) * (w // len(kinds)))
+            k = draws[:, parity, cols].astype(np.int64).ravel()
+            counts = np.bincount(k, minlength=int(poisson.ppf(1 - 1e-6, lam)) + 2)
+            p = poisson.pmf(np.arange(counts.size), lam)
+            tol = 5 * np.sqrt(p * (1 - p) / n_per) + 2 / n_per
+            assert np.all(np.abs(counts / n_per - p) <= tol), (parity, i)
+
+
+def test_fast_normal_tails_are_the_normals_own():
+    # The outermost bins of normal_f32's table (beyond ±4.33 σ) are drawn from the exact tails:
+    # the share beyond ±4.5 σ matches the normal's (a cut tail would give none), within 5 σ.
+    from sim.camera import normal_f32
+
+    rng = np.random.default_rng(2)
+    n = 4_000_000
+    z = normal_f32((n,), rng, scale=2.0).astype(np.float64) / 2.0
+    for x in (4.5, 4.7):
+        p = 2 * norm.sf(x)
+        got = np.count_nonzero(np.abs(z) > x)
+        assert got > 0 and abs(got - n * p) <= 5 * math.sqrt(n * p) + 1, (x, got, n * p)
+    assert z.std() == pytest.approx(1.0, abs=5 * math.sqrt(2 / n))
