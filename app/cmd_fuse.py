@@ -74,7 +74,8 @@ def cmd_fuse(args: argparse.Namespace) -> int:
     summary["out"] = str(out)
     t = summary["target"]
     if t is None:
-        text = f"{out}: pane found, no target behind it"
+        notes = summary.get("target_notes") or []
+        text = f"{out}: pane found, no target behind it" + (f" ({notes[-1]})" if notes else "")
     elif t["case"] == "contact":
         text = (f"{out}: target at {t['range_m']:.3f} ± {t['range_sigma_m']:.3f} m (contact); "
                 f"report {out / 'report.html'}")
@@ -121,6 +122,7 @@ def fuse_session(session: Path, calib_path: Path, *, progress: Any = None
         "report.html": page.encode("utf-8"),
     }
     return files, {"session": str(session), "target": target, "glass": glass,
+                   "target_notes": list(res.target_notes),
                    "timings_s": {k: round(v, 4) for k, v in res.timings_s.items()}}
 
 
@@ -164,7 +166,12 @@ def metrics(res: Any, *, n_frames: int) -> dict[str, Any]:
         "target_blob": None if blob is None else {
             "bottom_line": np.round(blob.bottom_line, 4).tolist(), "u_range": list(blob.u_range),
             "edge_rms_px": round(blob.bottom_rms_px, 3), "edge_columns": blob.bottom_n,
-            "contact_hidden": blob.touches_bottom, "contrast_sigma": round(blob.contrast, 2)},
+            "contact_hidden": blob.touches_bottom, "contrast_sigma": round(blob.contrast, 2),
+            "foot_edge": None if blob.edge is None else {
+                "sigma_px": round(blob.edge.sigma_v_px(0.5 * sum(blob.u_range)), 3),
+                "step_snr": round(blob.edge.snr, 2),
+                "weights_s0_s1_s2": np.round(blob.edge.weights, 4).tolist()}},
+        "target_notes": list(res.target_notes),
         "timings_s": {k: round(v, 4) for k, v in res.timings_s.items()},
     }
 

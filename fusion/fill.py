@@ -19,9 +19,13 @@ fitted to the central 80 % of the columns (the blob's rounded corners left out).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from fusion.footedge import FootEdge
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +45,8 @@ class TargetBlob:
     touches_bottom : the blob reaches the footprint's bottom (its floor contact is hidden).
     top_v : the blob's top row at its central columns (median), pixels.
     contrast : median |S0 − background| inside the blob over the residual's σ.
+    edge : the lowest edge measured on all Stokes planes (:mod:`fusion.footedge`), where the
+        foot is in view; ``bottom_line`` and ``u_range`` are then its.
     """
 
     mask: np.ndarray
@@ -52,6 +58,7 @@ class TargetBlob:
     touches_bottom: bool
     top_v: float
     contrast: float
+    edge: FootEdge | None = None
 
 
 def footprint_mask(corners_uv: np.ndarray, size: tuple[int, int], *, margin_px: int = 6
@@ -213,18 +220,63 @@ def _crossing(prof: np.ndarray, level: float, near: int) -> float | None:
     return i + float((level - a) / (b - a))
 
 
-def find_target(s0: np.ndarray, footprint: np.ndarray, *,
+def find_target(stokes: np.ndarray, footprint: np.ndarray, *,
                 sigmas_px: tuple[float, ...] = (3.0, 6.0, 10.0), min_contrast: float = 6.0,
-                max_edge_rms_px: float = 2.0) -> TargetBlob | None:
-    """:func:`segment_target` at the least smoothing that gives a clean blob: contrast of at
-    least ``min_contrast`` σ and a lowest edge straight to ``max_edge_rms_px`` (at 10⁻³ lx a
-    few frames per angle leave the target under the noise at 3 px; more blur finds it)."""
+                max_edge_rms_px: float = 2.0, min_foot_contrast: float = 4.0,
+                min_foot_snr: float = 4.0, max_foot_sigma_px: float = 4.0,
+                why: list[str] | None = None) -> TargetBlob | None:
+    """The target in the Stokes image (3, H, W), at the least smoothing that gives a clean one.
+
+    A blob is segmented in S0 (:func:`segment_target`). Where it reaches the footprint's bottom
+    (its foot hidden) it must have a contrast of ``min_contrast`` σ and a lowest edge straight
+    to ``max_edge_rms_px``. Where its foot may be in view the blob need only stand out by
+    ``min_foot_contrast`` σ: its lowest edge is then measured on all three planes
+    (:func:`fusion.footedge.foot_edge`) and must be a step of ``min_foot_snr`` times its
+    standard error, its row known to ``max_foot_sigma_px``. (At 10⁻³ lx a few frames per
+    angle leave the target under the noise at 3 px; more blur finds it.) Each smoothing
+    tried and refused appends its reason to ``why``.
+    """
+    from fusion.footedge import foot_edge
+
+    if stokes.ndim != 3 or stokes.shape[0] != 3:
+        raise ValueError(f"stokes must be (3, H, W), got {stokes.shape}")
     for sigma in sigmas_px:
-        blob = segment_target(s0, footprint, sigma_px=sigma)
-        if blob is not None and blob.contrast >= min_contrast \
-                and blob.bottom_rms_px <= max_edge_rms_px:
-            return blob
+        blob = segment_target(stokes[0], footprint, sigma_px=sigma)
+        if blob is None:
+            _refuse(why, f"smoothing {sigma:g} px: nothing stands out behind the pane")
+            continue
+        if blob.touches_bottom:
+            if blob.contrast >= min_contrast and blob.bottom_rms_px <= max_edge_rms_px:
+                return blob
+            _refuse(why, f"smoothing {sigma:g} px: a blob of contrast {blob.contrast:.1f} σ, "
+                    f"lowest edge straight to {blob.bottom_rms_px:.1f} px")
+            continue
+        if blob.contrast < min_foot_contrast:
+            _refuse(why, f"smoothing {sigma:g} px: a blob of contrast {blob.contrast:.1f} σ only")
+            continue
+        u_mid = 0.5 * (blob.u_range[0] + blob.u_range[1])
+        e = foot_edge(stokes, footprint, blob.mask, float(np.polyval(blob.bottom_line, u_mid)))
+        if e is None or e.snr < min_foot_snr:
+            _refuse(why, f"smoothing {sigma:g} px: no step at the target's foot"
+                    + ("" if e is None else f" (the step is {e.snr:.1f} × its error)"))
+            continue
+        u_mid = 0.5 * (e.u_range[0] + e.u_range[1])
+        if e.sigma_v_px(u_mid) > max_foot_sigma_px:
+            _refuse(why, f"smoothing {sigma:g} px: the foot's row known to "
+                    f"{e.sigma_v_px(u_mid):.1f} px only (the step is {e.snr:.1f} × its error)")
+            continue
+        fp_rows = np.flatnonzero(footprint[:, int(u_mid)])
+        gap = float(fp_rows[-1] - np.polyval(e.line, u_mid)) if fp_rows.size else 0.0
+        return replace(blob, bottom_line=e.line, u_range=e.u_range,
+                       bottom_rms_px=e.rms_px, bottom_n=int(e.u_groups.size),
+                       touches_bottom=gap < CONTACT_GAP_PX, edge=e)
     return None
+
+
+def _refuse(why: list[str] | None, reason: str) -> None:
+    log.info("%s", reason)
+    if why is not None:
+        why.append(reason)
 
 
 def image_points(blob: TargetBlob, *, step_px: int = 4) -> np.ndarray:

@@ -1,6 +1,7 @@
 """One session fused: the steps of ``polarfuse fuse`` on plain arrays, in order.
 
 1. Stokes from the four exposures (``fusion.polarization``), Gaussian-filtered; DoP, AoP.
+   (The target is segmented on the unfiltered planes, step 5.)
 2. The LiDAR frames accumulated per slot (``fusion.cloud``), gated to the sensor's 0.2–40 m.
 3. The pane (``fusion.glass``): plane, visible corners, blind zone.
 4. Every LiDAR point coloured through the occlusion-aware projection (``fusion.projection``);
@@ -57,6 +58,7 @@ class FuseResult:
     glass, floor, blob, target : the pane, the floor, the target's image blob and its range.
     image_cloud : image-derived points (``source = image``) of the target.
     timings_s : wall time of each step.
+    target_notes : why no target was found (each smoothing tried and its reason), else empty.
     """
 
     stokes: np.ndarray
@@ -73,17 +75,21 @@ class FuseResult:
     image_uv: np.ndarray
     corners_uv: np.ndarray
     timings_s: dict[str, float] = field(default_factory=dict)
+    target_notes: list[str] = field(default_factory=list)
 
 
 def polarization_maps(images: dict[float, np.ndarray], *, sigma_px: float = 1.5
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(Stokes (3, H, W), DoP, AoP in degrees) from exposures at 0/45/90/135°, filtered."""
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(Stokes (3, H, W) filtered, DoP, AoP in degrees, Stokes unfiltered) from exposures at
+    0/45/90/135°. The target is segmented on the unfiltered planes: its hot pixels (the same
+    in all four exposures, so in S0 only) are single pixels there, which a median removes,
+    and a Gaussian would first spread into blobs of ten times the foot's contrast."""
     from fusion.polarization import dop_aop, filter_stokes, stokes
 
     S = stokes([images[a] for a in ANGLES_DEG], list(ANGLES_DEG))
     Sf = filter_stokes(S, method="gaussian", sigma_px=sigma_px)
     dop, aop = dop_aop(Sf, s0_floor=1e-6)
-    return Sf, dop, aop
+    return Sf, dop, aop, S
 
 
 def fuse(images: dict[float, np.ndarray], dirs_lidar: np.ndarray, range_m: np.ndarray,
@@ -115,7 +121,7 @@ def fuse(images: dict[float, np.ndarray], dirs_lidar: np.ndarray, range_m: np.nd
         t0 = now
         report(name, frac)
 
-    S, dop, aop = polarization_maps(images)
+    S, dop, aop, S_raw = polarization_maps(images)
     edge = edge_strength(S[0])
     lap("polarization", 0.2)
     k = np.asarray(range_m).shape[0] if np.asarray(range_m).ndim == 2 else 1
@@ -135,7 +141,8 @@ def fuse(images: dict[float, np.ndarray], dirs_lidar: np.ndarray, range_m: np.nd
     lap("projection", 0.75)
     corners_uv, _ = project_points(glass.corners_lidar, camera.K, camera.dist, camera.R,
                                    camera.t)
-    blob = find_target(S[0], footprint_mask(corners_uv, camera.size))
+    why: list[str] = []
+    blob = find_target(S_raw, footprint_mask(corners_uv, camera.size), why=why)
     # The floor in front of the glass: points on the sensors' side of the pane's plane.
     front = cloud.xyz_m @ glass.plane[:3] + glass.plane[3] > 0.05
     floor = fit_floor(cloud.select(front), seed=seed)
@@ -146,7 +153,7 @@ def fuse(images: dict[float, np.ndarray], dirs_lidar: np.ndarray, range_m: np.nd
     image_cloud, image_uv = _image_cloud(blob, target, camera, cloud.n_slots)
     lap("target", 1.0)
     return FuseResult(S, dop, aop, edge, cloud, proj, glass, floor, blob, target, image_cloud,
-                      image_uv, corners_uv, tim)
+                      image_uv, corners_uv, tim, [] if blob is not None else why)
 
 
 def _image_cloud(blob: TargetBlob | None, target: Target | None, camera: Camera,

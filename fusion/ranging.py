@@ -142,7 +142,10 @@ def range_target(blob: TargetBlob, floor: Floor, pane_plane: np.ndarray | None, 
     _, d1 = camera_rays(np.array([[us[i], vs[i] + 1.0]]), K=K, dist=dist, R=R, t=t)
     p1 = ray_plane(origin, d1, floor.plane)[0]
     dr_dv = abs(float(np.hypot(p1[0], p1[1])) - r)
-    sigma_v = max(blob.bottom_rms_px / np.sqrt(max(blob.bottom_n, 1)), edge_floor_px)
+    if blob.edge is not None:  # its σ from the column groups' scatter: grows with the noise
+        sigma_v = max(blob.edge.sigma_v_px(float(us[i])), edge_floor_px)
+    else:
+        sigma_v = max(blob.bottom_rms_px / np.sqrt(max(blob.bottom_n, 1)), edge_floor_px)
     h_cam = float(origin @ floor.plane[:3] + floor.plane[3])
     sigma = float(np.sqrt((dr_dv * sigma_v) ** 2 + (r * floor.sigma_h_m / h_cam) ** 2
                           + 0.005 ** 2))
