@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from fusion.board_image import BoardGeometry, find_board
-from fusion.board_lidar import BoardInLidar, find_board_lidar
+from fusion.board_lidar import BoardInLidar, Checker, find_board_lidar
 from fusion.calibration import calibrate, evaluate, pair_errors
 from fusion.calibration.recipe import CalibrationRun
 from fusion.camera import Camera, normalized, to_pixels
@@ -80,7 +80,8 @@ def pose_pairs(session: str | Path, *, geometry: BoardGeometry = BENCH_BOARD,
     m = geometry.margin_m
     width = (geometry.cols - 1) * geometry.square_m + 2 * m
     height = (geometry.rows - 1) * geometry.square_m + 2 * m
-    board = find_board_lidar(cloud, fi.dirs_lidar, width_m=width, height_m=height)
+    board = find_board_lidar(cloud, fi.dirs_lidar, width_m=width, height_m=height,
+                             checker=Checker(geometry.square_m, m, geometry.cols, geometry.rows))
     if board is None:
         return BoardMiss(name, "lidar", f"no flat {width:g} x {height:g} m board in the cloud")
     inner_xy = geometry.inner_xy_m()

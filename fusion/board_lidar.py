@@ -21,6 +21,19 @@ edge constrains it; an edge crossing the grid obliquely constrains it to well be
 spacing. The parameters' covariance is the inverse Hessian of that likelihood (the labels
 being the measurement), to which the plane's own uncertainty is added.
 
+The checker. Its squares reflect at 905 nm as two levels (e.g. 4 and 37 on the reflectivity
+byte), so the beams on the board carry its pattern: each internal line of the checker, crossed
+by the beam grid as the outer edges are, constrains the rectangle the same way (dark/bright
+labels, a logistic in the signed distance to the nearest line) — 15 lines beside the 4 edges,
+and without the edges' mixed pixels. Given ``checker``, the rectangle fitted to the edges picks
+the pattern's parity and the fit is redone with both; the outer corners land within a
+millimetre instead of 2–3 mm. A board of one grey in the LiDAR keeps the edges only.
+
+Range walk. The LiDAR reads bright returns short and dark ones long (physics.md §4.4: about
+−1 cm per decade of reflectivity); on a checker the two greys sit ~7 mm apart and the plane
+through all of them ~1 mm in front of the board. The plane is fitted with the walk
+b·log10((I + 1)/11) taken out of every point along its ray, b fitted on the board itself.
+
 Frames. LiDAR frame (X right, Y boresight, Z up), metres. The board's frame: x along its width
 to the right as the sensors see it, y along its height downward, z = x × y along the normal
 away from the sensors; the origin is the top-left outer corner — the order and sense of
@@ -40,6 +53,10 @@ from fusion.cloud import Cloud, fit_plane_ransac
 
 log = logging.getLogger(__name__)
 
+# The ML-30S's range walk is zero near this reflectivity byte (physics.md §4.4: measured on the
+# real unit, −1.0 cm per decade about I = 10); the board fits the slope, not this zero.
+WALK_ZERO_REFL = 10.0
+
 
 @dataclass(frozen=True)
 class BoardInLidar:
@@ -55,6 +72,9 @@ class BoardInLidar:
     plane_rms_m : RMS distance of the board's points to the plane, metres.
     n_points : points on the board. n_labelled : beams labelled for the edge fit.
     width_m, height_m : the board size fitted.
+    walk_m_per_decade : the range walk's slope fitted on the board, metres per decade of
+        reflectivity (0 when the board shows one grey).
+    checker_used : whether the checker's lines in reflectivity entered the fit.
     """
 
     corners_lidar_m: np.ndarray
@@ -68,6 +88,8 @@ class BoardInLidar:
     n_labelled: int
     width_m: float
     height_m: float
+    walk_m_per_decade: float = 0.0
+    checker_used: bool = False
 
     def board_to_lidar(self, xy_board_m: np.ndarray) -> np.ndarray:
         """LiDAR-frame points (N, 3), metres, of board points (N, 2), metres from the top-left
@@ -184,8 +206,9 @@ def _hessian(fn: Callable[[np.ndarray], float], p: np.ndarray, steps: np.ndarray
 
 
 def _labels(piece: _Piece, cloud: Cloud, dirs_lidar: np.ndarray, *, plane_tol_m: float,
-            reach_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """In-plane points (M, 2) of the beams near the piece and their labels (+1 on, −1 off)."""
+            reach_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """In-plane points (M, 2) of the beams near the piece, their labels (+1 on, −1 off) and
+    reflectivity (M,) (0 where the beam returned nothing)."""
     n, d0 = piece.plane[:3], piece.plane[3]
     cosang = dirs_lidar @ n
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -197,17 +220,70 @@ def _labels(piece: _Piece, cloud: Cloud, dirs_lidar: np.ndarray, *, plane_tol_m:
     hi = piece.uv_m.max(axis=0) + reach_m
     near = ok & np.all((uv >= lo) & (uv <= hi), axis=1)
     rng_m = np.full(len(dirs_lidar), np.inf)  # no return: the beam went past the board
+    refl = np.zeros(len(dirs_lidar))
     has = cloud.slot >= 0
     rng_m[cloud.slot[has]] = cloud.range_m[has]
+    refl[cloud.slot[has]] = cloud.intensity[has]
     delta = rng_m - np.where(ok, t_m, np.nan)
     on = near & (np.abs(delta) <= plane_tol_m)
     off = near & (delta > plane_tol_m)
     keep = on | off
-    return uv[keep], np.where(on[keep], 1.0, -1.0)
+    return uv[keep], np.where(on[keep], 1.0, -1.0), refl[keep]
 
 
-def _fit_rectangle(uv: np.ndarray, sign: np.ndarray, start: np.ndarray, w: float, h: float,
-                   tau_m: float) -> tuple[np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class Checker:
+    """The board's checker as the LiDAR sees it, in reflectivity: its internal lines lie
+    ``first_m + k·square_m`` from the board's left (top) outer edge, k = 0 … ``n_x`` − 1
+    (``n_y`` − 1) — :class:`fusion.board_image.BoardGeometry`'s inner corners' lines."""
+
+    square_m: float
+    first_m: float
+    n_x: int
+    n_y: int
+
+
+@dataclass(frozen=True)
+class _Labels:
+    """What the rectangle is fitted to: the edge labels (in-plane points (M, 2), ±1 on/off)
+    and, when the checker shows in reflectivity, the on-board beams' points (K, 2) with ±1
+    dark/bright and the parity (±1) of the checker that matched them."""
+
+    uv: np.ndarray
+    sign: np.ndarray
+    uv_c: np.ndarray | None = None
+    dark: np.ndarray | None = None
+    checker: Checker | None = None
+    parity: float = 1.0
+
+
+def _checker_distance(uv: np.ndarray, p: np.ndarray, w: float, h: float, ch: Checker
+                      ) -> np.ndarray:
+    """Signed distance (N,) of in-plane points to the nearest internal checker line of the
+    rectangle p, positive on the squares of even parity (counted from the top-left)."""
+    c, s = np.cos(p[2]), np.sin(p[2])
+    d = uv - p[:2]
+    out = []
+    for coord, n in ((c * d[:, 0] + s * d[:, 1] + w / 2, ch.n_x),
+                     (-s * d[:, 0] + c * d[:, 1] + h / 2, ch.n_y)):
+        k = np.clip(np.round((coord - ch.first_m) / ch.square_m), 0, n - 1)
+        off = coord - (ch.first_m + k * ch.square_m)
+        out.append((off, k + (off > 0)))  # the square index: lines passed
+    (dx, ix), (dy, iy) = out
+    return np.where((ix + iy) % 2 == 0, 1.0, -1.0) * np.minimum(np.abs(dx), np.abs(dy))
+
+
+def _nll_all(p: np.ndarray, lab: _Labels, w: float, h: float, tau_m: float) -> float:
+    """−log-likelihood of the edge labels and, when present, the checker's dark/bright ones."""
+    out = _nll(p, lab.uv, lab.sign, w, h, tau_m)
+    if lab.checker is not None and lab.uv_c is not None and lab.dark is not None:
+        z = lab.parity * lab.dark * _checker_distance(lab.uv_c, p, w, h, lab.checker) / tau_m
+        out += float(np.sum(np.logaddexp(0.0, -z)))
+    return out
+
+
+def _fit_rectangle(lab: _Labels, start: np.ndarray, w: float, h: float, tau_m: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """The rectangle (centre u, v, rotation) of the labels' maximum likelihood, and its
     covariance (3, 3)."""
     from scipy.optimize import minimize
@@ -216,14 +292,14 @@ def _fit_rectangle(uv: np.ndarray, sign: np.ndarray, start: np.ndarray, w: float
     step = np.array([0.01, 0.01, 0.02])  # 1 cm, 1 cm, 1.1°: the start's own uncertainty
     for tau in (4 * tau_m, 2 * tau_m, tau_m):  # coarse to fine: wide basins first
         simplex = np.vstack([p, p + np.diag(step)])
-        res = minimize(_nll, p, args=(uv, sign, w, h, tau), method="Nelder-Mead",
+        res = minimize(_nll_all, p, args=(lab, w, h, tau), method="Nelder-Mead",
                        options={"xatol": 1e-5, "fatol": 1e-6, "maxiter": 4000,
                                 "initial_simplex": simplex})
         p = res.x
         step = step / 4
 
     def f(q: np.ndarray) -> float:
-        return _nll(q, uv, sign, w, h, tau_m)
+        return _nll_all(q, lab, w, h, tau_m)
 
     hess = _hessian(f, p, np.array([tau_m / 2, tau_m / 2, tau_m / (2 * max(w, h))]))
     try:
@@ -233,6 +309,47 @@ def _fit_rectangle(uv: np.ndarray, sign: np.ndarray, start: np.ndarray, w: float
     if not np.all(np.isfinite(cov)) or np.any(np.diag(cov) <= 0):
         cov = np.diag([tau_m**2, tau_m**2, (tau_m / max(w, h)) ** 2])
     return p, cov
+
+
+def _two_levels(refl: np.ndarray) -> np.ndarray | None:
+    """+1 dark, −1 bright for reflectivities (K,) that fall in two clear levels (two-means on
+    log reflectivity, the levels at least 2× apart, each a tenth of the beams), else None."""
+    x = np.log(np.asarray(refl, dtype=np.float64) + 1.0)
+    if len(x) < 20:
+        return None
+    lo, hi = np.percentile(x, [10, 90])
+    for _ in range(20):
+        cut = 0.5 * (lo + hi)
+        dark = x < cut
+        if dark.all() or not dark.any():
+            return None
+        lo, hi = float(x[dark].mean()), float(x[~dark].mean())
+    share = dark.mean()
+    if hi - lo < np.log(2.0) or not 0.1 <= share <= 0.9:
+        return None
+    return np.where(x < 0.5 * (lo + hi), 1.0, -1.0)
+
+
+def _with_checker(lab: _Labels, refl: np.ndarray, edges: np.ndarray, w: float, h: float,
+                  checker: Checker | None) -> _Labels:
+    """The labels with the checker's added, when it shows (:func:`_two_levels`) and the
+    rectangle fitted to the edges alone agrees with one parity of it on nine beams in ten
+    (the edges put the rectangle within a few millimetres; the piece's principal axes, the
+    edge fit's start, can be off by 15° on a tilted board)."""
+    if checker is None:
+        return lab
+    on = lab.sign > 0
+    dark = _two_levels(refl[on])
+    if dark is None:
+        log.info("the checker does not show in the LiDAR's reflectivity; edges only")
+        return lab
+    uv_c = lab.uv[on]
+    agree = float(np.mean(dark * _checker_distance(uv_c, edges, w, h, checker) > 0))
+    if 0.1 < agree < 0.9:
+        log.info("the checker in reflectivity agrees with the edges on %.0f %% of the beams; "
+                 "edges only", 100 * max(agree, 1 - agree))
+        return lab
+    return _Labels(lab.uv, lab.sign, uv_c, dark, checker, 1.0 if agree >= 0.9 else -1.0)
 
 
 def _start(piece: _Piece, w: float, h: float) -> np.ndarray:
@@ -260,6 +377,7 @@ def find_board_lidar(
     cluster_eps_m: float = 0.06,
     size_tolerance: float = 0.2,
     edge_softness_m: float = 0.003,
+    checker: Checker | None = None,
     seed: int = 0,
 ) -> BoardInLidar | None:
     """The board of ``width_m`` × ``height_m`` in an accumulated cloud, or None when no flat
@@ -277,6 +395,8 @@ def find_board_lidar(
         spacings at the board's range).
     size_tolerance : relative difference of a piece's extent from the board's accepted.
     edge_softness_m : τ of the edge labels' logistic, metres (about the footprint radius).
+    checker : the board's checker; where its squares show as two levels of reflectivity,
+        every internal line of it constrains the fit as the outer edges do.
     seed : RANSAC seed.
     """
     for name, v in (("width_m", width_m), ("height_m", height_m), ("plane_tol_m", plane_tol_m),
@@ -302,21 +422,62 @@ def find_board_lidar(
         return None
     piece = min(fits, key=misfit)
     return _board_from_piece(piece, near, dirs, width_m=width_m, height_m=height_m,
-                             plane_tol_m=plane_tol_m, tau_m=edge_softness_m)
+                             plane_tol_m=plane_tol_m, tau_m=edge_softness_m,
+                             checker=checker)
+
+
+def _walk_plane(xyz: np.ndarray, refl: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                             np.ndarray, float]:
+    """The plane of a flat piece's points (N, 3) with the range walk of their reflectivity
+    (N,) taken out: Δr = b·log10((I + 1)/(I₀ + 1)), zero at I₀ = :data:`WALK_ZERO_REFL`
+    (physics.md §4.4), the slope b fitted here — the board's dark and bright squares sit at
+    two levels of reflectivity, and the plane through both is what fixes b. Returns the
+    walk-corrected points, the plane (unit normal toward the LiDAR), the singular values of
+    the corrected points about their mean, and b (metres per decade)."""
+    g = np.log10((np.asarray(refl, dtype=np.float64) + 1.0) / (WALK_ZERO_REFL + 1.0))
+    unit = xyz / np.linalg.norm(xyz, axis=1, keepdims=True)
+    b = 0.0
+    # A flat piece of one grey shows no b: left at 0. Otherwise the residual along the normal
+    # is (u·n)·Δb·g: least squares for Δb (the plane's offset taking the mean), three times.
+    for _ in range(3 if g.std() > 0.05 else 0):
+        plane, _ = _plane_of(xyz - unit * (b * g)[:, None])
+        a = (unit @ plane[:3]) * g
+        r = (xyz - unit * (b * g)[:, None]) @ plane[:3]
+        a_c = a - a.mean()
+        b += float(np.sum(a_c * (r - r.mean())) / max(float(np.sum(a_c * a_c)), 1e-300))
+    pts = xyz - unit * (b * g)[:, None]
+    plane, sv = _plane_of(pts)
+    return pts, plane, sv, b
+
+
+def _plane_of(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares plane of points (N, 3), unit normal toward the LiDAR, and the points'
+    singular values about their mean (3,)."""
+    c = xyz.mean(axis=0)
+    _, sv, vt = np.linalg.svd(xyz - c, full_matrices=False)
+    normal = vt[2] if vt[2] @ c < 0 else -vt[2]
+    return np.append(normal, -normal @ c), sv
 
 
 def _board_from_piece(piece: _Piece, cloud: Cloud, dirs: np.ndarray, *, width_m: float,
-                      height_m: float, plane_tol_m: float, tau_m: float) -> BoardInLidar:
-    # Refit the plane on the piece's points by least squares, and re-take its frame.
-    c = piece.xyz_m.mean(axis=0)
-    _, sv, vt = np.linalg.svd(piece.xyz_m - c, full_matrices=False)
-    normal = vt[2] if vt[2] @ c < 0 else -vt[2]
-    plane = np.append(normal, -normal @ c)
-    piece = _piece(piece.xyz_m, plane)
+                      height_m: float, plane_tol_m: float, tau_m: float,
+                      checker: Checker | None) -> BoardInLidar:
+    """The board's pose from its piece: the walk-corrected plane, then the rectangle."""
+    from scipy.spatial import cKDTree
+
+    # Refit the plane on the piece's points by least squares, walk taken out, and re-take
+    # its frame. The piece's reflectivities: its points are the cloud's own.
+    _, at = cKDTree(cloud.xyz_m).query(piece.xyz_m)
+    xyz, plane, sv, walk_b = _walk_plane(piece.xyz_m, cloud.intensity[at])
+    piece = _piece(xyz, plane)
     resid = piece.xyz_m @ plane[:3] + plane[3]
     rms = float(np.sqrt(np.mean(resid**2)))
-    uv, sign = _labels(piece, cloud, dirs, plane_tol_m=plane_tol_m, reach_m=0.1)
-    p, cov = _fit_rectangle(uv, sign, _start(piece, width_m, height_m), width_m, height_m, tau_m)
+    uv, sign, refl = _labels(piece, cloud, dirs, plane_tol_m=plane_tol_m, reach_m=0.1)
+    edges = _Labels(uv, sign)
+    p, cov = _fit_rectangle(edges, _start(piece, width_m, height_m), width_m, height_m, tau_m)
+    lab = _with_checker(edges, refl, p, width_m, height_m, checker)
+    if lab.checker is not None:
+        p, cov = _fit_rectangle(lab, p, width_m, height_m, tau_m)
     ca, sa = np.cos(p[2]), np.sin(p[2])
     ax_u = np.array([ca, sa])  # the width's direction in (e_u, e_v)
     ax_v = np.array([-sa, ca])
@@ -349,4 +510,6 @@ def _board_from_piece(piece: _Piece, cloud: Cloud, dirs: np.ndarray, *, width_m:
         n_labelled=len(uv),
         width_m=float(width_m),
         height_m=float(height_m),
+        walk_m_per_decade=walk_b,
+        checker_used=lab.checker is not None,
     )

@@ -31,9 +31,10 @@ def test_three_poses_calibrate_within_the_targets_held_out(board_sessions):
     assert held.e_avg_mm <= 5.0 and held.e_max_mm <= 15.0
     truth = json.loads((sessions[0] / "truth.json").read_text())["extrinsics"]
     cal = run.run.calibration
-    # Three poses only (make test's budget): the 0.1°/1 cm target is for ten, in make bench.
-    assert rotation_angle_deg(cal.R, np.asarray(truth["R"])) < 0.5
-    assert np.linalg.norm(cal.t - np.asarray(truth["t"])) < 0.03
+    # Three poses only (make test's budget): 0.023°, 2.0 mm on seed 0 (0.077°, 2.5 mm the
+    # worst of seeds 0–2); the 0.1°/1 cm target is for ten poses, over seeds in make bench.
+    assert rotation_angle_deg(cal.R, np.asarray(truth["R"])) < 0.15
+    assert np.linalg.norm(cal.t - np.asarray(truth["t"])) < 0.005
     doc = run.record()
     assert doc["metrics"]["heldout"]["folds"] == 3
     assert [p["pairs"] for p in doc["board"]["poses"]] == [59, 59, 59]
