@@ -1,7 +1,9 @@
 """Figures of board calibration: the solver on 200 board pairs, and a seed sweep of the whole
 chain (render 10 board poses, find the board in both sensors, calibrate, leave one pose out)
 against the simulator's truth. The sweep's seeds: ``POLARFUSE_BENCH_BOARD_SEEDS`` (default
-"0,1"; each seed renders ten sessions, minutes)."""
+"0,1,2"; each seed renders ten sessions, minutes; ``POLARFUSE_BENCH_RENDERS`` keeps them).
+A row per seed (its rotation error, the rest and pass/fail against the issue's targets beside
+it), then the worst of the seeds per target."""
 
 from __future__ import annotations
 
@@ -68,57 +70,136 @@ def _solver_case(k_given: bool) -> Measurement:
                        "thread CPU time")
 
 
+# The issue's targets for ten poses, each seed: (key, sense, bound, unit).
+TARGETS = [("rot_deg", max, 0.1, "deg"), ("trans_mm", max, 10.0, "mm"), ("rate", min, 0.98, ""),
+           ("e_avg_mm", max, 5.0, "mm"), ("e_max_mm", max, 15.0, "mm"),
+           ("lidar_corner_mm", max, 5.0, "mm"), ("image_corner_px", max, 0.5, "px")]
+
+
+def _seeds() -> list[int]:
+    return [int(s) for s in os.environ.get("POLARFUSE_BENCH_BOARD_SEEDS", "0,1,2").split(",")]
+
+
 @functools.cache
-def _sweep() -> list[dict[str, float]]:
+def _render_root() -> Path:
+    """Where the sweep's sessions live: ``POLARFUSE_BENCH_RENDERS`` (kept, reused: a session
+    ``s{seed}-p{pose}`` there is not rendered again), else a folder removed at exit."""
+    import atexit
+    import shutil
+
+    given = os.environ.get("POLARFUSE_BENCH_RENDERS")
+    if given:
+        Path(given).mkdir(parents=True, exist_ok=True)
+        return Path(given)
+    tmp = Path(tempfile.mkdtemp(prefix="bench-calib-"))
+    atexit.register(shutil.rmtree, tmp, ignore_errors=True)
+    return tmp
+
+
+def _sessions(seed: int) -> list[Path]:
+    from app.simrender import render_session
+    from drivers.fileio import shared_data_dir
+
+    cal = shared_data_dir() / "ml30s" / "ML30S_A1_Default.cal"
+    out = []
+    for pose in range(POSES):
+        s = _render_root() / f"s{seed}-p{pose}"
+        if not (s / "truth.json").is_file():
+            render_session(s, scene="calib-board", seed=seed, pose=pose, cal=cal,
+                           overwrite=True)
+        out.append(s)
+    return out
+
+
+def _corner_errors(run: Any, truth: dict[str, Any]) -> tuple[float, float]:
+    """Mean LiDAR outer-corner error (mm) and mean image inner-corner error (px) over the
+    poses, against the truth (the pixels through the true projection, lens included)."""
+    import json
+
+    import cv2
+
+    from app.calib_board import BENCH_BOARD
+    from tests.calib.conftest import board_truth_corners
+
+    k = np.asarray(truth["intrinsics"]["K"])
+    dist = np.asarray(truth["intrinsics"]["dist"])
+    r, t = np.asarray(truth["extrinsics"]["R"]), np.asarray(truth["extrinsics"]["t"])
+    geo = BENCH_BOARD
+    lidar, image = [], []
+    for pose in run.poses:
+        corners = board_truth_corners(Path(pose.session))
+        lidar.append(np.linalg.norm(pose.board_lidar.corners_lidar_m - corners, axis=1))
+        w, h = json.loads((Path(pose.session) / "truth.json").read_text())["board"]["size_m"][::2]
+        x_hat, y_hat = (corners[1] - corners[0]) / w, (corners[3] - corners[0]) / h
+        xy = geo.inner_xy_m() + geo.margin_m
+        xyz = corners[0] + xy[:, :1] * x_hat + xy[:, 1:] * y_hat
+        uv, _ = cv2.projectPoints((xyz @ r.T + t).reshape(-1, 1, 3), np.zeros(3), np.zeros(3),
+                                  k, dist)
+        found = pose.pairs.uv_px[: len(xy)]
+        image.append(np.linalg.norm(found - uv.reshape(-1, 2), axis=1))
+    return float(np.concatenate(lidar).mean() * 1e3), float(np.concatenate(image).mean())
+
+
+@functools.cache
+def _seed_row(seed: int) -> dict[str, float]:
+    """Ten poses of one seed: found in both sensors, calibrated with the true K, left one pose
+    out, scored against the truth (through ``sim.score``)."""
     import json
 
     from app.calib_board import calibrate_boards
-    from app.simrender import render_session
-    from drivers.fileio import shared_data_dir
     from fusion.calibration import rotation_angle_deg
     from fusion.camera import camera_from_dict
     from sim.score import truth_calibration
 
-    seeds = [int(s) for s in os.environ.get("POLARFUSE_BENCH_BOARD_SEEDS", "0,1").split(",")]
-    cal = shared_data_dir() / "ml30s" / "ML30S_A1_Default.cal"
-    out = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for seed in seeds:
-            sessions = []
-            for pose in range(POSES):
-                s = Path(tmp) / f"s{seed}-p{pose}"
-                render_session(s, scene="calib-board", seed=seed, pose=pose, cal=cal)
-                sessions.append(s)
-            truth = json.loads((sessions[0] / "truth.json").read_text())
-            run = calibrate_boards(sessions, camera=camera_from_dict(truth["intrinsics"]))
-            true = truth_calibration(truth)
-            c, h = run.run.calibration, run.run.heldout
-            assert h is not None
-            out.append({"rot_deg": rotation_angle_deg(c.R, np.asarray(true["R"])),
-                        "trans_mm": float(np.linalg.norm(c.t - np.asarray(true["t"])) * 1e3),
-                        "rate": h.matching_rate, "e_avg_mm": h.e_avg_mm,
-                        "e_max_mm": h.e_max_mm})
-    return out
+    sessions = _sessions(seed)
+    truth = json.loads((sessions[0] / "truth.json").read_text())
+    run = calibrate_boards(sessions, camera=camera_from_dict(truth["intrinsics"]))
+    true = truth_calibration(truth)
+    c, h = run.run.calibration, run.run.heldout
+    assert h is not None
+    lidar_mm, image_px = _corner_errors(run, truth)
+    return {"rot_deg": rotation_angle_deg(c.R, np.asarray(true["R"])),
+            "trans_mm": float(np.linalg.norm(c.t - np.asarray(true["t"])) * 1e3),
+            "rate": h.matching_rate, "e_avg_mm": h.e_avg_mm, "e_max_mm": h.e_max_mm,
+            "lidar_corner_mm": lidar_mm, "image_corner_px": image_px,
+            "poses": float(len(run.poses))}
+
+
+def _failed(row: dict[str, float]) -> list[str]:
+    return [key for key, sense, bound, _ in TARGETS
+            if not (row[key] <= bound if sense is max else row[key] >= bound)]
+
+
+def _seed_case(seed: int) -> Measurement:
+    row = _seed_row(seed)
+    bad = _failed(row)
+    verdict = "pass" if not bad else "FAIL: " + ", ".join(bad)
+    return Measurement(row["rot_deg"], "deg",
+                       f"{row['poses']:.0f} poses; trans {row['trans_mm']:.2f} mm; held out "
+                       f"{row['rate']:.1%}, E_avg {row['e_avg_mm']:.2f}, E_max "
+                       f"{row['e_max_mm']:.2f} mm; corners LiDAR {row['lidar_corner_mm']:.2f} "
+                       f"mm, image {row['image_corner_px']:.3f} px: {verdict}")
 
 
 def _sweep_case(key: str, worst: Any, unit: str) -> Measurement:
-    rows = _sweep()
+    rows = [_seed_row(s) for s in _seeds()]
+    bound = next(b for k, _, b, _ in TARGETS if k == key)
+    verdict = "pass" if all(key not in _failed(r) for r in rows) else "FAIL"
     return Measurement(float(worst([r[key] for r in rows])), unit,
-                       f"worst of {len(rows)} seeds, {POSES} poses each, 0.01 lx")
+                       f"worst of {len(rows)} seeds, {POSES} poses each, 0.01 lx; target "
+                       f"{'≤' if worst is max else '≥'} {bound:g}: {verdict}")
 
 
 def cases() -> list[Case]:
+    sweep = [Case(f"board calibration seed {s}: rotation error vs truth",
+                  functools.partial(_seed_case, s)) for s in _seeds()]
     return [
         Case("calibrate pnp-lm (K given) 200 board pairs", functools.partial(_solver_case, True)),
         Case("calibrate pnp-lm 200 board pairs", functools.partial(_solver_case, False)),
-        Case("board calibration: rotation error vs truth",
-             functools.partial(_sweep_case, "rot_deg", max, "deg")),
-        Case("board calibration: translation error vs truth",
-             functools.partial(_sweep_case, "trans_mm", max, "mm")),
-        Case("board calibration: held-out matching rate (3 px)",
-             functools.partial(_sweep_case, "rate", min, "fraction")),
-        Case("board calibration: held-out E_avg", functools.partial(_sweep_case, "e_avg_mm", max,
-                                                                    "mm")),
-        Case("board calibration: held-out E_max", functools.partial(_sweep_case, "e_max_mm", max,
-                                                                    "mm")),
+        *sweep,
+        *(Case(f"board calibration: {name}", functools.partial(_sweep_case, key, sense, unit))
+          for name, (key, sense, _, unit) in zip(
+              ("rotation error vs truth", "translation error vs truth",
+               "held-out matching rate (3 px)", "held-out E_avg", "held-out E_max",
+               "LiDAR corner error (mean)", "image corner error (mean)"), TARGETS, strict=True)),
     ]
