@@ -212,6 +212,12 @@ class _Polygon:
 
 
 @dataclass(frozen=True)
+class _Markers:
+    xyz_m: np.ndarray  # (N, 3) float64, a few (picked pairs, corners): drawn one by one
+    pen: QtGui.QPen
+
+
+@dataclass(frozen=True)
 class _Label:
     xyz_m: np.ndarray  # (3,) float64
     text: str
@@ -319,7 +325,8 @@ class CloudView(QtWidgets.QWidget):
         self.background = QtGui.QColor("black")
         self._seed = 0
         self._version: dict[str, int] = {}  # set_points calls per layer, to drop stale work
-        self._layers: dict[str, _Points | _Lines | _Polygon | _Label] = {}
+        self._layers: dict[str, _Points | _Lines | _Polygon | _Markers | _Label] = {}
+        self._items = 0  # layers made by add_item
         self._hidden: set[str] = set()
         self._gen = 0
         self._still_img: tuple[int, np.ndarray, int] | None = None  # (gen, image, drawn)
@@ -409,6 +416,18 @@ class CloudView(QtWidgets.QWidget):
         pen.setCosmetic(True)
         self._set(name, _Polygon(xyz, pen, QtGui.QBrush(fill)))
 
+    def set_markers(self, name: str, xyz_m: np.ndarray, *,
+                    colour: tuple[float, float, float, float] = (1.0, 0.1, 0.1, 1.0),
+                    size_px: float = 8.0) -> None:
+        """Round markers of ``size_px`` over the points at (N, 3) metres (a few thousand at
+        most: picked pairs, board corners)."""
+        xyz = np.asarray(xyz_m, np.float64).reshape(-1, 3)
+        if not size_px > 0:
+            raise ValueError(f"size_px: {size_px!r}; must be > 0")
+        pen = QtGui.QPen(_qcolour(colour), size_px)
+        pen.setCapStyle(QtCore.Qt.PenCapStyle.RoundCap)
+        self._set(name, _Markers(xyz, pen))
+
     def set_label(self, name: str, xyz_m: np.ndarray, text: str, *,
                   colour: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)) -> None:
         """Text anchored at a 3D point (a target's range ± σ)."""
@@ -451,7 +470,38 @@ class CloudView(QtWidgets.QWidget):
             raise ValueError(f"layer: {name!r}; have {', '.join(self._layers) or 'none'}")
         return self._layers[name]
 
-    def _set(self, name: str, layer: _Points | _Lines | _Polygon | _Label) -> None:
+    def add_item(self, item: object) -> str:
+        """A pyqtgraph.opengl ``GLLinePlotItem``, ``GLScatterPlotItem`` or ``GLTextItem`` as a
+        layer of its own (the name returned; :meth:`clear_items` removes them all). The named
+        ``set_*`` layers are the way forward; this reads the item's data once."""
+        name = f"item {self._items}"
+        self._items += 1
+        kind = type(item).__name__
+        pos = np.asarray(getattr(item, "pos", None), np.float64)
+        if kind == "GLLinePlotItem":
+            pos = pos.reshape(-1, 3)
+            seg = pos.reshape(-1, 2, 3) if getattr(item, "mode", "") == "lines" \
+                else polyline(pos)
+            self.set_lines(name, seg, colour=_item_colour(getattr(item, "color", None)),
+                           width_px=float(getattr(item, "width", 1.0)))
+        elif kind == "GLScatterPlotItem":
+            size = np.asarray(getattr(item, "size", 2.0), float)
+            self.set_markers(name, pos, colour=_item_colour(getattr(item, "color", None)),
+                             size_px=float(size.max()) if size.size else 2.0)
+        elif kind == "GLTextItem":
+            self.set_label(name, pos, str(getattr(item, "text", "")),
+                           colour=_item_colour(getattr(item, "color", None)))
+        else:
+            raise ValueError(f"item: a {kind}; the 3D view takes GLLinePlotItem, "
+                             "GLScatterPlotItem and GLTextItem (or its set_* layers)")
+        return name
+
+    def clear_items(self) -> None:
+        """Remove every layer :meth:`add_item` made."""
+        for name in [k for k in self._layers if k.startswith("item ")]:
+            self.remove_layer(name)
+
+    def _set(self, name: str, layer: _Points | _Lines | _Polygon | _Markers | _Label) -> None:
         self._layers[name] = layer
         self._changed()
 
@@ -553,6 +603,8 @@ class CloudView(QtWidgets.QWidget):
                 self._draw_lines(p, layer)
             elif isinstance(layer, _Polygon):
                 self._draw_polygon(p, layer)
+            elif isinstance(layer, _Markers):
+                self._draw_markers(p, layer)
             elif isinstance(layer, _Label):
                 self._draw_label(p, layer)
         p.end()
@@ -581,6 +633,11 @@ class CloudView(QtWidgets.QWidget):
         p.setBrush(layer.brush)
         p.drawPolygon(QtGui.QPolygonF([QtCore.QPointF(*row) for row in uv.tolist()]))
         p.setBrush(QtCore.Qt.BrushStyle.NoBrush)
+
+    def _draw_markers(self, p: QtGui.QPainter, layer: _Markers) -> None:
+        uv, front = self._to_px(layer.xyz_m)
+        p.setPen(layer.pen)
+        p.drawPoints(QtGui.QPolygonF([QtCore.QPointF(*row) for row in uv[front].tolist()]))
 
     def _draw_label(self, p: QtGui.QPainter, layer: _Label) -> None:
         uv, front = self._to_px(layer.xyz_m[None])
@@ -633,6 +690,21 @@ def polyline(xyz_m: np.ndarray, *, closed: bool = False) -> np.ndarray:
     return seg if closed else seg[:-1]
 
 
+def _item_colour(colour: object) -> tuple[float, float, float, float]:
+    """A pyqtgraph item's colour as RGBA floats: a float tuple, an (N, 4) array (its first),
+    0–255 ints, a QColor or a Qt global colour."""
+    if colour is None:
+        return (1.0, 1.0, 1.0, 1.0)
+    if isinstance(colour, QtGui.QColor | QtCore.Qt.GlobalColor):
+        q = QtGui.QColor(colour)
+        return (q.redF(), q.greenF(), q.blueF(), q.alphaF())
+    c = np.asarray(colour, float).reshape(-1, np.asarray(colour).shape[-1])[0]
+    if c.max() > 1.0:
+        c = c / 255.0
+    c = np.clip(np.append(c, [1.0] * (4 - len(c)))[:4], 0.0, 1.0)
+    return (float(c[0]), float(c[1]), float(c[2]), float(c[3]))
+
+
 def _qcolour(rgba: tuple[float, ...]) -> QtGui.QColor:
     if len(rgba) not in (3, 4) or not all(0.0 <= c <= 1.0 for c in rgba):
         raise ValueError(f"colour: {rgba!r}; need 3 or 4 floats in [0, 1]")
@@ -640,5 +712,12 @@ def _qcolour(rgba: tuple[float, ...]) -> QtGui.QColor:
 
 
 def make_cloud_view(parent: QtWidgets.QWidget | None = None) -> QtWidgets.QWidget:
-    """A :class:`CloudView` (it needs no OpenGL, so it works on every platform)."""
-    return CloudView(parent)
+    """A :class:`CloudView` on a display, a label on the ``offscreen`` platform (as when the
+    view needed OpenGL; :class:`CloudView` itself needs none and works there too)."""
+    if gl_available():
+        return CloudView(parent)
+    label = QtWidgets.QLabel("3D view: not drawn on the offscreen platform")
+    label.setObjectName("cloud_placeholder")
+    label.setAlignment(QtCore.Qt.AlignmentFlag.AlignCenter)
+    label.setWordWrap(True)
+    return label

@@ -171,6 +171,27 @@ def display():
         yield d
 
 
+def test_cloud_view_takes_pyqtgraph_gl_items_as_layers(view):
+    import pyqtgraph.opengl as gl
+    c = np.array(view.camera.center_m)
+    square = np.add(c, [[-1, 0, -1], [1, 0, -1], [1, 0, 1], [-1, 0, 1], [-1, 0, -1]])
+    names = [view.add_item(gl.GLLinePlotItem(pos=square, color=(0.0, 1.0, 0.0, 1.0), width=3,
+                                             mode="line_strip")),
+             view.add_item(gl.GLScatterPlotItem(pos=square[:4], color=(1.0, 0.0, 0.0, 1.0),
+                                                size=8.0, pxMode=True)),
+             view.add_item(gl.GLTextItem(pos=c, text="target", color=(255, 80, 80, 255)))]
+    assert names == ["item 0", "item 1", "item 2"]
+    px = _pixels(view).astype(int)
+    green = (px[:, :, 1] > 200) & (px[:, :, 0] < 80)
+    red = (px[:, :, 0] > 200) & (px[:, :, 1] < 100)
+    assert green.sum() > 4 * 30 and red.sum() > 4 * 30  # four sides; four dots and the text
+    with pytest.raises(ValueError, match="GLBoxItem"):
+        view.add_item(gl.GLBoxItem())
+    view.clear_items()
+    assert view.layer_names() == ["grid", "cloud"]
+    assert _pixels(view).max() == 0
+
+
 @needs_xvfb
 @pytest.mark.slow
 def test_devices_page_draws_the_live_cloud_in_3d(display, screenshots):
