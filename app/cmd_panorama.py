@@ -31,6 +31,32 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.set_defaults(func=run)
 
 
+def slot_pixels(azimuth_deg: np.ndarray, elevation_deg: np.ndarray, *,
+                origin_deg: tuple[float, float], px_per_deg: tuple[float, float]
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Where each slot lands on a panorama: the one rule of ``lidar panorama`` and the GUI's.
+
+    Parameters
+    ----------
+    azimuth_deg, elevation_deg : (S,) float, degrees, LiDAR frame (azimuth from +Y toward +X,
+        elevation up); NaN gives a meaningless pixel, to be masked by the caller.
+    origin_deg : (azimuth, elevation) at the centre of pixel (u, v) = (0, 0), the top-left.
+    px_per_deg : (across, down) pixels per degree, > 0.
+
+    Returns
+    -------
+    u, v : (S,) int64 column (growing with azimuth) and row (growing as elevation falls),
+        rounded to the nearest pixel centre; they may fall outside the image.
+    """
+    if not (px_per_deg[0] > 0 and px_per_deg[1] > 0):
+        raise ValueError(f"px_per_deg: {px_per_deg!r}; must be > 0")
+    with np.errstate(invalid="ignore"):
+        u = np.round((np.asarray(azimuth_deg) - origin_deg[0]) * px_per_deg[0])
+        v = np.round((origin_deg[1] - np.asarray(elevation_deg)) * px_per_deg[1])
+    return (np.nan_to_num(u, nan=-1).astype(np.int64),
+            np.nan_to_num(v, nan=-1).astype(np.int64))
+
+
 def panorama(dirs_lidar: np.ndarray, reflectivity: np.ndarray, returned: np.ndarray, *,
              px_per_deg: float) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """The panorama (H, W) uint8 and the slot map {slot, u, v, azimuth_deg, elevation_deg,
@@ -44,8 +70,8 @@ def panorama(dirs_lidar: np.ndarray, reflectivity: np.ndarray, returned: np.ndar
     ok = np.isfinite(az) & np.isfinite(el)
     n = returned.sum(axis=0)
     refl = np.where(n > 0, (reflectivity * returned).sum(axis=0) / np.maximum(n, 1), 0.0)
-    u = np.round((az - az[ok].min()) * px_per_deg).astype(np.int64)
-    v = np.round((el[ok].max() - el) * px_per_deg).astype(np.int64)
+    u, v = slot_pixels(az, el, origin_deg=(float(az[ok].min()), float(el[ok].max())),
+                       px_per_deg=(px_per_deg, px_per_deg))
     slots = np.flatnonzero(ok)
     img = np.zeros((int(v[ok].max()) + 1, int(u[ok].max()) + 1), np.uint8)
     img[v[slots], u[slots]] = np.clip(np.round(refl[slots]), 0, 255).astype(np.uint8)

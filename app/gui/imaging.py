@@ -15,6 +15,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from app.cmd_panorama import slot_pixels
+
 
 class FrameAverager:
     """Running mean of the last ``n`` frames: one add and one subtract per frame.
@@ -98,6 +100,10 @@ def panorama(azimuth_rad: np.ndarray, elevation_rad: np.ndarray, values: np.ndar
              extent_deg: tuple[float, float, float, float] | None = None) -> np.ndarray:
     """A frame's slots binned by direction into an image: azimuth across, elevation up.
 
+    The pixel of each slot is ``lidar panorama``'s rule (:func:`app.cmd_panorama.slot_pixels`)
+    at the scale that fits ``extent_deg`` into ``shape``; for read-only direction arrays (the
+    angle table's) it is worked out once and kept, so a frame costs one scatter.
+
     Parameters
     ----------
     azimuth_rad, elevation_rad : (N,) float, radians, each slot's direction (the angle table's,
@@ -105,7 +111,7 @@ def panorama(azimuth_rad: np.ndarray, elevation_rad: np.ndarray, values: np.ndar
     values : (N,) what to draw (reflectivity, range_m, ...). valid : (N,) bool, slots with a
         return.
     shape : (rows, cols) of the image.
-    extent_deg : (az_min, az_max, el_min, el_max) the image covers; None: the slots' own.
+    extent_deg : (az_min, az_max, el_min, el_max) the image's edges; None: the slots' own.
 
     Returns
     -------
@@ -116,19 +122,43 @@ def panorama(azimuth_rad: np.ndarray, elevation_rad: np.ndarray, values: np.ndar
     rows, cols = shape
     if rows < 1 or cols < 1:
         raise ValueError(f"shape: {shape!r}; must be positive")
-    az = np.degrees(np.asarray(azimuth_rad, np.float64))
-    el = np.degrees(np.asarray(elevation_rad, np.float64))
+    sel, pix = _panorama_map(azimuth_rad, elevation_rad, (rows, cols), extent_deg)
+    keep = np.asarray(valid, bool)[sel]
+    out = np.full(rows * cols, np.nan, np.float32)
+    out[pix[keep]] = np.asarray(values)[sel][keep]
+    return out.reshape(rows, cols)
+
+
+_PANORAMA_MAPS: dict[tuple[object, ...], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _panorama_map(azimuth_rad: np.ndarray, elevation_rad: np.ndarray, shape: tuple[int, int],
+                  extent_deg: tuple[float, float, float, float] | None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(slots inside the image, their flat pixel index), kept per read-only direction table."""
+    az_rad, el_rad = np.asarray(azimuth_rad), np.asarray(elevation_rad)
+    key = (id(az_rad), id(el_rad), shape, extent_deg)
+    hit = _PANORAMA_MAPS.get(key)
+    if hit is not None and hit[0] is az_rad and hit[1] is el_rad:
+        return hit[2], hit[3]
+    az, el = np.degrees(az_rad.astype(np.float64)), np.degrees(el_rad.astype(np.float64))
     if extent_deg is None:
-        extent_deg = (float(az.min()), float(az.max()), float(el.min()), float(el.max()))
+        extent_deg = (float(np.nanmin(az)), float(np.nanmax(az)), float(np.nanmin(el)),
+                      float(np.nanmax(el)))
     az0, az1, el0, el1 = extent_deg
     if not (az1 > az0 and el1 > el0):
         raise ValueError(f"extent_deg: {extent_deg!r}; need min < max on both axes")
-    c = np.floor((az - az0) / (az1 - az0) * cols).astype(np.int64)
-    r = np.floor((el1 - el) / (el1 - el0) * rows).astype(np.int64)
-    keep = np.asarray(valid, bool) & (c >= 0) & (c < cols) & (r >= 0) & (r < rows)
-    out = np.full(shape, np.nan, np.float32)
-    out[r[keep], c[keep]] = np.asarray(values)[keep]
-    return out
+    rows, cols = shape
+    ppd = (cols / (az1 - az0), rows / (el1 - el0))
+    u, v = slot_pixels(az, el, origin_deg=(az0 + 0.5 / ppd[0], el1 - 0.5 / ppd[1]),
+                       px_per_deg=ppd)
+    sel = np.flatnonzero((u >= 0) & (u < cols) & (v >= 0) & (v < rows))
+    pix = v[sel] * cols + u[sel]
+    if not (az_rad.flags.writeable or el_rad.flags.writeable):  # a table that cannot change
+        if len(_PANORAMA_MAPS) > 8:
+            _PANORAMA_MAPS.clear()
+        _PANORAMA_MAPS[key] = (az_rad, el_rad, sel, pix)
+    return sel, pix
 
 
 def colour_levels(image: np.ndarray) -> tuple[float, float]:

@@ -75,6 +75,34 @@ def test_clip_segments_cuts_at_the_near_plane():
     assert out[0, 0, 1] == pytest.approx(-6 + cam.near_m) and out[0, 1, 1] == 6
 
 
+def test_gui_and_cli_panoramas_put_each_slot_on_the_same_pixel(rng):
+    from app.cmd_panorama import panorama as cli_panorama
+    from app.gui.imaging import panorama as gui_panorama
+    az, el = rng.uniform(-70, 70, 5000), rng.uniform(-20, 20, 5000)
+    dirs = np.column_stack([np.cos(np.radians(el)) * np.sin(np.radians(az)),
+                            np.cos(np.radians(el)) * np.cos(np.radians(az)),
+                            np.sin(np.radians(el))])
+    refl = rng.integers(1, 255, (1, 5000)).astype(np.uint8)
+    img, m = cli_panorama(dirs, refl, np.ones_like(refl, bool), px_per_deg=2.0)
+    (h, w), ppd = img.shape, 2.0
+    extent = (az.min() - 0.5 / ppd, az.min() + (w - 0.5) / ppd,  # the CLI image's edges
+              el.max() - (h - 0.5) / ppd, el.max() + 0.5 / ppd)
+    az_rad, el_rad = np.radians(az), np.radians(el)
+    az_rad.setflags(write=False)
+    el_rad.setflags(write=False)  # as the angle table's: the slot map is kept
+    for _ in range(2):
+        gui = gui_panorama(az_rad, el_rad, np.arange(5000.0), np.ones(5000, bool),
+                           shape=(h, w), extent_deg=extent)
+        assert np.array_equal(np.isfinite(gui), img > 0)  # the same pixels lit
+        won = gui[m["v"], m["u"]].astype(int)  # the slot shown where the CLI put each slot
+        assert np.array_equal(m["u"][won], m["u"]) and np.array_equal(m["v"][won], m["v"])
+    half = np.arange(5000) < 2500  # a later frame with other returns: its own values drawn
+    gui = gui_panorama(az_rad, el_rad, np.full(5000, 7.0), half, shape=(h, w), extent_deg=extent)
+    assert np.isfinite(gui).sum() == len({(v, u) for v, u in zip(m["v"][half], m["u"][half],
+                                                                   strict=True)})
+    assert set(np.unique(gui[np.isfinite(gui)])) == {7.0}
+
+
 def _pixels(view) -> np.ndarray:
     from tests.gui import shots
     return shots.to_array(view.grab().toImage())
