@@ -150,24 +150,34 @@ def _map_values(values: np.ndarray, lut: np.ndarray,
 
 
 class _Points:
-    """A point layer: the whole set with packed colours, and a random-order sample whose every
-    prefix is a uniform sample (what a turning view draws). Immutable once made."""
+    """A point layer: the whole set with packed colours, and (over ``MOVING_POINTS``) a
+    random-order sample whose every prefix is a uniform sample (what a turning view draws).
+    Immutable once made."""
 
     def __init__(self, xyz_m: np.ndarray, argb: np.ndarray, *, size_px: int, seed: int) -> None:
         self.xyz, self.argb, self.size_px = xyz_m, argb, size_px
         n = len(xyz_m)
+        if n <= MOVING_POINTS:  # a live frame: drawn whole, or strided when layers add up
+            self.sample_xyz, self.sample_argb = xyz_m, argb
+            return
         rng = np.random.default_rng(seed)
-        idx = rng.choice(n, SAMPLE_POINTS, replace=False) if n > SAMPLE_POINTS \
-            else rng.permutation(n)
+        idx = rng.choice(n, min(n, SAMPLE_POINTS), replace=False)
         self.sample_xyz, self.sample_argb = xyz_m[idx], argb[idx]
 
     def __len__(self) -> int:
         return len(self.xyz)
 
+    def sample(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """About ``k`` points spread uniformly over the set (all when ``k`` ≥ its size)."""
+        if k >= len(self):
+            return self.xyz, self.argb
+        if self.sample_xyz is self.xyz:  # not shuffled: every step-th, a view, no copy
+            step = -(-len(self) // k)
+            return self.xyz[::step], self.argb[::step]
+        return self.sample_xyz[:k], self.sample_argb[:k]
+
     def full(self, limit: int) -> tuple[np.ndarray, np.ndarray]:
         """At most ``limit`` points spread evenly over the set, with colours."""
-        if len(self) <= len(self.sample_xyz) and len(self) <= limit:
-            return self.sample_xyz, self.sample_argb  # the sample is the whole set, shuffled
         if len(self) <= limit:
             return self.xyz, self.argb
         idx = np.arange(limit, dtype=np.int64) * len(self) // limit
@@ -577,8 +587,8 @@ class CloudView(QtWidgets.QWidget):
         pts = self._points()
         total = sum(len(p) for p in pts)
         budget = min(total, self.max_points_moving)
-        sets = [(p, p.sample_xyz[:k], p.sample_argb[:k]) for p in pts
-                for k in [len(p) if total <= budget else max(1, budget * len(p) // total)]]
+        sets = [(p, *p.sample(len(p) if total <= budget else max(1, budget * len(p) // total)))
+                for p in pts]
         img, self.drawn_points = _render(self.camera, max(1, self.width()),
                                          max(1, self.height()), sets)
         return img
