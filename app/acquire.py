@@ -69,7 +69,8 @@ MAX_FRAMES_PER_ANGLE = 500  # 500 × 720 × 576 B = 207 MB of kept frames held f
 INDEX = "streams/camera/index.csv"
 INDEX_HEADER = "seq,t_ns,angle_start_deg,angle_end_deg,moving,verdict,file"
 _NOT_HOMED = 9  # firmware/errors.csv: "not homed"
-_PNG_LEVEL = 0  # stored PNG: 19 ms a frame here against 80-100 ms at level 1, for 34 % more bytes
+_PNG_LEVEL = 0  # stored PNG, unfiltered: 0.6 ms a frame here (6.5 ms with the row filters that
+# compress nothing at level 0; 21 ms at level 1), for 34 % more bytes than level 1
 _CLOCK_SLACK_NS = 5_000_000_000  # a DONE's mapped stamp this far outside [sent, read]: not used
 _LIST_EVERY_S = 0.5  # longest a written frame waits to be listed in the manifest
 
@@ -488,7 +489,8 @@ class CaptureController:
 
         assert self.writer is not None
         w = self.writer
-        ok, enc = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, _PNG_LEVEL])
+        ok, enc = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, _PNG_LEVEL,
+                                               cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE])
         if not ok:
             raise ValueError(f"{rel}: could not encode the frame")
         data = enc.tobytes()
