@@ -43,6 +43,7 @@ from app.acquire import (
     Stopped,
 )
 from app.benchcfg import BenchConfig, load_bench_config
+from app.cmd_sim import _scene_arg  # the one check of a scene name, as sim serve makes it
 from app.common import EXIT_DEVICE, emit, number_arg, to_json
 from drivers.errors import DriverError, LinkLost
 
@@ -78,7 +79,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                    help="frames exposed this long after a move ends are not kept (0.06)")
     p.add_argument("--dark", type=_dark, default=0, help="dark frames to take first (lens capped)")
     src = p.add_mutually_exclusive_group()
-    src.add_argument("--sim", default=None, metavar="SCENE",
+    src.add_argument("--sim", default=None, metavar="SCENE", type=_scene_arg,
                      help="start the live simulated bench with this scene and capture it")
     src.add_argument("--replay", default=None, metavar="SESSION",
                      help="start a replay of a recorded session and capture it")
@@ -219,6 +220,9 @@ def open_bench(args: argparse.Namespace, cfg: BenchConfig) -> Iterator[BenchDevi
     stack = contextlib.ExitStack()
     if args.sim is not None:
         from sim.bench import default_cal_path
+
+        if args.sim.endswith(".json") and not Path(args.sim).is_file():
+            raise ValueError(f"--sim: {args.sim}: no such scene file")
 
         # A stable name for the controller's pty: a replugged device comes back behind it.
         link_dir = tempfile.TemporaryDirectory(prefix="polarfuse-bench-")

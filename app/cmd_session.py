@@ -154,6 +154,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     text = (f"{args.session}: created {info['created']}, "
             f"{'complete' if info['complete'] else 'INCOMPLETE'}, {info['files']} files "
             f"({size / 1e6:.1f} MB); angles {angles or 'none'}; frames kept "
-            f"{info['frames_kept'] or 'none'}; cycle {info['cycle_s']} s")
+            f"{info['frames_kept'] or 'none'}; cycle "
+            f"{'-' if info['cycle_s'] is None else format(info['cycle_s'], '.3f')} s")
     emit(args, info, text=text)
     return EXIT_OK
