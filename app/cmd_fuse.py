@@ -123,6 +123,7 @@ def fuse_session(session: Path, calib_path: Path, *, progress: Any = None
     }
     return files, {"session": str(session), "target": target, "glass": glass,
                    "target_notes": list(res.target_notes),
+        "pane_outline": None if res.outline is None else res.outline.as_json(),
                    "timings_s": {k: round(v, 4) for k, v in res.timings_s.items()}}
 
 

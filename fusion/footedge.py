@@ -90,9 +90,10 @@ def _bands(prof: np.ndarray, v: float, *, gap_px: int, band_px: int
             prof[..., i + gap_px:i + gap_px + band_px].mean(axis=-1))
 
 
-def _step_fit(prof: np.ndarray, v: float, *, reach_px: int, blur_px: float,
-              margin_px: int = 6, step_px: float = 0.25) -> tuple[float, float] | None:
-    """(row, σ) of the step in ``prof`` (H,) within ``reach_px`` of ``v``.
+def step_fit(prof: np.ndarray, v: float, *, reach_px: int, blur_px: float,
+             margin_px: int = 6, step_px: float = 0.25) -> tuple[float, float, float] | None:
+    """(row, its σ, the step's size over its σ) of the step in ``prof`` (H,) within
+    ``reach_px`` of ``v``.
 
     Least squares of a + b·(r − v) + c·L(e − r) over the window, L the step blurred by
     ``blur_px`` (a logistic close to the normal CDF: a hard step's residual has kinks at the
@@ -139,11 +140,12 @@ def _step_fit(prof: np.ndarray, v: float, *, reach_px: int, blur_px: float,
         cov = np.linalg.inv(J.T @ J) * var * kappa
     except np.linalg.LinAlgError:
         return None
-    return e, float(np.sqrt(max(cov[3, 3], 0.0)))
+    c_sigma = abs(float(fit[2])) / max(float(np.sqrt(max(cov[2, 2], 0.0))), 1e-30)
+    return e, float(np.sqrt(max(cov[3, 3], 0.0))), c_sigma
 
 
 def _jackknife(groups: np.ndarray,
-               fit: Callable[[np.ndarray], tuple[float, float] | None]
+               fit: Callable[[np.ndarray], tuple[float, float, float] | None]
                ) -> tuple[float, float, int] | None:
     """(estimate from all groups, its σ, the replicates' count) of ``fit`` on the mean of the
     rows of ``groups`` (G, H): the larger of the delete-one jackknife's σ (Student-t
@@ -244,8 +246,8 @@ def _edge_line(g_prof: np.ndarray, groups: list[np.ndarray], u0: int, v: float, 
     uc = np.array([u0 + float(np.mean(idx)) for idx in groups])
     nothing = (uc, None, np.zeros((2, 2)))
 
-    def fit(p: np.ndarray) -> tuple[float, float] | None:
-        return _step_fit(p, v, reach_px=reach_px, blur_px=blur_px)
+    def fit(p: np.ndarray) -> tuple[float, float, float] | None:
+        return step_fit(p, v, reach_px=reach_px, blur_px=blur_px)
 
     whole = _jackknife(g_prof, fit)
     if whole is None:

@@ -3,7 +3,8 @@
 1. Stokes from the four exposures (``fusion.polarization``), Gaussian-filtered; DoP, AoP.
    (The target is segmented on the unfiltered planes, step 5.)
 2. The LiDAR frames accumulated per slot (``fusion.cloud``), gated to the sensor's 0.2–40 m.
-3. The pane (``fusion.glass``): plane, visible corners, blind zone.
+3. The pane (``fusion.glass``): plane, visible corners, blind zone; its sides refined where the
+   camera sees through it (``fusion.glass_image``).
 4. Every LiDAR point coloured through the occlusion-aware projection (``fusion.projection``);
    the pane's own points are see-through.
 5. Behind the pane: the target segmented in the image (``fusion.fill``), the floor fitted in
@@ -18,13 +19,14 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from fusion.cloud import SOURCE_IMAGE, Cloud, accumulate
 from fusion.fill import TargetBlob, find_target, footprint_mask, image_points
-from fusion.glass import Glass, find_glass
+from fusion.glass import Glass, blind_zone, find_glass
+from fusion.glass_image import PaneOutline, refine_outline
 from fusion.projection import Projection, colour_points, edge_strength, project_points, splat_for
 from fusion.ranging import BOUNDS, Floor, Target, camera_rays, fit_floor, range_target, ray_plane
 
@@ -59,6 +61,7 @@ class FuseResult:
     image_cloud : image-derived points (``source = image``) of the target.
     timings_s : wall time of each step.
     target_notes : why no target was found (each smoothing tried and its reason), else empty.
+    outline : the camera's check of the pane's outline (which sides it saw through, moved).
     """
 
     stokes: np.ndarray
@@ -76,6 +79,7 @@ class FuseResult:
     corners_uv: np.ndarray
     timings_s: dict[str, float] = field(default_factory=dict)
     target_notes: list[str] = field(default_factory=list)
+    outline: PaneOutline | None = None
 
 
 def polarization_maps(images: dict[float, np.ndarray], *, sigma_px: float = 1.5
@@ -131,6 +135,13 @@ def fuse(images: dict[float, np.ndarray], dirs_lidar: np.ndarray, range_m: np.nd
     glass = find_glass(cloud, dirs_lidar, seed=seed)
     if glass is None:
         raise FuseError("no pane in the LiDAR cloud (nothing to look behind)")
+    # The camera sees through the pane: where its outline shows as a step in S0, the
+    # camera's few mm per pixel place the sides better than the LiDAR's beam spacing.
+    outline = refine_outline(glass.corners_lidar, glass.plane, S[0], cloud.xyz_m, K=camera.K,
+                             dist=camera.dist, R=camera.R, t=camera.t)
+    if any(outline.seen):
+        glass = replace(glass, corners_lidar=outline.corners_lidar,
+                        blind_slots=blind_zone(dirs_lidar, glass.plane, outline.corners_lidar))
     lap("glass", 0.55)
     clear = np.isin(cloud.slot, glass.pane_slots)
     splat = splat_for(glass.beam_spacing_rad, camera.K)
@@ -153,7 +164,7 @@ def fuse(images: dict[float, np.ndarray], dirs_lidar: np.ndarray, range_m: np.nd
     image_cloud, image_uv = _image_cloud(blob, target, camera, cloud.n_slots)
     lap("target", 1.0)
     return FuseResult(S, dop, aop, edge, cloud, proj, glass, floor, blob, target, image_cloud,
-                      image_uv, corners_uv, tim, [] if blob is not None else why)
+                      image_uv, corners_uv, tim, [] if blob is not None else why, outline)
 
 
 def _image_cloud(blob: TargetBlob | None, target: Target | None, camera: Camera,

@@ -54,3 +54,27 @@ def test_blind_zone_is_the_beams_through_the_quadrilateral():
     targets = np.array([[0, 4, 0], [0.9, 4, 0.4], [1.1, 4, 0], [0, 4, -0.6], [0, -4, 0]], float)
     dirs = targets / np.linalg.norm(targets, axis=1, keepdims=True)
     assert blind_zone(dirs, plane, corners).tolist() == [True, True, False, False, False]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scene", ["glass-cart", "glass-door"])
+def test_camera_sees_through_the_pane_and_places_its_sides(fuse_session, scene):
+    from fusion.glass_image import refine_outline
+    from fusion.pipeline import polarization_maps
+    from sim.score import truth_calibration
+
+    session = fuse_session(scene)
+    inp, glass, truth = _glass(session)
+    c = truth_calibration(truth)
+    s0 = polarization_maps({float(a): im for a, im in inp.images.items()})[0][0]
+    cloud = accumulate(inp.dirs_lidar, inp.range_m, inp.intensity, min_returns=3)
+    out = refine_outline(glass.corners_lidar, glass.plane, s0, cloud.drop_invalid().xyz_m,
+                         K=np.asarray(c["K"]), dist=np.asarray(c["dist"]),
+                         R=np.asarray(c["R"]), t=np.asarray(c["t"]))
+    # The outline's left and right sides stand out in S0 (lit wall, dim view through glass).
+    assert out.seen[1] and out.seen[3], out.as_json()
+    vis = np.asarray(truth["glass"]["visible_corners_lidar"])
+    err_cam = np.linalg.norm(out.corners_lidar - vis, axis=1)
+    err_lidar = np.linalg.norm(glass.corners_lidar - vis, axis=1)
+    assert np.all(err_cam < 0.03), f"corner errors {np.round(err_cam * 100, 1)} cm"
+    assert err_cam.max() <= err_lidar.max() + 0.002
