@@ -113,6 +113,45 @@ def pose_pairs(session: str | Path, *, geometry: BoardGeometry = BENCH_BOARD,
                      board)
 
 
+@dataclass(frozen=True)
+class BoardViews:
+    """The checker's inner corners (raw pixels, lens in them) in each session's S0 that shows
+    it, for the camera's intrinsics: ``corners_px`` per view (N, 2), ``used`` their indices
+    among the sessions, ``missed`` the sessions without it, ``size`` the images' (w, h)."""
+
+    corners_px: list[np.ndarray]
+    used: list[int]
+    missed: list[BoardMiss]
+    size: tuple[int, int]
+
+
+def board_views(sessions: list[str | Path], *, geometry: BoardGeometry = BENCH_BOARD
+                ) -> BoardViews:
+    """The checker in every session's S0 (:func:`fusion.board_image.find_board`, no K).
+
+    Raises ``ValueError`` naming the session whose image size differs from the first's.
+    """
+    from app.fuse_inputs import read_session
+
+    corners, used, missed = [], [], []
+    size: tuple[int, int] | None = None
+    for i, session in enumerate(sessions):
+        s0 = _s0(read_session(session, max_frames=1).images)
+        shape = (int(s0.shape[1]), int(s0.shape[0]))
+        if size is not None and shape != size:
+            raise ValueError(f"{session}: images {shape[0]}x{shape[1]}, the first session's "
+                             f"{size[0]}x{size[1]}")
+        size = shape
+        found = find_board(s0, geometry)
+        if found is None:
+            missed.append(BoardMiss(str(session), "camera",
+                                    f"no {geometry.cols}x{geometry.rows} checker in S0"))
+            continue
+        corners.append(found.corners_px)
+        used.append(i)
+    return BoardViews(corners, used, missed, size or (0, 0))
+
+
 def _polarization_at(images: dict[int, np.ndarray], uv: np.ndarray
                      ) -> tuple[np.ndarray, np.ndarray]:
     """DoP ([0, 1]) and AoP (degrees) at pixels (N, 2), nearest pixel (for paper-polar)."""

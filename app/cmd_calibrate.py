@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import logging
 from pathlib import Path
+from typing import Any
 
 from app.common import UsageError, emit, group, number_arg
 
@@ -60,15 +61,19 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         help="K.json (K, distortion, size) from chessboard views, for calibrate --K",
         description="Intrinsics through OpenCV's chessboard calibration: K = [[fx, s, cx], "
         "[0, fy, cy], [0, 0, 1]] and dist = (k1, k2, p1, p2, k3). Writes the K.json that "
-        "'polarfuse calibrate --K' reads, with the RMS reprojection error per view.",
+        "'polarfuse calibrate --K' reads, with the RMS reprojection error per view; from "
+        "images, or from the board sessions of calibrate --board (--board SESSION...).",
     )
-    q.add_argument("images", nargs="+", type=Path, metavar="IMG",
+    q.add_argument("images", nargs="*", type=Path, metavar="IMG",
                    help="8-bit grey views of the board (PNG, JPEG, TIFF), all the same size")
-    q.add_argument("--pattern", default="9x6", metavar="COLSxROWS",
+    q.add_argument("--board", nargs="+", type=Path, metavar="SESSION",
+                   help="board capture sessions instead of images (the ones calibrate --board "
+                   "takes): the checker in each one's S0; k3 held at 0")
+    q.add_argument("--pattern", default=None, metavar="COLSxROWS",
                    help="inner corners of the board, columns x rows (default 9x6)")
     q.add_argument("--square-m", type=number_arg(float, lo=0.0, lo_open=True, hi=100.0),
-                   default=0.025,
-                   help="side of one square, metres (default 0.025)")
+                   default=None,
+                   help="side of one square, metres (default 0.025; 0.08 with --board)")
     q.add_argument("--fix-aspect-ratio", action="store_true",
                    help="hold fx = fy (square pixels)")
     q.add_argument("--out", required=True, type=Path, metavar="K.json")
@@ -133,16 +138,13 @@ def _pattern(text: str) -> tuple[int, int]:
     raise UsageError(f"--pattern must be COLSxROWS inner corners (e.g. 9x6), got {text!r}")
 
 
-def run_intrinsics(args: argparse.Namespace) -> int:
+def _image_views(args: argparse.Namespace, pattern: tuple[int, int]) -> Any:
+    """Intrinsics from IMG… (OpenCV's chessboard finder); the names of the views."""
     import numpy as np
 
-    from app.io_calib import write_json
     from app.io_images import read_gray
-    from app.io_out import refuse_existing, writing
     from fusion.camera import calibrate_chessboard
 
-    pattern = _pattern(args.pattern)
-    refuse_existing("--out", [args.out], overwrite=args.overwrite)
     images = [read_gray(path) for path in args.images]
     for path, im in zip(args.images, images, strict=True):
         if im.dtype != np.uint8:
@@ -151,18 +153,66 @@ def run_intrinsics(args: argparse.Namespace) -> int:
             raise UsageError(f"{path}: shape {im.shape} differs from {args.images[0]}'s "
                              f"{images[0].shape}")
     try:
-        result = calibrate_chessboard(images, pattern=pattern, square_m=args.square_m,
+        result = calibrate_chessboard(images, pattern=pattern,
+                                      square_m=args.square_m or 0.025,
                                       fix_aspect_ratio=args.fix_aspect_ratio)
     except ValueError as exc:
         text = str(exc)
         raise UsageError(f"--{text}" if text.startswith("pattern ") else text) from None
-    unused = [str(p) for i, p in enumerate(args.images) if i not in result.used]
-    for name in unused:
-        log.warning("%s: no %dx%d chessboard found; view left out", name, *pattern)
+    for i, path in enumerate(args.images):
+        if i not in result.used:
+            log.warning("%s: no %dx%d chessboard found; view left out", path, *pattern)
+    return result, [str(p) for p in args.images]
+
+
+def _board_views(args: argparse.Namespace, pattern: tuple[int, int]) -> Any:
+    """Intrinsics from --board SESSION… (the checker in each S0); the names of the views."""
+    from app.calib_board import board_views
+    from fusion.board_image import BoardGeometry
+    from fusion.camera import calibrate_from_corners
+
+    for s in args.board:
+        if not Path(s).is_dir():
+            raise UsageError(f"{s}: not a session folder")
+    square = args.square_m or 0.08
+    geometry = BoardGeometry(cols=pattern[0], rows=pattern[1], square_m=square, margin_m=square)
+    views = board_views(list(args.board), geometry=geometry)
+    for miss in views.missed:
+        log.warning("%s: board not found in the camera (%s); view left out", miss.session,
+                    miss.why)
+    if len(views.used) < 3:
+        named = "; ".join(m.session for m in views.missed) or "none missed"
+        raise UsageError(f"--board: the {pattern[0]}x{pattern[1]} checker found in "
+                         f"{len(views.used)} of {len(args.board)} sessions, need 3 (not in: "
+                         f"{named})")
+    try:
+        # k3 held: board views at bench range do not reach the image's corners, where k3
+        # shows, and left free it trades against k1 and k2 (k2 ≈ 1, k3 ≈ −7 on the sim's).
+        result = calibrate_from_corners(views.corners_px, geometry.inner_xy_m(), views.size,
+                                        used=views.used, fix_k3=True,
+                                        fix_aspect_ratio=args.fix_aspect_ratio,
+                                        what=f"the {pattern[0]}x{pattern[1]} checker")
+    except ValueError as exc:
+        raise UsageError(f"--board: {exc}") from None
+    return result, [str(p) for p in args.board]
+
+
+def run_intrinsics(args: argparse.Namespace) -> int:
+    from app.io_calib import write_json
+    from app.io_out import refuse_existing, writing
+
+    if args.board and args.images:
+        raise UsageError("give IMG... or --board SESSION..., not both")
+    if not args.board and not args.images:
+        raise UsageError("IMG: give chessboard images, or --board SESSION...")
+    pattern = _pattern(args.pattern or "9x6")
+    refuse_existing("--out", [args.out], overwrite=args.overwrite)
+    result, names = (_board_views if args.board else _image_views)(args, pattern)
+    unused = [name for i, name in enumerate(names) if i not in result.used]
     doc = {
         **result.camera.to_dict(),
         "rms_px": result.rms_px,
-        "views": [str(args.images[i]) for i in result.used],
+        "views": [names[i] for i in result.used],
         "per_view_rms_px": result.per_view_rms_px,
         "quality": {"grade": result.quality, "reasons": list(result.quality_reasons),
                     "focal_std_px": list(result.focal_std_px)},
@@ -174,7 +224,7 @@ def run_intrinsics(args: argparse.Namespace) -> int:
         write_json(args.out, doc)
     k = result.camera.K
     text = (f"{args.out}: fx {k[0, 0]:.2f} fy {k[1, 1]:.2f} cx {k[0, 2]:.2f} cy {k[1, 2]:.2f} px, "
-            f"RMS {result.rms_px:.3f} px over {len(result.used)}/{len(images)} views, "
+            f"RMS {result.rms_px:.3f} px over {len(result.used)}/{len(names)} views, "
             f"quality {result.quality}")
     emit(args, {"out": str(args.out), **doc, "unused": unused}, text)
     return 0

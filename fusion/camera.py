@@ -295,7 +295,7 @@ def calibrate_chessboard(
     check_pattern(pattern, size)
     board = np.zeros((pattern[0] * pattern[1], 3), np.float32)
     board[:, :2] = np.mgrid[: pattern[0], : pattern[1]].T.reshape(-1, 2) * square_m
-    obj, img, used = [], [], []
+    img, used = [], []
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 30, 1e-3)
     for i, im in enumerate(images):
         if im.ndim != 2 or (im.shape[1], im.shape[0]) != size:
@@ -305,11 +305,47 @@ def calibrate_chessboard(
             log.info("images[%d]: no %dx%d chessboard found", i, *pattern)
             continue
         corners = cv2.cornerSubPix(im, corners, (11, 11), (-1, -1), crit)
-        obj.append(board)
         img.append(corners)
         used.append(i)
+    return calibrate_from_corners([c.reshape(-1, 2) for c in img], board[:, :2], size,
+                                  used=used, fix_aspect_ratio=fix_aspect_ratio,
+                                  what=f"chessboard {pattern}")
+
+
+def calibrate_from_corners(
+    corners_px: Sequence[np.ndarray],
+    board_xy_m: np.ndarray,
+    size: tuple[int, int],
+    *,
+    used: list[int] | None = None,
+    fix_aspect_ratio: bool = False,
+    fix_k3: bool = False,
+    what: str = "board",
+) -> ChessboardCalibration:
+    """Intrinsics (OpenCV's ``calibrateCamera``) from a flat board's corners found in views.
+
+    Parameters
+    ----------
+    corners_px : per view, the corners (N, 2), pixels as found (lens distortion in them), in
+        the order of ``board_xy_m``.
+    board_xy_m : (N, 2) — the corners on the board's plane, metres.
+    size : the images' (width, height), pixels.
+    used : the views' indices among the caller's inputs (default 0 … V − 1).
+    fix_aspect_ratio : hold fx/fy at 1. fix_k3 : hold k3 at 0 (views that do not reach the
+        image's corners leave it free to trade against k1, k2).
+    what : the board, for messages.
+
+    Raises ``ValueError`` when fewer than 3 distinct views are given.
+    """
+    import cv2
+
+    used = list(range(len(corners_px))) if used is None else list(used)
+    img = [np.asarray(c, dtype=np.float32).reshape(-1, 1, 2) for c in corners_px]
+    board = np.zeros((len(board_xy_m), 3), np.float32)
+    board[:, :2] = board_xy_m
+    obj = [board] * len(img)
     if len(used) < 3:
-        raise ValueError(f"images: chessboard {pattern} found in {len(used)} "
+        raise ValueError(f"images: {what} found in {len(used)} "
                          f"image{'' if len(used) == 1 else 's'}, need >= 3")
     same = _distinct_views(img)
     n_distinct = len(used) - len({j for _, j in same})
@@ -318,7 +354,8 @@ def calibrate_chessboard(
         raise ValueError(f"images[{used[i]}] and images[{used[j]}] show the board from the same "
                          f"pose: {n_distinct} distinct view{'' if n_distinct == 1 else 's'} of "
                          f"the board, need >= 3 (move the board between views)")
-    flags = cv2.CALIB_FIX_ASPECT_RATIO if fix_aspect_ratio else 0
+    flags = (cv2.CALIB_FIX_ASPECT_RATIO if fix_aspect_ratio else 0) | (
+        cv2.CALIB_FIX_K3 if fix_k3 else 0)
     k0 = np.eye(3)
     try:
         rms, k, dist, rvecs, tvecs, std_int, _, _ = cv2.calibrateCameraExtended(
