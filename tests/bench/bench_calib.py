@@ -181,6 +181,44 @@ def _seed_case(seed: int) -> Measurement:
                        f"mm, image {row['image_corner_px']:.3f} px: {verdict}")
 
 
+# What ten board poses hold for the intrinsics (camera intrinsics --board), every seed.
+K_TOLERANCE = {"focal_rel": 0.01, "centre_px": 5.0, "k1": 0.02}
+
+
+@functools.cache
+def _intrinsics_row(seed: int) -> dict[str, float]:
+    """K from the checker in the ten poses' S0 (k3 held, as the command does) against the
+    simulator's own."""
+    import json
+
+    from app.calib_board import board_views
+    from fusion.camera import calibrate_from_corners
+
+    sessions = _sessions(seed)
+    views = board_views(list(sessions))
+    from app.calib_board import BENCH_BOARD
+
+    got = calibrate_from_corners(views.corners_px, BENCH_BOARD.inner_xy_m(), views.size,
+                                 used=views.used, fix_k3=True)
+    truth = json.loads((sessions[0] / "truth.json").read_text())["intrinsics"]
+    k, k_true = got.camera.K, np.asarray(truth["K"])
+    focal = max(abs(k[0, 0] / k_true[0, 0] - 1), abs(k[1, 1] / k_true[1, 1] - 1))
+    return {"focal_rel": float(focal),
+            "centre_px": float(max(abs(k[0, 2] - k_true[0, 2]), abs(k[1, 2] - k_true[1, 2]))),
+            "k1": float(abs(got.camera.dist[0] - truth["dist"][0])), "rms_px": got.rms_px,
+            "views": float(len(views.used))}
+
+
+def _intrinsics_case(seed: int) -> Measurement:
+    row = _intrinsics_row(seed)
+    bad = [key for key, bound in K_TOLERANCE.items() if row[key] > bound]
+    verdict = "pass" if not bad else "FAIL: " + ", ".join(bad)
+    return Measurement(row["centre_px"], "px",
+                       f"{row['views']:.0f} views; cx, cy error (worst); fx, fy "
+                       f"{row['focal_rel']:.2%}, k1 {row['k1']:.3f}, RMS {row['rms_px']:.3f} px; "
+                       f"tolerance 1 %, 5 px, 0.02: {verdict}")
+
+
 def _sweep_case(key: str, worst: Any, unit: str) -> Measurement:
     rows = [_seed_row(s) for s in _seeds()]
     bound = next(b for k, _, b, _ in TARGETS if k == key)
@@ -197,6 +235,8 @@ def cases() -> list[Case]:
         Case("calibrate pnp-lm (K given) 200 board pairs", functools.partial(_solver_case, True)),
         Case("calibrate pnp-lm 200 board pairs", functools.partial(_solver_case, False)),
         *sweep,
+        *(Case(f"camera intrinsics --board seed {s}: principal point error",
+               functools.partial(_intrinsics_case, s)) for s in _seeds()),
         *(Case(f"board calibration: {name}", functools.partial(_sweep_case, key, sense, unit))
           for name, (key, sense, _, unit) in zip(
               ("rotation error vs truth", "translation error vs truth",
