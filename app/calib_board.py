@@ -257,7 +257,8 @@ def calibrate_boards(
         else:
             found.append(got)
     if len(found) < MIN_POSES:
-        named = "; ".join(f"{m.session}: not in the {m.sensor}" for m in missed) or "none missed"
+        named = ("; ".join(f"{m.session}: not in the {m.sensor}" for m in missed)
+                 or "none missed: give more poses")
         raise ValueError(f"{option}: {len(found)} of {len(sessions)} sessions have the board in "
                          f"both sensors, need {MIN_POSES} ({named})")
     pairs, group = join(found, option)

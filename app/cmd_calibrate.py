@@ -86,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
     from app.io_out import refuse_existing, writing
     from fusion.calibration import calibrate_and_evaluate
 
+    _one_input(args)
     if args.table4:
         from app.table4 import run_table4
 
@@ -131,6 +132,26 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _one_input(args: argparse.Namespace) -> None:
+    """Refuse PAIRS.csv, --board and --table4 together (one would be silently ignored), and a
+    board session given twice (its pose would count twice, and leave-one-pose-out would score
+    it on itself)."""
+    given = [name for name, v in (("PAIRS.csv", args.pairs), ("--board", args.board),
+                                  ("--table4", args.table4)) if v]
+    if len(given) > 1:
+        raise UsageError(f"{' and '.join(given)}: give one of them")
+    _no_repeats(args.board or args.table4 or [])
+
+
+def _no_repeats(sessions: list[Path]) -> None:
+    seen: dict[Path, Path] = {}
+    for s in sessions:
+        key = Path(s).resolve()
+        if key in seen:
+            raise UsageError(f"{s}: given twice (as {seen[key]}); one session per pose")
+        seen[key] = Path(s)
+
+
 def _pattern(text: str) -> tuple[int, int]:
     cols, sep, rows = text.lower().partition("x")
     if sep and cols.isdigit() and rows.isdigit() and int(cols) >= 2 and int(rows) >= 2:
@@ -174,6 +195,7 @@ def _board_views(args: argparse.Namespace, pattern: tuple[int, int]) -> Any:
     for s in args.board:
         if not Path(s).is_dir():
             raise UsageError(f"{s}: not a session folder")
+    _no_repeats(args.board)
     square = args.square_m or 0.08
     geometry = BoardGeometry(cols=pattern[0], rows=pattern[1], square_m=square, margin_m=square)
     views = board_views(list(args.board), geometry=geometry)

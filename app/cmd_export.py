@@ -37,9 +37,7 @@ def run(args: argparse.Namespace) -> int:
     from fusion.exports import export_text
 
     refuse_existing("--out", [args.out], overwrite=args.overwrite)
-    if not args.calib.is_file():
-        raise UsageError(f"{args.calib}: no such file")
-    cal = load_calibration(args.calib)
+    cal = load_calibration(args.calib)  # a folder, a missing file: named there
     if args.format == "kitti" and np.any(cal.dist):
         logging.getLogger(__name__).warning(
             "%s: the lens distortion is not in KITTI's format; its projection holds for "

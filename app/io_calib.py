@@ -75,6 +75,8 @@ def write_json(path: str | Path, doc: Any) -> None:
 def read_pairs_csv(path: str | Path) -> Pairs:
     """Read PAIRS.csv; every problem raises ``ValueError`` naming the file and line."""
     p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{p}: is a folder, not a CSV file")
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such file")
     # utf-8-sig: spreadsheets save CSV with a byte-order mark, which would spoil the header.
