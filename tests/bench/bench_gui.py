@@ -15,6 +15,8 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
+from pathlib import Path
 
 from tests.bench.run import Case, Measurement
 from tests.gui.xvfb import REPO, gl_env, xvfb, xvfb_path
@@ -22,6 +24,8 @@ from tests.gui.xvfb import REPO, gl_env, xvfb, xvfb_path
 CLOUD_POINTS = 1_300_000
 ORBIT_S = 8.0
 LIVE_S = 60.0
+CAPTURE_FRAMES = 4  # per angle: the glass-door capture
+FLOOR_S = 20.0
 
 
 def _on() -> str:
@@ -54,6 +58,16 @@ def _live() -> dict[str, float]:
     return _probe("live", str(LIVE_S))
 
 
+@functools.cache
+def _capture() -> dict[str, float]:
+    with tempfile.TemporaryDirectory(prefix="bench-gui-") as tmp:
+        return _probe("capture", str(Path(tmp) / "session"), str(CAPTURE_FRAMES))
+
+
+def _floor() -> dict[str, float]:
+    return _probe("floor", str(FLOOR_S))
+
+
 def cases() -> list[Case]:
     if xvfb_path() is None:
         return []
@@ -84,4 +98,12 @@ def cases() -> list[Case]:
              lambda: Measurement(_live()["camera_frames"], "frames", _on())),
         Case(f"gui live bench {LIVE_S:g} s + 3D turning, LiDAR packets lost",
              lambda: Measurement(_live()["lidar_lost"], "packets", _on())),
+        Case(f"gui capture {CAPTURE_FRAMES}/angle + 3D turning, longest event-loop stall",
+             lambda: Measurement(_capture()["loop_latency_max_ms"], "ms", _on())),
+        Case(f"gui capture {CAPTURE_FRAMES}/angle + 3D turning, event-loop stall p99",
+             lambda: Measurement(_capture()["loop_latency_p99_ms"], "ms", _on())),
+        Case(f"gui idle one-label app {FLOOR_S:g} s, longest event-loop stall (the machine's)",
+             lambda: Measurement(_floor()["loop_latency_max_ms"], "ms", _on())),
+        Case(f"gui idle one-label app {FLOOR_S:g} s, event-loop stall p99 (the machine's)",
+             lambda: Measurement(_floor()["loop_latency_p99_ms"], "ms", _on())),
     ]

@@ -7,6 +7,9 @@ frames per second, points drawn while turning and once still, the longest paint,
 thread's event-loop latency; prints one JSON line (``bench_gui``).
 ``live SECONDS`` — the whole app on the sim bench with the 3D view turning all the time: the GUI
 thread's event-loop latency, camera frames dropped by the capture, LiDAR packets lost.
+``capture OUT_SESSION FRAMES_PER_ANGLE`` — the same with a capture from the Capture page: the
+GUI thread's event-loop latency from Start until S0/DoP/AoP are shown.
+``floor SECONDS`` — an idle one-label app: the event-loop latency of the machine alone.
 """
 
 from __future__ import annotations
@@ -142,6 +145,80 @@ def live(seconds: float) -> dict[str, object]:
     return result
 
 
+def capture(out: Path, frames_per_angle: int) -> dict[str, object]:
+    """A capture from the Capture page on the live sim bench, the 3D view turning throughout:
+    the GUI thread's event-loop latency from Start to the S0/DoP/AoP shown; with
+    ``GL_PROBE_PROFILE`` set, the GUI thread's 15 costliest functions (own time) too."""
+    import cProfile
+    import io
+    import pstats
+
+    from app.gui.app import build
+    from app.gui.simbench import SimBench
+    from app.gui.views import CloudView
+    from sim.bench import default_cal_path
+
+    app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
+    with SimBench() as bench:
+        g = build(bench.start(), cal=str(default_cal_path()), sessions_dir=out.parent)
+        g.window.show()
+        devices, page = g.window.page("Devices"), g.window.page("Capture")
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and (devices.lidar.last_panorama is None or
+                                               not page.start_btn.isEnabled()):
+            _pump(app, 0.1)
+        _pump(app, 2.0)
+        view = devices.lidar.cloud
+        spin = QtCore.QTimer()
+        spin.setInterval(20)
+        if isinstance(view, CloudView):
+            spin.timeout.connect(lambda: view.orbit(1.0, 0.0))
+        spin.start()
+        page.out.setText(str(out))
+        page.frames.setValue(frames_per_angle)
+        prof = cProfile.Profile() if os.environ.get("GL_PROBE_PROFILE") else None
+        latency = LoopLatency()
+        t0 = time.monotonic()
+        if prof is not None:
+            prof.enable()
+        page.start_btn.click()
+        while time.monotonic() - t0 < 240 and page.polar is None and \
+                (page.result is None or page.result.ok):
+            app.processEvents(QtCore.QEventLoop.ProcessEventsFlag.AllEvents, 50)
+            time.sleep(0.001)
+        if prof is not None:
+            prof.disable()
+        spin.stop()
+        latency.timer.stop()
+        result: dict[str, object] = {
+            "capture_s": time.monotonic() - t0, "loop_latency_max_ms": latency.worst_ms(),
+            "loop_latency_p99_ms": latency.p99_ms(), "shown": page.polar is not None,
+            "error": None if page.result is None or page.result.ok else page.result.error,
+            "platform": app.platformName()}
+        if prof is not None:
+            text = io.StringIO()
+            pstats.Stats(prof, stream=text).sort_stats("tottime").print_stats(15)
+            result["profile"] = text.getvalue()[-4000:]
+        g.close()
+    return result
+
+
+def floor(seconds: float) -> dict[str, object]:
+    """An app of one label, idle: the event-loop latency the machine alone gives (the floor
+    the other figures stand on; on a shared machine it is the load, not the app)."""
+    app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
+    label = QtWidgets.QLabel("idle")
+    label.show()
+    latency = LoopLatency()
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        app.processEvents(QtCore.QEventLoop.ProcessEventsFlag.AllEvents, 50)
+        time.sleep(0.001)
+    latency.timer.stop()
+    return {"seconds": seconds, "loop_latency_max_ms": latency.worst_ms(),
+            "loop_latency_p99_ms": latency.p99_ms(), "platform": app.platformName()}
+
+
 def orbit(n_points: int, seconds: float) -> dict[str, object]:
     from app.gui.views import CloudView
 
@@ -198,6 +275,10 @@ def main(argv: list[str]) -> int:
         result = screens(Path(argv[1]), Path(argv[2]) if len(argv) > 2 else None)
     elif argv[:1] == ["live"]:
         result = live(float(argv[1]))
+    elif argv[:1] == ["capture"]:
+        result = capture(Path(argv[1]), int(argv[2]))
+    elif argv[:1] == ["floor"]:
+        result = floor(float(argv[1]))
     elif argv[:1] == ["orbit"]:
         result = orbit(int(argv[1]), float(argv[2]))
     else:
