@@ -458,11 +458,43 @@ class CaptureController:
         if free < need:
             raise ValueError(f"{self.out}: {free / 1e6:.0f} MB free, the capture needs about "
                              f"{need / 1e6:.0f} MB")
-        self.writer = SessionWriter(self.out, overwrite=self.overwrite)
+        self._lock_folder()
+        try:
+            self.writer = SessionWriter(self.out, overwrite=self.overwrite)
+        except BaseException:
+            self._unlock_folder()
+            raise
         self.writer.update(settings={"capture": s.as_dict(), **self.extra_manifest},
                            frames_per_angle=s.frames_per_angle, complete=False,
                            status="running", devices=self.devices.info)
         self._disk = ThreadPoolExecutor(max_workers=1, thread_name_prefix="session writer")
+
+    def _lock_folder(self) -> None:
+        """Hold an exclusive lock on the session folder for the whole capture, so a second
+        capture into it (started at the same moment, or with --overwrite) is refused instead of
+        interleaving its files with this one's. The kernel drops it when this process dies."""
+        import fcntl
+        import os
+
+        made = not self.out.exists()
+        self.out.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.out, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            if made:
+                with contextlib.suppress(OSError):
+                    self.out.rmdir()
+            raise ValueError(f"{self.out}: another capture is writing this session now") from None
+        self._folder_fd: int | None = fd
+
+    def _unlock_folder(self) -> None:
+        import os
+
+        fd, self._folder_fd = getattr(self, "_folder_fd", None), None
+        if fd is not None:
+            os.close(fd)  # closing the only descriptor releases the flock
 
     def _write(self, fn: Callable[..., Any], *args: Any) -> None:
         """Queue one session write; the writer thread keeps their order (a frame's PNG and
@@ -941,6 +973,7 @@ class CaptureController:
         finally:
             if w is not None:
                 w.close()
+            self._unlock_folder()
 
     def _write_cloud(self, w: SessionWriter) -> None:
         t0, t1 = self._t_seq0_ns, self._t_last_kept_ns
