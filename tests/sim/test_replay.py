@@ -173,3 +173,23 @@ def test_byte_log_exchanges_split_the_host_lines_and_keep_every_answer(tmp_path)
     assert ex[2].replies == [(6, b"<IDLE>\r\n")]
     assert ex[3].replies == [(9, b"ok@3\r\n"), (10, b"[EV:DONE]\r\n")]
     assert ex[3].t_ns == 8
+
+
+def test_stamps_frozen_at_the_clock_request_ignore_later_shifts():
+    # After the capture asked for the polarizer clock, the timeline may still follow a late
+    # host (its shift grows), but what the replay stamps stays on the timeline of the request:
+    # a frame and a DONE recorded 123 ms apart stay 123 ms apart, however late the host is.
+    from sim.replay import ReplayClock
+
+    clock = ReplayClock(1_000, speed=1.0, start_delay_s=0.0)
+    clock.start()
+    clock.align(5_000, clock.wall_ns(5_000) + 40_000_000)  # the host connected 40 ms late
+    before = clock.stamp_ns(2_000_000_000)
+    assert before == clock.wall_ns(2_000_000_000)  # not frozen yet: stamps are wall times
+    frozen = clock.freeze_stamps()
+    assert frozen == clock.shift_ns
+    clock.align(1_000_000_000, clock.wall_ns(1_000_000_000) + 7_000_000)  # late again, 7 ms
+    assert clock.shift_ns == frozen + 7_000_000
+    assert clock.stamp_ns(2_000_000_000) == before
+    assert clock.stamp_ns(2_123_000_000) - clock.stamp_ns(2_000_000_000) == 123_000_000
+    assert clock.freeze_stamps() == frozen  # asked again (a reconnect): the same timeline
