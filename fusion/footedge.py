@@ -72,7 +72,7 @@ def _planes(stokes: np.ndarray, *, sigma_px: float) -> tuple[np.ndarray, np.ndar
     out, sig = [], []
     for c in range(3):
         a = destripe(stokes[c])
-        d = a[:, 1:] - a[:, :-1]
+        d = (a[::3, 1:] - a[::3, :-1]).ravel()  # every third row: enough for a spread
         sig.append(1.4826 * float(np.median(np.abs(d - np.median(d)))) / np.sqrt(2.0))
         if c == 0:
             a = cv2.medianBlur(a, 3)  # hot pixels: the same in every exposure, S0 only
@@ -98,7 +98,8 @@ def step_fit(prof: np.ndarray, v: float, *, reach_px: int, blur_px: float,
     Least squares of a + b·(r − v) + c·L(e − r) over the window, L the step blurred by
     ``blur_px`` (a logistic close to the normal CDF: a hard step's residual has kinks at the
     pixels' borders, where the best position sticks), at edge positions e ``step_px`` apart,
-    the best refined by a parabola through its neighbours' residuals. A symmetric blur moves
+    the best (searched over whole pixels, then within one) refined by a parabola through its
+    neighbours' residuals. A symmetric blur moves
     the best position by nothing, and the window reaches far enough that the guess does not
     pull the answer toward itself. σ is the least-squares one, the residual's variance
     scaled by its own correlation along the rows (the planes are smoothed).
@@ -109,19 +110,31 @@ def step_fit(prof: np.ndarray, v: float, *, reach_px: int, blur_px: float,
         return None
     r = np.arange(lo, hi, dtype=np.float64)
     y = prof[lo:hi]
-    cand = np.arange(lo + margin_px, hi - margin_px, step_px)
     k_l = 1.702 / blur_px
     x = r - v
-    L = 1.0 / (1.0 + np.exp(-k_l * (cand[:, None] - r[None, :])))  # (C, n)
-    # The normal equations of [1, x, L] for every candidate at once (the first two columns
-    # are the same for all), and SSE = y·y − coef·Xᵀy.
-    XtX = np.empty((cand.size, 3, 3))
-    XtX[:, 0, 0], XtX[:, 0, 1], XtX[:, 1, 1] = r.size, x.sum(), x @ x
-    XtX[:, 0, 2], XtX[:, 1, 2], XtX[:, 2, 2] = L.sum(axis=1), L @ x, np.einsum("cn,cn->c", L, L)
-    XtX[:, 1, 0], XtX[:, 2, 0], XtX[:, 2, 1] = XtX[:, 0, 1], XtX[:, 0, 2], XtX[:, 1, 2]
-    Xty = np.column_stack([np.full(cand.size, y.sum()), np.full(cand.size, x @ y), L @ y])
-    coef = np.linalg.solve(XtX, Xty[:, :, None])[:, :, 0]
-    sse = float(y @ y) - np.einsum("ci,ci->c", coef, Xty)
+    yy, sy, sxy = float(y @ y), float(y.sum()), float(x @ y)
+
+    def sse_at(cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        L = 1.0 / (1.0 + np.exp(-k_l * (cand[:, None] - r[None, :])))  # (C, n)
+        # The normal equations of [1, x, L] for every candidate at once (the first two
+        # columns are the same for all), and SSE = y·y − coef·Xᵀy.
+        XtX = np.empty((cand.size, 3, 3))
+        XtX[:, 0, 0], XtX[:, 0, 1], XtX[:, 1, 1] = r.size, x.sum(), x @ x
+        XtX[:, 0, 2], XtX[:, 1, 2] = L.sum(axis=1), L @ x
+        XtX[:, 2, 2] = np.einsum("cn,cn->c", L, L)
+        XtX[:, 1, 0], XtX[:, 2, 0], XtX[:, 2, 1] = XtX[:, 0, 1], XtX[:, 0, 2], XtX[:, 1, 2]
+        Xty = np.column_stack([np.full(cand.size, sy), np.full(cand.size, sxy), L @ y])
+        coef = np.linalg.solve(XtX, Xty[:, :, None])[:, :, 0]
+        return yy - np.einsum("ci,ci->c", coef, Xty), coef
+
+    # Whole pixels first, then ``step_px`` within a pixel of the best.
+    coarse = np.arange(lo + margin_px, hi - margin_px, 1.0)
+    if coarse.size == 0:
+        return None
+    best = float(coarse[int(np.argmin(sse_at(coarse)[0]))])
+    cand = np.arange(max(best - 1.0, lo + margin_px), min(best + 1.0, hi - margin_px) + 1e-9,
+                     step_px)
+    sse, coef = sse_at(cand)
     k = int(np.argmin(sse))
     e = float(cand[k])
     if 0 < k < cand.size - 1:
@@ -135,7 +148,7 @@ def step_fit(prof: np.ndarray, v: float, *, reach_px: int, blur_px: float,
     var = float(res @ res) / max(r.size - 4, 1)
     lags = range(1, int(np.ceil(3 * blur_px)) + 1)
     rho = [float(res[:-m] @ res[m:]) / max(float(res @ res), 1e-30) for m in lags]
-    kappa = max(1.0 + 2.0 * sum(max(x, 0.0) for x in rho), 1.0)
+    kappa = max(1.0 + 2.0 * sum(max(q, 0.0) for q in rho), 1.0)
     try:
         cov = np.linalg.inv(J.T @ J) * var * kappa
     except np.linalg.LinAlgError:

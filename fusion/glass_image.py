@@ -99,9 +99,12 @@ def refine_outline(corners_lidar: np.ndarray, plane: np.ndarray, s0: np.ndarray,
     corners = np.asarray(corners_lidar, float)
     u_ax, v_ax = pane_axes(plane[:3])
     q = np.column_stack([corners @ u_ax, corners @ v_ax])
-    on = beam_on_plane(xyz_lidar / np.linalg.norm(xyz_lidar, axis=1, keepdims=True), plane)
+    # The outline's occluders stand on the pane or up to a metre in front of it.
+    off = xyz_lidar @ plane[:3] + plane[3]
+    xyz = xyz_lidar[(off > -0.05) & (off < 1.05)]
+    on = beam_on_plane(xyz / np.linalg.norm(xyz, axis=1, keepdims=True), plane)
     ok = np.all(np.isfinite(on), axis=1)
-    q_out, xyz = np.column_stack([on[ok] @ u_ax, on[ok] @ v_ax]), xyz_lidar[ok]
+    q_out, xyz = np.column_stack([on[ok] @ u_ax, on[ok] @ v_ax]), xyz[ok]
     img = np.ascontiguousarray(np.nan_to_num(s0).astype(np.float32))
     w_pt = -plane[3] * plane[:3]
     lines, seen, snr, shift = [], [], [], []
