@@ -187,7 +187,8 @@ def plot_range_vs_light(rows: list[dict[str, Any]], path: Path) -> Path:
     cv2.rectangle(img, (x0, y0), (x1, y1), (0, 0, 0), 1)
     for e in (-4, -2, 0, 2, 4):
         y = px(1e-3, e)[1]
-        cv2.line(img, (x0, y), (x1, y), (200, 200, 200) if e else (120, 120, 120), 1)
+        grid = (120, 120, 120) if e == 0 else (150, 150, 235) if abs(e) == 2 else (210, 210, 210)
+        cv2.line(img, (x0, y), (x1, y), grid, 1)  # ±2 %: the goal, in red
         cv2.putText(img, f"{e:+d}" if e else "0", (x0 - 40, y + 5), 0, 0.5, (0, 0, 0), 1,
                     cv2.LINE_AA)
     for lux in (1e-3, 1e-2, 1e-1):
@@ -208,6 +209,9 @@ def plot_range_vs_light(rows: list[dict[str, Any]], path: Path) -> Path:
         cv2.circle(img, (x + dx, y), 4, c, -1)
     cv2.putText(img, "glass-door: range error, % of range (dot), +-2 sigma (bar); "
                 "x = no target reported", (x0, 30), 0, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "error %", (8, y0 - 8), 0, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "goal +-2 %", (x1 - 95, px(1e-3, 2)[1] - 6), 0, 0.45, (60, 60, 200), 1,
+                cv2.LINE_AA)
     for k, (fpa, c) in enumerate(colours.items()):
         cv2.circle(img, (x0 + 20 + 200 * k, h - 25), 5, c, -1)
         cv2.putText(img, f"{fpa} frames per angle", (x0 + 32 + 200 * k, h - 20), 0, 0.5,
