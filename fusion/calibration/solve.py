@@ -119,6 +119,8 @@ def _ransac_dlt(
     """
     rng = np.random.default_rng(seed)
     n = len(uv)
+    # Scoring holds batch × n × 4 floats at once: fewer hypotheses a batch on huge sets.
+    batch = int(np.clip(2_000_000 // max(n, 1), 1, batch))
     thr2 = threshold_px**2
     best_cost = np.inf
     best = np.ones(n, bool)
