@@ -34,6 +34,7 @@ MOVING_POINTS = 60_000  # drawn while the view turns, on the GUI thread (~2 ms o
 STILL_POINTS = 2_000_000  # drawn once still, on the worker: a 25-frame session's cloud is 1.3 M
 SAMPLE_POINTS = 100_000  # kept per layer in random order: the moving frames' source
 STILL_AFTER_MS = 250
+MAX_FPS = 40  # paints a turning view asks for: more would only take the GUI thread from others
 
 
 class AngleDial(QtWidgets.QWidget):
@@ -344,10 +345,15 @@ class CloudView(QtWidgets.QWidget):
         self.drawn_points = 0
         self.last_paint_s = 0.0
         self.last_still_s = 0.0
+        self.paints = 0
         self._idle = QtCore.QTimer(self)
         self._idle.setSingleShot(True)
         self._idle.setInterval(STILL_AFTER_MS)
         self._idle.timeout.connect(self._went_still)
+        self._pace = QtCore.QTimer(self)
+        self._pace.setSingleShot(True)
+        self._pace.timeout.connect(self.update)
+        self._last_paint_t = 0.0
         self._worker = _Worker(self.rendered.emit)
         self.rendered.connect(self._take)
         self._drag: tuple[QtCore.QPointF, QtCore.Qt.MouseButton] | None = None
@@ -541,7 +547,11 @@ class CloudView(QtWidgets.QWidget):
         self._worker.cancel("still")
         if not self._idle.isActive():
             self._went_still()
-        self.update()
+        wait_s = self._last_paint_t + 1.0 / MAX_FPS - time.perf_counter()
+        if wait_s <= 0:
+            self.update()
+        elif not self._pace.isActive():
+            self._pace.start(math.ceil(1000 * wait_s))
 
     def _went_still(self) -> None:
         """Still: have the worker render every point if a paint's sample leaves some out."""
@@ -594,7 +604,8 @@ class CloudView(QtWidgets.QWidget):
         return img
 
     def paintEvent(self, event: QtGui.QPaintEvent) -> None:  # noqa: N802 (Qt's name)
-        t0 = time.perf_counter()
+        t0 = self._last_paint_t = time.perf_counter()
+        self.paints += 1
         img = self._frame()
         h, w = img.shape
         p = QtGui.QPainter(self)

@@ -9,6 +9,7 @@ import os
 import re
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -147,6 +148,23 @@ def test_cloud_view_samples_while_turning_and_draws_all_when_still(view, qtbot, 
     sample = view._layers["cloud"].sample_xyz[: view.max_points_moving]
     assert np.abs(sample.mean(axis=0) - xyz.mean(axis=0)).max() < 0.1  # a uniform sample
     assert np.abs(sample.std(axis=0) / xyz.std(axis=0) - 1).max() < 0.05
+
+
+def test_cloud_view_paints_a_turning_view_at_most_max_fps(view, qtbot):
+    from PySide6 import QtCore
+
+    from app.gui.views import MAX_FPS
+    spin = QtCore.QTimer()
+    spin.setInterval(2)  # asked 500 times a second
+    spin.timeout.connect(lambda: view.orbit(0.5, 0.0))
+    p0, t0 = view.paints, time.perf_counter()
+    spin.start()
+    qtbot.wait(1000)
+    spin.stop()
+    elapsed_s = time.perf_counter() - t0
+    # ours come ≥ 1/MAX_FPS apart; offscreen Qt adds an occasional one of its own right after
+    # one of ours (seen: 2–10 a second), so the bound is 1.5 × MAX_FPS, not the 500 asked for
+    assert 2 <= view.paints - p0 <= 1.5 * MAX_FPS * elapsed_s + 2
 
 
 def test_cloud_view_colours_by_values_as_colours_by_does(view, qtbot, rng):
