@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from fusion.board_image import BoardGeometry, find_board
-from fusion.board_lidar import BoardInLidar, find_board_lidar
+from fusion.board_lidar import BoardInLidar, Checker, find_board_lidar
 from fusion.calibration import calibrate, evaluate, pair_errors
 from fusion.calibration.recipe import CalibrationRun
 from fusion.camera import Camera, normalized, to_pixels
@@ -80,7 +80,8 @@ def pose_pairs(session: str | Path, *, geometry: BoardGeometry = BENCH_BOARD,
     m = geometry.margin_m
     width = (geometry.cols - 1) * geometry.square_m + 2 * m
     height = (geometry.rows - 1) * geometry.square_m + 2 * m
-    board = find_board_lidar(cloud, fi.dirs_lidar, width_m=width, height_m=height)
+    board = find_board_lidar(cloud, fi.dirs_lidar, width_m=width, height_m=height,
+                             checker=Checker(geometry.square_m, m, geometry.cols, geometry.rows))
     if board is None:
         return BoardMiss(name, "lidar", f"no flat {width:g} x {height:g} m board in the cloud")
     inner_xy = geometry.inner_xy_m()
@@ -110,6 +111,45 @@ def pose_pairs(session: str | Path, *, geometry: BoardGeometry = BENCH_BOARD,
                   intensity=_reflectivity_near(cloud, xyz), source=name)
     return PosePairs(name, pairs, board_img.corner_sigma_px, float(board.corner_sigma_m.mean()),
                      board)
+
+
+@dataclass(frozen=True)
+class BoardViews:
+    """The checker's inner corners (raw pixels, lens in them) in each session's S0 that shows
+    it, for the camera's intrinsics: ``corners_px`` per view (N, 2), ``used`` their indices
+    among the sessions, ``missed`` the sessions without it, ``size`` the images' (w, h)."""
+
+    corners_px: list[np.ndarray]
+    used: list[int]
+    missed: list[BoardMiss]
+    size: tuple[int, int]
+
+
+def board_views(sessions: list[str | Path], *, geometry: BoardGeometry = BENCH_BOARD
+                ) -> BoardViews:
+    """The checker in every session's S0 (:func:`fusion.board_image.find_board`, no K).
+
+    Raises ``ValueError`` naming the session whose image size differs from the first's.
+    """
+    from app.fuse_inputs import read_session
+
+    corners, used, missed = [], [], []
+    size: tuple[int, int] | None = None
+    for i, session in enumerate(sessions):
+        s0 = _s0(read_session(session, max_frames=1).images)
+        shape = (int(s0.shape[1]), int(s0.shape[0]))
+        if size is not None and shape != size:
+            raise ValueError(f"{session}: images {shape[0]}x{shape[1]}, the first session's "
+                             f"{size[0]}x{size[1]}")
+        size = shape
+        found = find_board(s0, geometry)
+        if found is None:
+            missed.append(BoardMiss(str(session), "camera",
+                                    f"no {geometry.cols}x{geometry.rows} checker in S0"))
+            continue
+        corners.append(found.corners_px)
+        used.append(i)
+    return BoardViews(corners, used, missed, size or (0, 0))
 
 
 def _polarization_at(images: dict[int, np.ndarray], uv: np.ndarray
@@ -217,7 +257,8 @@ def calibrate_boards(
         else:
             found.append(got)
     if len(found) < MIN_POSES:
-        named = "; ".join(f"{m.session}: not in the {m.sensor}" for m in missed) or "none missed"
+        named = ("; ".join(f"{m.session}: not in the {m.sensor}" for m in missed)
+                 or "none missed: give more poses")
         raise ValueError(f"{option}: {len(found)} of {len(sessions)} sessions have the board in "
                          f"both sensors, need {MIN_POSES} ({named})")
     pairs, group = join(found, option)
