@@ -43,6 +43,7 @@ from app.acquire import (
     Stopped,
 )
 from app.benchcfg import BenchConfig, load_bench_config
+from app.cmd_sim import _scene_arg  # the one check of a scene name, as sim serve makes it
 from app.common import EXIT_DEVICE, emit, number_arg, to_json
 from drivers.errors import DriverError, LinkLost
 
@@ -78,7 +79,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                    help="frames exposed this long after a move ends are not kept (0.06)")
     p.add_argument("--dark", type=_dark, default=0, help="dark frames to take first (lens capped)")
     src = p.add_mutually_exclusive_group()
-    src.add_argument("--sim", default=None, metavar="SCENE",
+    src.add_argument("--sim", default=None, metavar="SCENE", type=_scene_arg,
                      help="start the live simulated bench with this scene and capture it")
     src.add_argument("--replay", default=None, metavar="SESSION",
                      help="start a replay of a recorded session and capture it")
@@ -130,6 +131,26 @@ class ChildBench:
         assert self.proc.stdin is not None
         self.proc.stdin.write((json.dumps(request) + "\n").encode())
         self.proc.stdin.flush()
+
+    def ask(self, request: dict[str, Any], key: str, *, timeout_s: float = 10.0) -> Any:
+        """One request on stdin and ``key`` of its answer on stdout (lines before it, answers
+        to ``control`` requests nobody read, are passed over)."""
+        import time
+
+        self.control(request)
+        assert self.proc.stdout is not None
+        deadline = time.monotonic() + timeout_s
+        with selectors.DefaultSelector() as sel:
+            sel.register(self.proc.stdout, selectors.EVENT_READ)
+            while (left := deadline - time.monotonic()) > 0 and sel.select(timeout=left):
+                raw = self.proc.stdout.readline()
+                if not raw:
+                    break
+                with contextlib.suppress(json.JSONDecodeError):
+                    answer = json.loads(raw)
+                    if isinstance(answer, dict) and key in answer:
+                        return answer[key]
+        raise LinkLost(f"{self.what}: no answer to {request!r}")
 
     def stop(self) -> None:
         if self.proc.stdin is not None:
@@ -200,6 +221,9 @@ def open_bench(args: argparse.Namespace, cfg: BenchConfig) -> Iterator[BenchDevi
     if args.sim is not None:
         from sim.bench import default_cal_path
 
+        if args.sim.endswith(".json") and not Path(args.sim).is_file():
+            raise ValueError(f"--sim: {args.sim}: no such scene file")
+
         # A stable name for the controller's pty: a replugged device comes back behind it.
         link_dir = tempfile.TemporaryDirectory(prefix="polarfuse-bench-")
         stack.callback(link_dir.cleanup)
@@ -225,6 +249,9 @@ def open_bench(args: argparse.Namespace, cfg: BenchConfig) -> Iterator[BenchDevi
         devices = wire_bench(polarizer=line["polarizer"], camera=line["camera"],
                              lidar=f"udp://127.0.0.1:{port}", cal=cal, info=info)
         devices.control = child.control
+        if args.replay is not None:  # the recording's clock mappings, on the replay's timeline
+            devices.polarizer_clock = lambda: list(child.ask({"cmd": "clock"},
+                                                             "polarizer_clock"))
         yield devices
     finally:
         child.stop()

@@ -16,7 +16,7 @@ from PySide6 import QtCore, QtGui, QtWidgets
 
 from app.gui import fusion_view as fv
 from app.gui.jobs import Job, JobDone
-from app.gui.views import CloudView, ImagePanel, make_cloud_view
+from app.gui.views import CloudView, ImagePanel
 from app.gui.window import MainWindow
 
 JOB, LAYERS = "fuse", "fusion layers"
@@ -45,14 +45,14 @@ def describe(target: dict[str, Any] | None) -> str:
 
 
 class FusionPage(QtWidgets.QWidget):
-    def __init__(self, window: MainWindow) -> None:
+    def __init__(self, window: MainWindow, *, calib: Path | None = None) -> None:
         super().__init__()
         self.window_ = window
         self.summary: dict[str, Any] | None = None
         self.error = ""
         self.session = QtWidgets.QLabel("no session in use (Sessions → Open, or a capture)")
         self.session.setObjectName("fusion_session")
-        self.calib = QtWidgets.QLineEdit("")
+        self.calib = QtWidgets.QLineEdit("" if calib is None else str(calib))
         self.calib.setObjectName("fusion_calib")
         self.calib.setPlaceholderText("CALIB.json (default: SESSION/calibration.json)")
         self.fuse_btn = QtWidgets.QPushButton("Fuse")
@@ -80,7 +80,7 @@ class FusionPage(QtWidgets.QWidget):
             box.setChecked(True)
             box.toggled.connect(self.redraw)
         self.channel.currentTextChanged.connect(self.redraw)
-        self.cloud = make_cloud_view()
+        self.cloud = CloudView()  # software-rendered: draws on every platform, offscreen too
         self.overlay = ImagePanel()
         self.overlay.setObjectName("fusion_overlay")
         self.drawn_points = 0
@@ -144,7 +144,7 @@ class FusionPage(QtWidgets.QWidget):
             return
         self.summary = ev.result
         self.target.setText(describe(ev.result.get("target")))
-        self.details.setPlainText("\n".join(f"{k}: {v}" for k, v in ev.result.items()))
+        self.details.setPlainText(fv.summary_text(ev.result))
         self.report_btn.setEnabled(True)
         out, session = Path(ev.result["out"]), Path(ev.result["session"])
         Job(LAYERS, fv.load_layers, out, session, self._calib,
@@ -169,27 +169,33 @@ class FusionPage(QtWidgets.QWidget):
                                     fill=self.layers["fill"].isChecked())
         self.drawn_points = len(xyz)
         if isinstance(self.cloud, CloudView):
-            self._draw_gl(scene, xyz, rgba)
+            self._draw_layers(scene, xyz, rgba)
 
-    def _draw_gl(self, scene: fv.FusedScene, xyz: np.ndarray, rgba: np.ndarray) -> None:
-        import pyqtgraph.opengl as gl
-
+    def _draw_layers(self, scene: fv.FusedScene, xyz: np.ndarray, rgba: np.ndarray) -> None:
         assert isinstance(self.cloud, CloudView)
-        self.cloud.set_cloud(xyz, rgba)
-        self.cloud.clear_items()
-        if self.layers["glass"].isChecked() and len(scene.glass_corners_m):
-            loop = np.vstack([scene.glass_corners_m, scene.glass_corners_m[:1]])
-            self.cloud.add_item(gl.GLLinePlotItem(pos=loop, color=GLASS_RGBA, width=3,
-                                                  mode="line_strip"))
-        t = scene.target
-        if self.layers["target"].isChecked() and t is not None:
-            self.cloud.add_item(gl.GLLinePlotItem(
-                pos=fv.box_segments(np.asarray(t["center_lidar"]), np.asarray(t["size_m"])),
-                color=TARGET_RGBA, width=2, mode="lines"))
-            top = np.asarray(t["center_lidar"], float)
-            top[2] += float(t["size_m"][2]) / 2 + 0.1  # the label just above the box
-            self.cloud.add_item(gl.GLTextItem(pos=top, text=fv.target_label(t),
-                                              color=(255, 80, 80, 255)))
+        view = self.cloud
+        view.set_cloud(xyz, rgba)
+        shown = set(view.layer_names())
+        if len(scene.glass_corners_m) >= 3:
+            view.set_polygon("glass", scene.glass_corners_m, colour=GLASS_RGBA, fill_alpha=0.2)
+            view.show_layer("glass", self.layers["glass"].isChecked())
+        elif "glass" in shown:
+            view.remove_layer("glass")
+        centre, size = fv.target_box(scene.target)
+        drawn = []
+        if centre is not None:
+            if size is not None:
+                view.set_lines("target", fv.box_segments(centre, size), colour=TARGET_RGBA)
+                drawn.append("target")
+            top = centre + np.array([0.0, 0.0, (0.0 if size is None else size[2] / 2) + 0.1])
+            view.set_label("target_range", top, fv.target_label(scene.target),
+                           colour=TARGET_RGBA)  # just above the box
+            drawn.append("target_range")
+        for name in ("target", "target_range"):
+            if name in drawn:
+                view.show_layer(name, self.layers["target"].isChecked())
+            elif name in shown:
+                view.remove_layer(name)
 
     def report_path(self) -> Path | None:
         return None if self.summary is None else Path(self.summary["out"]) / "report.html"

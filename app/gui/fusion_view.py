@@ -118,14 +118,46 @@ def layer_points(scene: FusedScene, *, channel: str, lidar: bool = True, fill: b
 
 
 def box_segments(center_m: np.ndarray, size_m: np.ndarray) -> np.ndarray:
-    """(24, 3) end points of the 12 edges of an axis-aligned box (LiDAR frame), in pairs, as
-    ``GLLinePlotItem(mode="lines")`` draws them."""
+    """(12, 2, 3) the edges of an axis-aligned box (LiDAR frame), as ``CloudView.set_lines``
+    takes them."""
     c = np.asarray(center_m, np.float64).reshape(3)
     half = np.asarray(size_m, np.float64).reshape(3) / 2
     corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * half + c
     edges = [(i, j) for i in range(8) for j in range(i + 1, 8)
              if bin(i ^ j).count("1") == 1]  # corners that differ along one axis
-    return np.array([corners[k] for e in edges for k in e])
+    return np.array([[corners[i], corners[j]] for i, j in edges])
+
+
+def summary_text(summary: dict[str, Any]) -> str:
+    """``fuse_session``'s summary in lines an operator reads: the pane, the target, the times,
+    where the files went."""
+    g = summary.get("glass") or {}
+    t = summary.get("target")
+    lines = [f"glass: {g.get('pane_points', 0)} points on the pane, plane rms "
+             f"{1000 * float(g.get('rms_m') or 0):.1f} mm, {g.get('blind_slots', 0)} slots blind "
+             "behind it" if g else "glass: none found"]
+    if t is not None:
+        near, far = t.get("range_interval_m") or (None, None)
+        lines.append(f"target: {target_label(t)} ({t.get('case')}), interval "
+                     f"{near}–{far} m, centre {t.get('center_lidar')} m (LiDAR frame)")
+    times = summary.get("timings_s") or {}
+    lines.append("times: " + ", ".join(f"{k} {v:.1f} s" for k, v in times.items()))
+    lines.append(f"written to {summary.get('out')}")
+    return "\n".join(lines)
+
+
+def target_box(target: dict[str, Any] | None) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(centre (3,), size (3,)) metres of ``target.json``'s target, each None where the file
+    has none or part of it is null (a target seen only in part has no full extent)."""
+
+    def vec(key: str) -> np.ndarray | None:
+        raw = None if target is None else target.get(key)
+        if raw is None or len(raw) != 3 or any(v is None for v in raw):
+            return None
+        v = np.asarray(raw, np.float64)
+        return v if np.isfinite(v).all() else None
+
+    return vec("center_lidar"), vec("size_m")
 
 
 def target_label(target: dict[str, Any] | None) -> str:

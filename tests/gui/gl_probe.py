@@ -7,11 +7,15 @@ frames per second, points drawn while turning and once still, the longest paint,
 thread's event-loop latency; prints one JSON line (``bench_gui``).
 ``live SECONDS`` — the whole app on the sim bench with the 3D view turning all the time: the GUI
 thread's event-loop latency, camera frames dropped by the capture, LiDAR packets lost.
+``capture OUT_SESSION FRAMES_PER_ANGLE`` — the same with a capture from the Capture page: the
+GUI thread's event-loop latency from Start until S0/DoP/AoP are shown.
+``floor SECONDS`` — an idle one-label app: the event-loop latency of the machine alone.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -49,7 +53,7 @@ def screens(out: Path, sessions_dir: Path | None = None) -> dict[str, object]:
         view = page.lidar.cloud
         result["cloud_view"] = type(view).__name__
         if isinstance(view, CloudView):
-            fb = shots.to_array(view.gl.grabFramebuffer())
+            fb = shots.to_array(view.grab().toImage())
             result["cloud_nonblack"] = float((fb.max(axis=2) > 30).mean())
             result["cloud_points"] = view.drawn_points
         pixels = shots.save(g.window, out / "devices_gl.png")
@@ -141,8 +145,82 @@ def live(seconds: float) -> dict[str, object]:
     return result
 
 
+def capture(out: Path, frames_per_angle: int) -> dict[str, object]:
+    """A capture from the Capture page on the live sim bench, the 3D view turning throughout:
+    the GUI thread's event-loop latency from Start to the S0/DoP/AoP shown; with
+    ``GL_PROBE_PROFILE`` set, the GUI thread's 15 costliest functions (own time) too."""
+    import cProfile
+    import io
+    import pstats
+
+    from app.gui.app import build
+    from app.gui.simbench import SimBench
+    from app.gui.views import CloudView
+    from sim.bench import default_cal_path
+
+    app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
+    with SimBench() as bench:
+        g = build(bench.start(), cal=str(default_cal_path()), sessions_dir=out.parent)
+        g.window.show()
+        devices, page = g.window.page("Devices"), g.window.page("Capture")
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and (devices.lidar.last_panorama is None or
+                                               not page.start_btn.isEnabled()):
+            _pump(app, 0.1)
+        _pump(app, 2.0)
+        view = devices.lidar.cloud
+        spin = QtCore.QTimer()
+        spin.setInterval(20)
+        if isinstance(view, CloudView):
+            spin.timeout.connect(lambda: view.orbit(1.0, 0.0))
+        spin.start()
+        page.out.setText(str(out))
+        page.frames.setValue(frames_per_angle)
+        prof = cProfile.Profile() if os.environ.get("GL_PROBE_PROFILE") else None
+        latency = LoopLatency()
+        t0 = time.monotonic()
+        if prof is not None:
+            prof.enable()
+        page.start_btn.click()
+        while time.monotonic() - t0 < 240 and page.polar is None and \
+                (page.result is None or page.result.ok):
+            app.processEvents(QtCore.QEventLoop.ProcessEventsFlag.AllEvents, 50)
+            time.sleep(0.001)
+        if prof is not None:
+            prof.disable()
+        spin.stop()
+        latency.timer.stop()
+        result: dict[str, object] = {
+            "capture_s": time.monotonic() - t0, "loop_latency_max_ms": latency.worst_ms(),
+            "loop_latency_p99_ms": latency.p99_ms(), "shown": page.polar is not None,
+            "error": None if page.result is None or page.result.ok else page.result.error,
+            "platform": app.platformName()}
+        if prof is not None:
+            text = io.StringIO()
+            pstats.Stats(prof, stream=text).sort_stats("tottime").print_stats(15)
+            result["profile"] = text.getvalue()[-4000:]
+        g.close()
+    return result
+
+
+def floor(seconds: float) -> dict[str, object]:
+    """An app of one label, idle: the event-loop latency the machine alone gives (the floor
+    the other figures stand on; on a shared machine it is the load, not the app)."""
+    app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
+    label = QtWidgets.QLabel("idle")
+    label.show()
+    latency = LoopLatency()
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        app.processEvents(QtCore.QEventLoop.ProcessEventsFlag.AllEvents, 50)
+        time.sleep(0.001)
+    latency.timer.stop()
+    return {"seconds": seconds, "loop_latency_max_ms": latency.worst_ms(),
+            "loop_latency_p99_ms": latency.p99_ms(), "platform": app.platformName()}
+
+
 def orbit(n_points: int, seconds: float) -> dict[str, object]:
-    from app.gui.views import CloudView, colours_by
+    from app.gui.views import CloudView
 
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
     view = CloudView()
@@ -150,31 +228,45 @@ def orbit(n_points: int, seconds: float) -> dict[str, object]:
     view.show()
     rng = np.random.default_rng(0)
     xyz = (rng.normal(size=(n_points, 3)) * [4.0, 3.0, 1.0] + [0.0, 6.0, 0.0]).astype(np.float32)
-    view.set_cloud(xyz, colours_by(xyz[:, 2]))
+    latency = LoopLatency()  # from the cloud's arrival on: set_cloud is GUI-thread work too
+    t_set = time.perf_counter()
+    view.set_cloud(xyz, values=xyz[:, 2])  # coloured and sampled on the view's worker
+    set_cloud_s = time.perf_counter() - t_set
+    while view.points_in("cloud") < n_points and time.perf_counter() - t_set < 30:
+        _pump(app, 0.02)
+    ready_s = time.perf_counter() - t_set
     _pump(app, 0.5)
-    latency = LoopLatency()
     frames = 0
     paints: list[float] = []
     drawn_moving = []
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         view.orbit(2.0, 0.0)
-        p0 = time.perf_counter()
-        view.gl.repaint()
-        paints.append(time.perf_counter() - p0)
+        view.repaint()  # synchronous: the frame's whole render and blit
+        paints.append(view.last_paint_s)
         drawn_moving.append(view.drawn_points)
         app.processEvents()
         frames += 1
     fps = frames / (time.perf_counter() - t0)
+    t_still = time.perf_counter()  # still: the worker renders the whole cloud, the GUI shows it
+    while time.perf_counter() - t_still < 30 and (view.is_moving() or
+                                                  view.drawn_points < min(n_points,
+                                                                          view.max_points_still)):
+        _pump(app, 0.05)
+    still_wait_s = time.perf_counter() - t_still
+    view.repaint()
     latency.timer.stop()
-    _pump(app, 0.6)  # still: the whole cloud comes back
-    p0 = time.perf_counter()
-    view.gl.repaint()
-    still_paint_s = time.perf_counter() - p0
+    shot = shots.save(view, Path(os.environ.get("GL_PROBE_SHOT", "/dev/null/x.png"))) \
+        if os.environ.get("GL_PROBE_SHOT") else shots.to_array(view.grab().toImage())
     return {"fps": fps, "points": n_points, "drawn_moving": int(np.median(drawn_moving)),
             "drawn_still": view.drawn_points, "max_paint_ms": 1000 * max(paints),
-            "still_paint_ms": 1000 * still_paint_s,
+            "median_paint_ms": 1000 * float(np.median(paints)),
+            "still_paint_ms": 1000 * view.last_paint_s,
+            "still_render_ms": 1000 * view.last_still_s,
+            "still_after_ms": 1000 * still_wait_s, "set_cloud_ms": 1000 * set_cloud_s,
+            "cloud_ready_ms": 1000 * ready_s,
             "max_loop_latency_ms": latency.worst_ms(),
+            "nonblack": float((shot.max(axis=2) > 30).mean()),
             "platform": app.platformName()}
 
 
@@ -183,6 +275,10 @@ def main(argv: list[str]) -> int:
         result = screens(Path(argv[1]), Path(argv[2]) if len(argv) > 2 else None)
     elif argv[:1] == ["live"]:
         result = live(float(argv[1]))
+    elif argv[:1] == ["capture"]:
+        result = capture(Path(argv[1]), int(argv[2]))
+    elif argv[:1] == ["floor"]:
+        result = floor(float(argv[1]))
     elif argv[:1] == ["orbit"]:
         result = orbit(int(argv[1]), float(argv[2]))
     else:
