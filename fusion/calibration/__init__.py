@@ -22,13 +22,16 @@ Methods (``method=``):
     The most accurate robust solver here. With known intrinsics: RANSAC PnP (OpenCV, SQPnP) for
     the inliers, then Levenberg–Marquardt refinement of R, t on the inliers with a robust
     (soft-L1) loss on pixel residuals scaled by σᵢ. Without intrinsics: RANSAC over minimal
-    6-pair DLTs for the inliers, ``wls`` on the inliers and RQ decomposition to start, then the
-    same robust refinement of fx, fy, cx, cy (zero skew, no distortion), R and t. Inliers are
-    re-drawn from all pairs with the refined model (residual ≤ the RANSAC threshold).
+    6-pair DLTs for the inliers (LO-RANSAC: drawn and scored in batches, each new best
+    polished on its inliers before the adaptive stop), ``wls`` on them and RQ decomposition to
+    start, then the same robust refinement of fx, fy, cx, cy (zero skew, no distortion), R and
+    t. Inliers are re-drawn from all pairs with the refined model (residual ≤ the RANSAC
+    threshold).
 
     Give K. On the bench it comes from chessboard views
     (:func:`fusion.camera.calibrate_chessboard`; ``polarfuse camera intrinsics`` writes the
-    K.json that ``polarfuse calibrate --K`` reads). Without it the principal point trades
+    K.json that ``polarfuse calibrate --K`` reads; ``--board SESSION…`` takes it from the
+    board captures themselves). Without it the principal point trades
     against the pan and tilt of R (a shift of cx looks like a turn about the camera's y
     axis), and that is a limit of the data, not of the solver: for 60 pairs at 1 px over a
     720 × 576 view (10 % outliers, 3–12 m) the Cramér–Rao bound on the rotation error is
