@@ -20,11 +20,12 @@ from PySide6 import QtCore, QtWidgets
 from app.gui import calib_model as cm
 from app.gui import sessions
 from app.gui.jobs import Job, JobDone
-from app.gui.views import CloudView, ImagePanel, colours_by, make_cloud_view
+from app.gui.views import CloudView, ImagePanel
 from app.gui.window import MainWindow
 from fusion.camera import Camera
 
 LOAD, SOLVE, SAVE = "calibration load", "calibration solve", "calibration save"
+CORNER_RGBA = np.array([1.0, 0.1, 0.1, 1.0], np.float32)  # the board's corners in the cloud
 POSE_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf")
 
 
@@ -60,7 +61,9 @@ class ResidualBars(pg.PlotWidget):
         self.setMinimumHeight(170)
         self.showGrid(y=True, alpha=0.3)
         self.setLabel("left", "error", units="px")
-        self.setLabel("bottom", "pair, grouped by pose")
+        self.setLabel("bottom", "pair, grouped by pose (one colour per pose)")
+        self.setTitle("bars: error on the fit · ×: held out (its pose left out of the fit) · "
+                      "dashed: τ", size="9pt")
         self.setMenuEnabled(False)
         self.bars: pg.BarGraphItem | None = None
         self.held = pg.ScatterPlotItem(symbol="x", size=7, pen=pg.mkPen("#d62728"))
@@ -104,7 +107,8 @@ class CalibrationPage(QtWidgets.QWidget):
     """See the module docstring. State: ``poses`` (loaded), ``selection`` (what the user chose),
     ``solved`` (the last solve, None before one or after a change not yet solved)."""
 
-    def __init__(self, window: MainWindow, *, folder: Path | None = None) -> None:
+    def __init__(self, window: MainWindow, *, folder: Path | None = None,
+                 k_json: Path | None = None) -> None:
         super().__init__()
         self.window_ = window
         self.bridge = window.bridge
@@ -118,6 +122,8 @@ class CalibrationPage(QtWidgets.QWidget):
         self._solving = False
         self._dirty = False
         self._build(folder)
+        if k_json is not None:
+            self.k_json.setText(str(k_json))
         self.bridge.other.connect(self._event)
 
     # ------------------------------------------------------------------ layout
@@ -160,7 +166,7 @@ class CalibrationPage(QtWidgets.QWidget):
         self.pano = ImagePanel(cmap="viridis")
         self.pano.setObjectName("calib_panorama")
         self.pano_corners = _marks(self.pano, symbol="o", colour="#ff2020", size=4)
-        self.cloud = make_cloud_view()
+        self.cloud = CloudView()  # software-rendered: draws on every platform, offscreen too
         self.bars = ResidualBars()
         self._arrange(browse)
         self.load_btn.clicked.connect(self.load)
@@ -192,6 +198,8 @@ class CalibrationPage(QtWidgets.QWidget):
         views.addWidget(self.pano, 1, 0, 1, 2)
         views.setRowStretch(0, 3)
         views.setRowStretch(1, 1)
+        views.setColumnStretch(0, 3)
+        views.setColumnStretch(1, 2)
         middle = QtWidgets.QHBoxLayout()
         middle.addLayout(left, 1)
         middle.addLayout(views, 4)
@@ -286,11 +294,11 @@ class CalibrationPage(QtWidgets.QWidget):
             item.setText(f"{name}: no board in the {view.found.sensor} ({view.found.why})")
             item.setFlags(item.flags() & ~QtCore.Qt.ItemFlag.ItemIsUserCheckable)
             return
-        text = f"{name}: {len(view.found.pairs)} pairs"
+        text = f"{name} · {len(view.found.pairs)} pairs"
         if self.solved is not None and i in self.solved.pose_index:
             e = cm.per_pose_errors(self.solved)[self.solved.pose_index.index(i)]
-            text += (f", fit {e['fit_e_avg_px']:.2f} px, held out "
-                     f"{e['heldout_e_avg_px']:.2f} px (max {e['heldout_e_max_px']:.2f})")
+            text += (f" · fit {e['fit_e_avg_px']:.2f} · held out {e['heldout_e_avg_px']:.2f} px "
+                     f"(max {e['heldout_e_max_px']:.2f})")
         elif i in self.selection.dropped_poses:
             text += ", left out"
         item.setText(text)
@@ -477,14 +485,11 @@ class CalibrationPage(QtWidgets.QWidget):
         return np.asarray(self.solved.run.run.calibration.project(view.found.pairs.xyz_m))
 
     def _show_cloud(self, view: cm.PoseView) -> None:
-        import pyqtgraph.opengl as gl
-
         assert isinstance(self.cloud, CloudView)
-        self.cloud.set_cloud(view.cloud.xyz_m, colours_by(view.cloud.intensity, cmap="viridis"))
-        self.cloud.clear_items()
-        if isinstance(view.found, cm.PosePairs):
-            self.cloud.add_item(gl.GLScatterPlotItem(pos=view.found.pairs.xyz_m.astype(
-                np.float32), color=(1.0, 0.1, 0.1, 1.0), size=8.0, pxMode=True))
+        self.cloud.set_cloud(view.cloud.xyz_m, values=view.cloud.intensity, cmap="viridis")
+        corners = (view.found.pairs.xyz_m if isinstance(view.found, cm.PosePairs)
+                   else np.zeros((0, 3)))
+        self.cloud.set_points("corners", corners, np.tile(CORNER_RGBA, (len(corners), 1)))
 
     # ------------------------------------------------------------------ saving
     @QtCore.Slot()

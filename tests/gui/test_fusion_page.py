@@ -19,11 +19,11 @@ from tests.renders import rendered
 
 def test_box_segments_are_the_twelve_edges_of_the_box():
     seg = fv.box_segments(np.array([1.0, 5.0, -0.5]), np.array([0.7, 1.0, 0.5]))
-    assert seg.shape == (24, 3)
-    lengths = np.sort(np.linalg.norm(seg[1::2] - seg[0::2], axis=1))
+    assert seg.shape == (12, 2, 3)
+    lengths = np.sort(np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1))
     assert np.allclose(lengths, np.repeat([0.5, 0.7, 1.0], 4))
-    assert np.allclose(seg.min(axis=0), [0.65, 4.5, -0.75])
-    assert np.allclose(seg.max(axis=0), [1.35, 5.5, -0.25])
+    assert np.allclose(seg.reshape(-1, 3).min(axis=0), [0.65, 4.5, -0.75])
+    assert np.allclose(seg.reshape(-1, 3).max(axis=0), [1.35, 5.5, -0.25])
 
 
 @pytest.mark.slow
@@ -48,11 +48,17 @@ def test_fuse_and_read_the_range_off_the_widget(gui, qtbot, tmp_path, screenshot
     assert page.report_path() is not None and page.report_path().is_file()
 
     qtbot.waitUntil(lambda: page.scene is not None, timeout=60_000)
-    _check_layers(page, session)
-    shots.save(gui.window, screenshots / "fusion.png")
+    _check_layers(page, session, qtbot)
+    page.channel.setCurrentText("intensity")
+    qtbot.wait(500)  # the view's still render
+    pixels = shots.save(gui.window, screenshots / "fusion.png")
+    # the screenshot shows the cloud with its layers and the overlay, not blank panels
+    assert shots.distinct_colours(shots.region(gui.window, page.cloud, pixels)) > 50
+    assert shots.distinct_colours(shots.region(gui.window, page.overlay, pixels)) > 200
+    assert "target at" in page.target.text() and "glass:" in page.details.toPlainText()
 
 
-def _check_layers(page, session):
+def _check_layers(page, session, qtbot):
     from drivers.cloudio import read_cloud
 
     scene = page.scene
@@ -66,6 +72,17 @@ def _check_layers(page, session):
     page.layers["fill"].setChecked(True)
     assert page.drawn_points == n_fill
     page.layers["lidar"].setChecked(True)
+    view = page.cloud
+    qtbot.waitUntil(lambda: view.points_in("cloud") == len(ply), timeout=10_000)
+    # the box only where target.json gives the whole extent; the range label always
+    boxed = fv.target_box(scene.target)[1] is not None
+    assert ("target" in view.layer_names()) == boxed and "target_range" in view.layer_names()
+    for name, layers in (("glass", ("glass",)),
+                         ("target", ("target", "target_range") if boxed else ("target_range",))):
+        assert all(view.is_shown(n) for n in layers)
+        page.layers[name].setChecked(False)
+        assert not any(view.is_shown(n) for n in layers)
+        page.layers[name].setChecked(True)
     for channel in fv.CHANNELS:
         page.channel.setCurrentText(channel)
         assert page.drawn_points == len(ply)
@@ -82,3 +99,21 @@ def _check_layers(page, session):
     assert (scene.overlay_uv_px >= -0.5).all()
     assert (scene.overlay_uv_px[:, 0] < w).all() and (scene.overlay_uv_px[:, 1] < h).all()
     assert page.overlay.shown == 1
+
+
+def test_target_box_without_a_full_extent():
+    assert fv.target_box(None) == (None, None)
+    centre, size = fv.target_box({"center_lidar": [0.0, 5.0, -0.7], "size_m": [0.7, 1.0, None]})
+    assert np.allclose(centre, [0.0, 5.0, -0.7]) and size is None
+
+
+def test_summary_text_reads_as_lines():
+    text = fv.summary_text({"glass": {"pane_points": 4168, "rms_m": 0.0102, "blind_slots": 7},
+                            "target": {"range_m": 4.7353, "range_sigma_m": 0.0103,
+                                       "range_interval_m": [4.71, 4.76], "case": "contact",
+                                       "center_lidar": [0.0, 4.7, -0.7]},
+                            "timings_s": {"cloud": 2.98}, "out": "/x/fusion"})
+    assert text.splitlines() == [
+        "glass: 4168 points on the pane, plane rms 10.2 mm, 7 slots blind behind it",
+        "target: 4.735 ± 0.010 m (contact), interval 4.71–4.76 m, centre [0.0, 4.7, -0.7] m "
+        "(LiDAR frame)", "times: cloud 3.0 s", "written to /x/fusion"]

@@ -9,6 +9,7 @@ import os
 import re
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -75,6 +76,34 @@ def test_clip_segments_cuts_at_the_near_plane():
     assert out[0, 0, 1] == pytest.approx(-6 + cam.near_m) and out[0, 1, 1] == 6
 
 
+def test_gui_and_cli_panoramas_put_each_slot_on_the_same_pixel(rng):
+    from app.cmd_panorama import panorama as cli_panorama
+    from app.gui.imaging import panorama as gui_panorama
+    az, el = rng.uniform(-70, 70, 5000), rng.uniform(-20, 20, 5000)
+    dirs = np.column_stack([np.cos(np.radians(el)) * np.sin(np.radians(az)),
+                            np.cos(np.radians(el)) * np.cos(np.radians(az)),
+                            np.sin(np.radians(el))])
+    refl = rng.integers(1, 255, (1, 5000)).astype(np.uint8)
+    img, m = cli_panorama(dirs, refl, np.ones_like(refl, bool), px_per_deg=2.0)
+    (h, w), ppd = img.shape, 2.0
+    extent = (az.min() - 0.5 / ppd, az.min() + (w - 0.5) / ppd,  # the CLI image's edges
+              el.max() - (h - 0.5) / ppd, el.max() + 0.5 / ppd)
+    az_rad, el_rad = np.radians(az), np.radians(el)
+    az_rad.setflags(write=False)
+    el_rad.setflags(write=False)  # as the angle table's: the slot map is kept
+    for _ in range(2):
+        gui = gui_panorama(az_rad, el_rad, np.arange(5000.0), np.ones(5000, bool),
+                           shape=(h, w), extent_deg=extent)
+        assert np.array_equal(np.isfinite(gui), img > 0)  # the same pixels lit
+        won = gui[m["v"], m["u"]].astype(int)  # the slot shown where the CLI put each slot
+        assert np.array_equal(m["u"][won], m["u"]) and np.array_equal(m["v"][won], m["v"])
+    half = np.arange(5000) < 2500  # a later frame with other returns: its own values drawn
+    gui = gui_panorama(az_rad, el_rad, np.full(5000, 7.0), half, shape=(h, w), extent_deg=extent)
+    assert np.isfinite(gui).sum() == len({(v, u) for v, u in zip(m["v"][half], m["u"][half],
+                                                                   strict=True)})
+    assert set(np.unique(gui[np.isfinite(gui)])) == {7.0}
+
+
 def _pixels(view) -> np.ndarray:
     from tests.gui import shots
     return shots.to_array(view.grab().toImage())
@@ -119,6 +148,23 @@ def test_cloud_view_samples_while_turning_and_draws_all_when_still(view, qtbot, 
     sample = view._layers["cloud"].sample_xyz[: view.max_points_moving]
     assert np.abs(sample.mean(axis=0) - xyz.mean(axis=0)).max() < 0.1  # a uniform sample
     assert np.abs(sample.std(axis=0) / xyz.std(axis=0) - 1).max() < 0.05
+
+
+def test_cloud_view_paints_a_turning_view_at_most_max_fps(view, qtbot):
+    from PySide6 import QtCore
+
+    from app.gui.views import MAX_FPS
+    spin = QtCore.QTimer()
+    spin.setInterval(2)  # asked 500 times a second
+    spin.timeout.connect(lambda: view.orbit(0.5, 0.0))
+    p0, t0 = view.paints, time.perf_counter()
+    spin.start()
+    qtbot.wait(1000)
+    spin.stop()
+    elapsed_s = time.perf_counter() - t0
+    # ours come ≥ 1/MAX_FPS apart; offscreen Qt adds an occasional one of its own right after
+    # one of ours (seen: 2–10 a second), so the bound is 1.5 × MAX_FPS, not the 500 asked for
+    assert 2 <= view.paints - p0 <= 1.5 * MAX_FPS * elapsed_s + 2
 
 
 def test_cloud_view_colours_by_values_as_colours_by_does(view, qtbot, rng):
@@ -169,6 +215,27 @@ def test_cloud_view_layers_show_hide_and_remove(view, qtbot, screenshots):
 def display():
     with xvfb() as d:
         yield d
+
+
+def test_cloud_view_takes_pyqtgraph_gl_items_as_layers(view):
+    import pyqtgraph.opengl as gl
+    c = np.array(view.camera.center_m)
+    square = np.add(c, [[-1, 0, -1], [1, 0, -1], [1, 0, 1], [-1, 0, 1], [-1, 0, -1]])
+    names = [view.add_item(gl.GLLinePlotItem(pos=square, color=(0.0, 1.0, 0.0, 1.0), width=3,
+                                             mode="line_strip")),
+             view.add_item(gl.GLScatterPlotItem(pos=square[:4], color=(1.0, 0.0, 0.0, 1.0),
+                                                size=8.0, pxMode=True)),
+             view.add_item(gl.GLTextItem(pos=c, text="target", color=(255, 80, 80, 255)))]
+    assert names == ["item 0", "item 1", "item 2"]
+    px = _pixels(view).astype(int)
+    green = (px[:, :, 1] > 200) & (px[:, :, 0] < 80)
+    red = (px[:, :, 0] > 200) & (px[:, :, 1] < 100)
+    assert green.sum() > 4 * 30 and red.sum() > 4 * 30  # four sides; four dots and the text
+    with pytest.raises(ValueError, match="GLBoxItem"):
+        view.add_item(gl.GLBoxItem())
+    view.clear_items()
+    assert view.layer_names() == ["grid", "cloud"]
+    assert _pixels(view).max() == 0
 
 
 @needs_xvfb
