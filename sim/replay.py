@@ -65,6 +65,7 @@ log = logging.getLogger(__name__)
 
 _LATE_TOLERANCE_NS = 2_000_000  # a command this close to its recorded time does not move it
 _AT_ONCE = -1  # the recorded time of an answer the replay makes up itself (sent at once)
+_FIRST_CLIENT_S = 10.0  # longest the first camera frame waits for a client to connect
 _WAIT_SLICE_S = 0.05  # longest sleep before the schedule is looked at again (it may shift)
 
 
@@ -294,6 +295,7 @@ class Replay:
         # A recording is served whole: a client that lags gets its frames late, not fewer.
         self.frame_server = FrameServer(sock=srv, backlog=len(self.frames) + 1)
         self.recorded_clock = list(s.manifest.get("polarizer_clock") or [])
+        self._had_client = False
         self._udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._udp.bind(("127.0.0.1", 0))
         self._stop = threading.Event()
@@ -327,9 +329,25 @@ class Replay:
                 continue
             if not self.clock.wait_until(t_ns, self._stop):
                 return
+            if not self._wait_first_client():
+                return
             stamp = self.clock.stamp_ns(t_ns)
             self.frame_server.publish(Frame(img, stamp, seq, {"recorded_t_ns": t_ns}))
             self.sent["camera_frames"] += 1
+
+    def _wait_first_client(self) -> bool:
+        """Hold the frames until the first client is there (for at most ``_FIRST_CLIENT_S``):
+        a capture on a loaded host opens the camera later than the recording did, and the
+        frames before that are part of the recording all the same; they go out late, with
+        their stamps. False when stopped meanwhile."""
+        if self._had_client:
+            return True
+        deadline = time.monotonic() + _FIRST_CLIENT_S
+        while self.frame_server.n_clients == 0 and time.monotonic() < deadline:
+            if self._stop.wait(0.005):
+                return False
+        self._had_client = True
+        return True
 
     def _lidar_loop(self) -> None:
         host = self.lidar_dest[0]
