@@ -1,0 +1,44 @@
+"""Scene variants read from ``sim/scenes/*.json`` (the cart's distance, size and yaw; the door's
+place; a window with the cart close behind it), rendered at 10⁻² lx, 25 frames per angle: the
+range holds (contact: error ≤ 2 % of range and within 2σ, lateral ≤ 5 cm) and so do the bounds
+(the interval holds the truth, no wider than the geometric one + 10 %).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from sim.score import score
+from tests.fusion.fuse_sessions import fuse_session
+from tests.fusion.test_fuse_ranging import _fused
+
+__all__ = ["fuse_session"]
+
+SCENES = Path(__file__).resolve().parents[2] / "sim" / "scenes"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["door-cart-near", "door-cart-yawed", "door-shifted"])
+def test_contact_range_holds_on_variants(fuse_session, tmp_path, name):
+    res, truth = _fused(fuse_session(str(SCENES / f"{name}.json")), tmp_path)
+    t = res.target
+    assert t is not None and t.case == "contact", res.target_notes
+    r_true = truth["targets"][0]["footprint_range_m"]
+    err = t.range_m - r_true
+    assert abs(err) <= 0.02 * r_true and abs(err) <= 2 * t.range_sigma_m, (t.range_m, r_true)
+    s = score(truth, {"glass": res.glass.as_json()}, {"targets": [t.as_json()]})
+    assert s["targets"][0]["lateral_error_m"] <= 0.05
+
+
+@pytest.mark.slow
+def test_bounds_hold_with_the_cart_close_behind_a_window(fuse_session, tmp_path):
+    res, truth = _fused(fuse_session(str(SCENES / "window-cart-near.json")), tmp_path)
+    t = res.target
+    assert t is not None and t.case == "bounds", res.target_notes
+    (true_t,) = truth["targets"]
+    near, far = t.range_interval_m
+    assert near <= true_t["footprint_range_m"] <= far
+    g_near, g_far = true_t["range_interval_geometric_m"]
+    assert far - near <= 1.1 * (g_far - g_near)
