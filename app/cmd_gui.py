@@ -71,12 +71,11 @@ def _endpoints(args: argparse.Namespace, cfg: BenchConfig) -> tuple[object, obje
     hardware = any((args.polarizer, args.camera, args.lidar))
     if hardware and (args.sim or args.replay):
         raise ValueError("--sim/--replay cannot be combined with --polarizer/--camera/--lidar")
-    if args.replay:
+    if args.replay:  # the app starts the replay itself (app.gui.app.Gui.replay)
         session = Path(args.replay)
         if not (session / "session.json").is_file():
             raise FileNotFoundError(f"--replay: {session}: no session manifest (session.json)")
-        bench = SimBench.replay(session)
-        return bench.start(), bench
+        return Endpoints(), None
     if not args.sim:
         given = Endpoints(polarizer=args.polarizer or cfg.polarizer.port,
                           camera=args.camera or cfg.camera.url,
@@ -123,7 +122,8 @@ def cmd_gui(args: argparse.Namespace) -> int:
 
         return run(endpoints, cal=cal,  # type: ignore[arg-type]
                    sessions_dir=Path(args.sessions) if args.sessions else None,
-                   session=Path(args.replay) if args.replay else None,
+                   replay=Path(args.replay) if args.replay else None,
+                   connect=not args.replay,
                    calib=cfg.calibration.calib, k_json=cfg.calibration.K,
                    quit_after_s=args.quit_after)
     finally:

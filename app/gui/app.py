@@ -99,13 +99,17 @@ def build(endpoints: Endpoints, *, cal: str | None = None, sessions_dir: Path | 
     return gui
 
 
-def run(endpoints: Endpoints, *, quit_after_s: float | None = None, **options: object) -> int:
+def run(endpoints: Endpoints, *, quit_after_s: float | None = None, replay: Path | None = None,
+        **options: object) -> int:
     """Show the window and run the event loop until it closes (or ``quit_after_s`` passes);
-    returns the exit code."""
+    with ``replay``, start by replaying that session (:meth:`Gui.replay`, as the Sessions
+    page's Replay does). Returns the exit code."""
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication(sys.argv[:1])
     app.setApplicationName("polarfuse")
     gui = build(endpoints, **options)  # type: ignore[arg-type]
     gui.window.show()
+    if replay is not None:
+        gui.replay(replay)
     if quit_after_s is not None:
         QtCore.QTimer.singleShot(round(quit_after_s * 1000), gui.window.close)
     try:

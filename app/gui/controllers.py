@@ -438,11 +438,7 @@ class DeviceSet:
         reason); the pages keep this object, so they follow."""
         self.close()
         self._make(endpoints, cal)
-        for name in self.NAMES:
-            if leave and name in leave:
-                self.emit(health.off(name, leave[name]))
-            else:
-                self.connect(name)
+        self.connect_all(leave=leave)
 
     def _make(self, endpoints: Any, cal: str | AngleTable | None) -> None:
         retry_s, emit = self.retry_s, self.emit
@@ -473,9 +469,13 @@ class DeviceSet:
         if ctl is not None:
             ctl.stop(timeout_s=None)
 
-    def connect_all(self) -> None:
+    def connect_all(self, *, leave: dict[str, str] | None = None) -> None:
+        """Connect every device but those in ``leave`` ({device: why}: its light's reason)."""
         for name in self.NAMES:
-            self.connect(name)
+            if leave and name in leave:
+                self.emit(health.off(name, leave[name]))
+            else:
+                self.connect(name)
 
     def close(self, timeout_s: float = 5.0) -> None:
         """Stop every controller and wait for each (at exit)."""
