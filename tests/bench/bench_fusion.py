@@ -67,20 +67,17 @@ def _polanalyser_case() -> Measurement:
 _COMPILE_SCRIPT = """
 import time
 t0 = time.process_time()
-import numpy as np
-from fusion.polarization import dop_aop, stokes
-for dtype in (np.float32, np.uint8, np.uint16):
-    dop_aop(stokes(np.ones((4, 8, 8), dtype), [0.0, 45.0, 90.0, 135.0]))
-from drivers.ml30s.fastdecode import ready
-ready()
+from app.warmup import warm_kernels
+warm_kernels()
 print((time.process_time() - t0) * 1e3)
 """
 
 
 def _kernel_compile_case(cold: bool) -> Measurement:
-    """CPU time of a fresh process's first Stokes + DoP + AoP (float32, uint8, uint16 images)
-    and ML-30S frame decoder: with an empty numba cache (the first run on a machine compiles
-    the kernels) or with the cache that run left (every later process loads them)."""
+    """CPU time of a fresh process's `app.warmup` (the first Stokes + DoP + AoP on every
+    exposure dtype and the ML-30S frame decoder): with an empty numba cache (the first run on
+    a machine compiles the kernels) or with the cache that run left (every later process loads
+    them)."""
     import subprocess
     import sys
     import tempfile
