@@ -21,6 +21,7 @@ $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test,lint]'
+	$(PY) -m app.warmup  # numba compiles once here, not in a live receiver or the first capture
 	@touch $@
 
 run: $(STAMP)
