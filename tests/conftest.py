@@ -12,11 +12,12 @@ __all__ = ["shared_data_dir"]
 
 REPO = Path(__file__).resolve().parent.parent
 
-# Under pytest-xdist (``make test``) each module's tests run on one worker, so a module-scoped
-# fixture is built once. Two kinds of tests go to one worker together, one after another:
-# those that keep to wall-clock time (devices live on their wires, a UDP line rate, a Ctrl-C
-# landing mid-move, the GUI's bench and Xvfb), so two of them never starve each other; and
-# those that run make in firmware/, whose build folder two makes at once would share.
+# Tests that keep to wall-clock time (devices live on their wires, a UDP line rate, a Ctrl-C
+# landing mid-move, the GUI's bench and Xvfb) carry the ``realtime`` marker: ``make test`` runs
+# them in one process after the others, as a busy second xdist worker made them miss their
+# deadlines. Under xdist they also share one group, and so do the tests that run make in
+# firmware/ (two makes at once would share its build folder); every other module is a group of
+# its own, so a module-scoped fixture is built once.
 REALTIME = (
     "tests/acquire/test_live.py", "tests/drivers/test_reader.py", "tests/gui/",
     "tests/lidar/test_cli_lidar.py", "tests/lidar/test_cli_refusals.py",
@@ -36,12 +37,19 @@ def xdist_group_of(rel: str) -> str:
     return rel
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "realtime: keeps to wall-clock time; make test runs it "
+                            "alone, after the parallel part")
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    if not config.pluginmanager.hasplugin("xdist"):
-        return
+    xdist = config.pluginmanager.hasplugin("xdist")
     for item in items:
         rel = item.path.resolve().relative_to(REPO).as_posix()
-        item.add_marker(pytest.mark.xdist_group(xdist_group_of(rel)))
+        if rel.startswith(REALTIME):
+            item.add_marker(pytest.mark.realtime)
+        if xdist:
+            item.add_marker(pytest.mark.xdist_group(xdist_group_of(rel)))
 
 
 @pytest.fixture(scope="session")
