@@ -32,12 +32,15 @@ run: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m app.demo
 
+# The wall-clock tests (marker realtime, tests/conftest.py) run alone, after the rest; both
+# parts always run, and either failing fails the target.
 test: $(STAMP)
 	@sh .ci/system-deps $(APT_GUI)
 	@sh .ci/system-deps tshark  # the Wireshark dissector's tests (drivers/wireshark/)
 	@sh .ci/system-deps chromium
 	$(MAKE) -C firmware test
-	$(PY) -m pytest $(PYTEST_XDIST)
+	@rc=0; $(PY) -m pytest -m "not realtime" $(PYTEST_XDIST) || rc=$$?; \
+		$(PY) -m pytest -m realtime -p no:xdist || rc=$$?; exit $$rc
 
 # The edit loop: every test not marked slow (each over ~3 s), in well under a minute.
 test-fast: $(STAMP)
