@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from app.gui import health
-from app.gui.imaging import FrameAverager, fps_of, stretch_u8
+from app.gui.imaging import FrameAverager, colour_levels, fps_of, panorama, stretch_u8
 from drivers.camera import open_camera
 from drivers.errors import DeviceTimeout, DriverError, EndOfStream
 from drivers.ml30s.calibration import AngleTable, load_calibration
@@ -62,12 +62,29 @@ class CameraImage:
     n_averaged: int
 
 
+LIDAR_CHANNELS = ("reflectivity", "range")
+
+
 @dataclass(frozen=True)
 class LidarScan:
-    """One LiDAR frame and the angle table it was decoded with (None: xyz is NaN)."""
+    """One LiDAR frame, the angle table it was decoded with (None: xyz is NaN), and what the
+    views draw of it, made on the controller's thread so the GUI thread only sets it.
+
+    channel : what ``values`` and ``panorama`` hold, one of ``LIDAR_CHANNELS`` (reflectivity, or
+    range in metres). xyz_m : (K, 3) float32, metres, LiDAR frame, the returned slots with a
+    direction. values : (K,) float32, their channel. levels : (low, high) of ``values`` for the
+    colour map. panorama : (H, W) float32 of ``imaging.panorama`` (None without a table), with
+    ``panorama_levels``.
+    """
 
     frame: LidarFrame
     cal: AngleTable | None
+    channel: str = "reflectivity"
+    xyz_m: np.ndarray | None = None
+    values: np.ndarray | None = None
+    levels: tuple[float, float] = (0.0, 1.0)
+    panorama: np.ndarray | None = None
+    panorama_levels: tuple[float, float] = (0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -296,6 +313,8 @@ class LidarController(StreamController):
         # frame's 160, so a rate over one half-second report would swing by a frame.
         self._counts: collections.deque[tuple[float, int]] = collections.deque()
         self._last_rx = time.monotonic()
+        self.channel = LIDAR_CHANNELS[0]
+        self._extent: tuple[float, float, float, float] | None = None
 
     def startup(self) -> None:
         live = self.endpoint.startswith("udp://") or self.endpoint.isdigit()
@@ -305,10 +324,34 @@ class LidarController(StreamController):
         self._counts.clear()
         log.info("lidar %s listening", self.endpoint)
 
+    def set_channel(self, channel: str) -> None:
+        """What the views colour by from the next frame on: one of ``LIDAR_CHANNELS``."""
+        if channel not in LIDAR_CHANNELS:
+            raise ValueError(f"channel: {channel!r}; one of {', '.join(LIDAR_CHANNELS)}")
+        self.channel = channel
+
     def _take(self, frame: LidarFrame) -> None:
         self.frames += 1
-        self.emit(LidarScan(frame, self.cal))
+        self.emit(self._scan(frame))
         self._report(time.monotonic())
+
+    def _scan(self, frame: LidarFrame) -> LidarScan:
+        """The frame's cloud, panorama and levels (here, not on the GUI thread)."""
+        chan = self.channel
+        values = (frame.reflectivity.astype(np.float32) if chan == "reflectivity"
+                  else np.asarray(frame.distance, np.float32))
+        pano, pano_levels = None, (0.0, 1.0)
+        if self.cal is not None and "layout" in frame.meta:
+            az, el = self.cal.angles_rad(frame.meta["layout"])
+            if self._extent is None:  # one table, one extent: the panorama does not jump
+                self._extent = (float(np.degrees(az.min())), float(np.degrees(az.max())),
+                                float(np.degrees(el.min())), float(np.degrees(el.max())))
+            pano = panorama(az, el, values, frame.valid, extent_deg=self._extent)
+            pano_levels = colour_levels(pano)
+        keep = frame.valid & np.isfinite(frame.xyz[:, 0])
+        kept = values[keep]
+        return LidarScan(frame, self.cal, chan, np.ascontiguousarray(frame.xyz[keep], np.float32),
+                         kept, colour_levels(kept), pano, pano_levels)
 
     def counters(self) -> dict[str, Any]:
         src = self._src

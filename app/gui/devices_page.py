@@ -12,8 +12,7 @@ from PySide6 import QtCore, QtWidgets
 from app.gui.bridge import EventBridge
 from app.gui.controllers import CameraImage, CommandDone, DeviceSet, LidarScan
 from app.gui.health import DeviceState, Health
-from app.gui.imaging import colour_levels, panorama
-from app.gui.views import AngleDial, CloudView, ImagePanel, colours_by, make_cloud_view
+from app.gui.views import AngleDial, CloudView, ImagePanel, make_cloud_view
 
 # At 1e-3 lx one frame's shot noise (~10 DN) hides a scene ~3 DN above black; 25 frames
 # (one second of frames) bring the noise under the signal before the stretch amplifies both.
@@ -132,23 +131,23 @@ class LidarPanel(QtWidgets.QGroupBox):
         col.addWidget(self.pano, 1)
         self.connect_btn.toggled.connect(lambda on: _connect(devices, "lidar", on))
         self.last_panorama: np.ndarray | None = None
-        self._extent: tuple[float, float, float, float] | None = None
+        self.channel.currentTextChanged.connect(self._set_channel)
+
+    def _set_channel(self, channel: str) -> None:
+        if self.devices.lidar is not None:
+            self.devices.lidar.set_channel(channel)
 
     def show_scan(self, scan: LidarScan) -> None:
+        """Set what the controller made of the frame (no array work here: the GUI thread)."""
         f = scan.frame
-        chan = self.channel.currentText()
-        values = f.reflectivity.astype(np.float32) if chan == "reflectivity" else f.distance
-        if scan.cal is not None and "layout" in f.meta:
-            az, el = scan.cal.angles_rad(f.meta["layout"])
-            if self._extent is None:
-                self._extent = tuple(float(x) for x in (np.degrees(az.min()),  # type: ignore
-                                     np.degrees(az.max()), np.degrees(el.min()),
-                                     np.degrees(el.max())))
-            self.last_panorama = panorama(az, el, values, f.valid, extent_deg=self._extent)
-            self.pano.show_image(self.last_panorama, levels=colour_levels(self.last_panorama))
-        if isinstance(self.cloud, CloudView):
-            keep = f.valid & np.isfinite(f.xyz[:, 0])
-            self.cloud.set_cloud(f.xyz[keep], colours_by(values[keep]))
+        if scan.channel != self.channel.currentText():  # a controller made anew (a replay)
+            self._set_channel(self.channel.currentText())
+        if scan.panorama is not None:
+            self.last_panorama = scan.panorama
+            self.pano.show_image(scan.panorama, levels=scan.panorama_levels)
+        if isinstance(self.cloud, CloudView) and scan.xyz_m is not None:
+            self.cloud.set_cloud(scan.xyz_m, values=scan.values, cmap="viridis",
+                                 levels=scan.levels)
         self.info.setText(f"frame {f.frame_id}: {int(f.valid.sum())} returns, "
                           f"{int(f.missing.sum())} slots missing")
 
