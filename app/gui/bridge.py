@@ -73,6 +73,8 @@ class EventBridge(QtCore.QObject):
                 states[ev.device] = ev
             elif isinstance(ev, CameraImage):
                 cam = ev
+                if ev.taken is not None:  # its controller may stretch the next one now
+                    ev.taken()
                 self.counts["camera_in"] += 1
             elif isinstance(ev, LidarScan):
                 scan = ev

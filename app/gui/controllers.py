@@ -17,7 +17,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -38,6 +38,9 @@ Emit = Callable[[object], None]
 STATE_PERIOD_S = 0.5  # how often a controller re-reports its light (rates, "no data for …")
 STREAM_HZ = 20
 RATE_WINDOW_S = 3.0  # polarizer status frames per second for the live dial
+# A stretched image nobody takes (no bridge, or a GUI thread held that long) is made anew
+# after this, so a consumer without ``CameraImage.taken`` still sees ~1 image a second.
+IMAGE_WAIT_S = 1.0
 
 
 class WorkerStatus(enum.Enum):
@@ -60,6 +63,8 @@ class CameraImage:
     mean_dn: np.ndarray
     display: np.ndarray
     n_averaged: int
+    taken: Callable[[], None] | None = field(default=None, compare=False, repr=False)
+    """What the bridge calls once it has taken the image off its queue (see CameraController)."""
 
 
 LIDAR_CHANNELS = ("reflectivity", "range")
@@ -260,6 +265,8 @@ class CameraController(StreamController):
         self._last_rx = time.monotonic()
         self._last_state = 0.0
         self._dropped_before = 0  # by sources closed earlier (counters restart per source)
+        self._waiting = threading.Event()  # a stretched image is still in the bridge's queue
+        self._waiting_since = 0.0
 
     def set_average(self, n: int) -> None:
         """Frames in the displayed mean (1..256); takes effect at the next frame."""
@@ -279,7 +286,14 @@ class CameraController(StreamController):
         self.frames += 1
         self._times.append(frame.t_ns)
         mean = self.averager.push(frame.image)
-        self.emit(CameraImage(frame, mean, stretch_u8(mean, **self.stretch), self.averager.count))
+        # The display shows <= DISPLAY_HZ images and the bridge keeps only the newest: the
+        # stretch of a frame is skipped while the last one still waits (every frame is still
+        # read, counted and averaged).
+        if not self._waiting.is_set() or now - self._waiting_since > IMAGE_WAIT_S:
+            self._waiting.set()
+            self._waiting_since = now
+            self.emit(CameraImage(frame, mean, stretch_u8(mean, **self.stretch),
+                                  self.averager.count, taken=self._waiting.clear))
         self._report(now)
 
     def _report(self, now: float) -> None:
