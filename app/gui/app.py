@@ -15,10 +15,12 @@ from PySide6 import QtCore, QtWidgets
 
 from app.gui.bridge import BridgeLogHandler, EventBridge, attach_log_handler, detach_log_handler
 from app.gui.calib_page import CalibrationPage
+from app.gui.capture import warm_kernels
 from app.gui.capture_page import CapturePage
 from app.gui.controllers import DeviceSet
 from app.gui.devices_page import DevicesPage
 from app.gui.fusion_page import FusionPage
+from app.gui.jobs import Job
 from app.gui.sessions_page import SessionsPage
 from app.gui.simbench import BenchEnded, BenchKeeper, Endpoints, SimBench
 from app.gui.window import MainWindow
@@ -29,6 +31,8 @@ log = logging.getLogger(__name__)
 # controller's own HELLO/STREAM would depart from it, so only a capture opens it.
 REPLAY_POLARIZER = ("replay: the polarizer answers only the recorded capture's commands; "
                     "Capture on the Capture page replays them (not opened live)")
+
+WARM = "compile the polarization kernels"
 
 
 @dataclass
@@ -80,6 +84,7 @@ def build(endpoints: Endpoints, *, cal: str | None = None, sessions_dir: Path | 
     CALIB.json and the Calibration page's K.json. A QApplication must exist."""
     bridge = EventBridge()
     handler = attach_log_handler(bridge)
+    Job(WARM, warm_kernels, emit=bridge.post).start()  # the first capture must not compile
     devices = DeviceSet(endpoints, emit=bridge.post, cal=cal)
     window = MainWindow(bridge)
     window.add_page(DevicesPage(devices, bridge), "Devices")

@@ -8,6 +8,8 @@ and starts the controllers again whatever happened. Along the way it emits:
 * every :class:`app.acquire.CaptureEvent` as it comes;
 * an :class:`ExposureMean` when an angle's average lands in the session (``capture/Innn.tiff``);
 * a :class:`PolarImages` (S0, DoP, AoP) once the four are there, from ``fusion.polarization``.
+
+Everything here runs on job threads (``app.gui.jobs``), never on the GUI thread.
 """
 
 from __future__ import annotations
@@ -73,6 +75,15 @@ def polar_images(session_dir: Path, angles_deg: tuple[float, ...]) -> PolarImage
     st = polarization.stokes(stack, at)
     dop, aop = polarization.dop_aop(st, s0_floor=1.0)
     return PolarImages(st[0], dop, aop)
+
+
+def warm_kernels() -> None:
+    """Run ``fusion.polarization``'s compiled kernels once on a tiny stack (a job at app start):
+    on a fresh machine numba compiles them at the first call (~6 s), which must not hold the
+    first capture's S0/DoP/AoP."""
+    stack = [np.full((4, 4), 10.0 + i, np.float32) for i in range(len(NOMINAL_ANGLES_DEG))]
+    st = polarization.stokes(stack, list(NOMINAL_ANGLES_DEG))
+    polarization.dop_aop(st, s0_floor=1.0)
 
 
 def load_session_images(session_dir: Path, emit: Emit,
