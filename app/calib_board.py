@@ -18,6 +18,7 @@ other poses, and the metrics taken over all of them (``metrics.heldout``, ``fold
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,13 +45,15 @@ MIN_POSES = 3  # leave-one-pose-out needs two poses to fit, and a third keeps th
 
 @dataclass(frozen=True)
 class PosePairs:
-    """One pose's pairs and where they came from (``source`` = the session folder)."""
+    """One pose's pairs and where they came from (``source`` = the session folder);
+    ``size`` the (width, height) pixels of its images."""
 
     session: str
     pairs: Pairs
     image_sigma_px: float
     lidar_sigma_m: float
     board_lidar: BoardInLidar
+    size: tuple[int, int]
 
 
 @dataclass(frozen=True)
@@ -67,12 +70,16 @@ def _s0(images: dict[int, np.ndarray]) -> np.ndarray:
 
 
 def pose_pairs(session: str | Path, *, geometry: BoardGeometry = BENCH_BOARD,
-               camera: Camera | None = None) -> PosePairs | BoardMiss:
-    """The pairs of one board session, or why there are none (:class:`BoardMiss`)."""
+               camera: Camera | None = None, inputs: Any = None) -> PosePairs | BoardMiss:
+    """The pairs of one board session, or why there are none (:class:`BoardMiss`).
+
+    ``inputs`` : the session as :func:`app.fuse_inputs.read_session` read it, when the caller
+    has it already (read here otherwise).
+    """
     from app.fuse_inputs import read_session
 
     name = str(session)
-    fi = read_session(session)
+    fi = read_session(session) if inputs is None else inputs
     board_img = find_board(_s0(fi.images), geometry, camera=camera)
     if board_img is None:
         return BoardMiss(name, "camera", f"no {geometry.cols}x{geometry.rows} checker in S0")
@@ -109,8 +116,9 @@ def pose_pairs(session: str | Path, *, geometry: BoardGeometry = BENCH_BOARD,
     dop, aop = _polarization_at(fi.images, uv)
     pairs = Pairs(uv, xyz, sigma_px=np.maximum(sigma, 0.05), dop=dop, aop_deg=aop,
                   intensity=_reflectivity_near(cloud, xyz), source=name)
+    h_px, w_px = fi.images[0].shape
     return PosePairs(name, pairs, board_img.corner_sigma_px, float(board.corner_sigma_m.mean()),
-                     board)
+                     board, (int(w_px), int(h_px)))
 
 
 @dataclass(frozen=True)
@@ -261,8 +269,34 @@ def calibrate_boards(
                  or "none missed: give more poses")
         raise ValueError(f"{option}: {len(found)} of {len(sessions)} sessions have the board in "
                          f"both sensors, need {MIN_POSES} ({named})")
+    return calibrate_poses(found, missed, camera=camera, method=method, seed=seed,
+                           ransac_sigmas=ransac_sigmas, tau_px=tau_px, option=option)
+
+
+def image_size(poses: list[PosePairs], *, camera: Camera | None = None) -> tuple[int, int]:
+    """The (width, height) pixels every pose's images share; ``ValueError`` naming the pose
+    whose size differs from the first's, or the K.json whose size differs from theirs."""
+    size = poses[0].size
+    for p in poses[1:]:
+        if p.size != size:
+            raise ValueError(f"{p.session}: images {p.size[0]}x{p.size[1]}, "
+                             f"{poses[0].session}'s {size[0]}x{size[1]}")
+    if camera is not None and camera.size is not None and tuple(camera.size) != size:
+        raise ValueError(f"--K: K.json is for {camera.size[0]}x{camera.size[1]} images, the "
+                         f"board sessions' are {size[0]}x{size[1]}")
+    return size
+
+
+def calibrate_poses(found: list[PosePairs], missed: list[BoardMiss], *, camera: Camera | None,
+                    method: str, seed: int, ransac_sigmas: float, tau_px: float,
+                    option: str = "--board") -> BoardRun:
+    """The calibration of the poses' pairs (all poses joined), scored on the fit and
+    leave-one-pose-out; the poses' image size recorded with it (:func:`image_size`).
+    ``missed`` is carried into the record."""
+    size = image_size(found, camera=camera)
     pairs, group = join(found, option)
     cal = calibrate(pairs, method=method, camera=camera, seed=seed, ransac_sigmas=ransac_sigmas)
+    cal = dataclasses.replace(cal, size=size)
     metrics = evaluate(cal, pairs, tau_px=tau_px)
     fit_px, fit_mm = pair_errors(cal, pairs)
     held, hr, he = leave_one_pose_out(pairs, group, method=method, camera=camera, seed=seed,
@@ -334,9 +368,10 @@ def run_board(args: Any) -> int:
                               tau_px=args.tau_px)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    doc = br.record()
-    if camera is not None and camera.size is not None:
-        doc["size"] = list(camera.size)
+    doc = br.record()  # with the sessions' image size: export and fuse need it
+    if args.size is not None and list(args.size) != doc["size"]:
+        raise UsageError(f"--size: {args.size[0]}x{args.size[1]}, but the sessions' images "
+                         f"are {doc['size'][0]}x{doc['size'][1]}")
     with writing("--out", args.out):
         write_json(args.out, doc)
     with writing("--out", png):

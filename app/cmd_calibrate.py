@@ -49,6 +49,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                    help="inlier threshold in units of each pair's sigma_px (default 4)")
     p.add_argument("--seed", type=number_arg(int, lo=0, hi=2**32 - 1), default=0,
                    help="RANSAC and fold seed (default 0)")
+    p.add_argument("--size", type=_size_arg, metavar="WxH",
+                   help="the image's width x height, pixels, recorded in CALIB.json (export and "
+                   "fuse need it): for PAIRS.csv when K.json has none; --board takes it from "
+                   "the sessions' images")
     p.add_argument("--out", type=Path, metavar="CALIB.json",
                    help="the calibration to write (required but with --table4)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing CALIB.json")
@@ -109,6 +113,12 @@ def run(args: argparse.Namespace) -> int:
     fit = calibrate_and_evaluate(pairs, method=args.method, camera=camera, seed=args.seed,
                                  ransac_sigmas=args.ransac_sigmas, tau_px=args.tau_px)
     doc = fit.record()
+    size = _record_size(args.size, camera)
+    if size is None:
+        log.warning("%s: no image size (export and fuse need it): give --size WxH, or --K "
+                    "with a K.json that has \"size\"", args.out)
+    else:
+        doc["size"] = list(size)
     quality = fit.quality
     if quality.reasons:
         log.warning("poor calibration (%s): check the pairs (axes, units, which rig)",
@@ -130,6 +140,22 @@ def run(args: argparse.Namespace) -> int:
                 "inliers": int(cal.inliers.sum()), "pairs": len(pairs),
                 "quality": doc["quality"]}, text)
     return 0
+
+
+def _size_arg(text: str) -> tuple[int, int]:
+    w, sep, h = text.lower().partition("x")
+    if sep and w.isdigit() and h.isdigit() and int(w) > 0 and int(h) > 0:
+        return int(w), int(h)
+    raise argparse.ArgumentTypeError(f"must be WIDTHxHEIGHT pixels (e.g. 720x576), got {text!r}")
+
+
+def _record_size(given: tuple[int, int] | None, camera: Any) -> tuple[int, int] | None:
+    """The image size for CALIB.json: ``--size``, else K.json's; both given must agree."""
+    k_size = None if camera is None or camera.size is None else tuple(camera.size)
+    if given is not None and k_size is not None and tuple(given) != k_size:
+        raise UsageError(f"--size: {given[0]}x{given[1]}, but K.json's size is "
+                         f"{k_size[0]}x{k_size[1]}")
+    return given if given is not None else k_size  # type: ignore[return-value]
 
 
 def _one_input(args: argparse.Namespace) -> None:

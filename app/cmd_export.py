@@ -37,7 +37,14 @@ def run(args: argparse.Namespace) -> int:
     from fusion.exports import export_text
 
     refuse_existing("--out", [args.out], overwrite=args.overwrite)
-    cal = load_calibration(args.calib)  # a folder, a missing file: named there
+    try:
+        cal = load_calibration(args.calib)  # a folder, a missing file: named there
+    except ValueError as exc:
+        if "'size': missing" not in str(exc):
+            raise
+        raise UsageError(f"{exc}; the image size is [width, height] pixels: add \"size\" to "
+                         "it, or calibrate again with --size WxH (or --K K.json with its "
+                         "size)") from None
     if args.format == "kitti" and np.any(cal.dist):
         logging.getLogger(__name__).warning(
             "%s: the lens distortion is not in KITTI's format; its projection holds for "

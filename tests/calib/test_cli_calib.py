@@ -79,3 +79,18 @@ def test_table4_prints_a_row_per_method_beside_the_paper(board_sessions, tmp_pat
     # The plain least squares (no K, every pair) is the worst of them on held-out poses.
     assert rows["original"]["heldout"]["e_avg_px"] > rows["ours"]["heldout"]["e_avg_px"]
     assert out.with_suffix(".png").is_file()
+
+
+def test_board_calibrate_without_k_records_the_size_and_exports(board_sessions, tmp_path):
+    from fusion.exports import parse_kitti_calib
+
+    sessions = board_sessions([0, 1, 2])
+    truth = json.loads((sessions[0] / "truth.json").read_text())
+    calib = tmp_path / "calib.json"
+    assert main(["calibrate", "--board", *map(str, sessions), "--out", str(calib)]) == 0
+    # The sessions' S0 gives the image size; the simulator's K.json holds the true one.
+    assert json.loads(calib.read_text())["size"] == truth["intrinsics"]["size"]
+    for fmt in ("kitti", "ros", "koide3"):
+        assert main(["export", str(calib), "--format", fmt, "--out",
+                     str(tmp_path / f"out.{fmt}")]) == 0
+    assert "P2" in parse_kitti_calib((tmp_path / "out.kitti").read_text())
