@@ -155,7 +155,7 @@ def _record_size(given: tuple[int, int] | None, camera: Any) -> tuple[int, int] 
     if given is not None and k_size is not None and tuple(given) != k_size:
         raise UsageError(f"--size: {given[0]}x{given[1]}, but K.json's size is "
                          f"{k_size[0]}x{k_size[1]}")
-    return given if given is not None else k_size  # type: ignore[return-value]
+    return given if given is not None else k_size
 
 
 def _one_input(args: argparse.Namespace) -> None:
