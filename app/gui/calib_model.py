@@ -3,11 +3,10 @@ pairs dropped, manual pairs picked, the calibration solved and saved.
 
 Every step calls the functions ``polarfuse calibrate --board`` and ``polarfuse export`` call:
 the pairs of a pose are :func:`app.calib_board.pose_pairs`, the solve is
-:func:`fusion.calibration.calibrate` with :func:`~fusion.calibration.evaluate`,
-:func:`~fusion.calibration.pair_errors` and :func:`app.calib_board.leave_one_pose_out` (as
-``calibrate_boards`` runs them), the record is :meth:`app.calib_board.BoardRun.record`, the
-figure :func:`app.calib_board.fig25_png`, and each export ``app.cmd_export.run``. What this
-module adds is only the choice of inputs: which poses, which pairs, which manual pairs.
+:func:`app.calib_board.calibrate_poses` (the one ``calibrate_boards`` ends with), the
+record is :meth:`app.calib_board.BoardRun.record`, the figure
+:func:`app.calib_board.fig25_png`, and each export ``app.cmd_export.run``. What this module adds
+is only the choice of inputs: which poses, which pairs, which manual pairs.
 
 A manual pair joins the pose it was picked on (a pixel of that pose's S0, a LiDAR slot picked on
 that pose's reflectivity panorama), so leave-one-pose-out holds it out with its pose.
@@ -28,13 +27,11 @@ from app.calib_board import (
     BoardMiss,
     BoardRun,
     PosePairs,
+    calibrate_poses,
     fig25_png,
     join,
-    leave_one_pose_out,
     pose_pairs,
 )
-from fusion.calibration import calibrate, evaluate, pair_errors
-from fusion.calibration.recipe import CalibrationRun
 from fusion.camera import Camera
 from fusion.cloud import Cloud, accumulate
 from fusion.metrics import DEFAULT_TAU_PX
@@ -102,7 +99,7 @@ def load_pose(session: str | Path, *, camera: Camera | None = None) -> PoseView:
 
     root = Path(session)
     fi = read_session(root)
-    found = pose_pairs(root, camera=camera)
+    found = pose_pairs(root, camera=camera, inputs=fi)
     cloud = accumulate(fi.dirs_lidar, fi.range_m, fi.intensity)
     img, slot_map = panorama(fi.dirs_lidar, fi.intensity, fi.range_m > 0, px_per_deg=PX_PER_DEG)
     s0 = _s0(fi.images)
@@ -193,14 +190,9 @@ def solve(poses: list[PoseView], sel: Selection, *, camera: Camera | None = None
         raise ValueError(f"{len(used)} poses with pairs left, need {MIN_POSES} "
                          "(put a pose back or load more board sessions)")
     missed = [v.found for v in poses if isinstance(v.found, BoardMiss)]
-    pairs, group = join(used, SOURCE)
-    cal = calibrate(pairs, method=method, camera=camera, seed=seed, ransac_sigmas=ransac_sigmas)
-    metrics = evaluate(cal, pairs, tau_px=tau_px)
-    fit_px, fit_mm = pair_errors(cal, pairs)
-    held, hr, he = leave_one_pose_out(pairs, group, method=method, camera=camera, seed=seed,
-                                      ransac_sigmas=ransac_sigmas, tau_px=tau_px)
-    run = CalibrationRun(cal, metrics, held, None, len(used))
-    return Solved(BoardRun(run, used, missed, group, fit_px, fit_mm, hr, he), refs, index)
+    run = calibrate_poses(used, missed, camera=camera, method=method, seed=seed,
+                          ransac_sigmas=ransac_sigmas, tau_px=tau_px, option=SOURCE)
+    return Solved(run, refs, index)
 
 
 def per_pose_errors(solved: Solved) -> list[dict[str, float]]:
@@ -221,7 +213,7 @@ def save(solved: Solved, out: str | Path, *, size: tuple[int, int], camera: Came
     ``overwrite`` (``UsageError`` naming it, nothing written).
 
     ``size`` : (width, height) pixels of the board images, recorded when no K.json gave it
-    (fuse and export need it; ``calibrate --board`` without ``--K`` leaves it out).
+    (fuse and export need it; the solve records the same, from the poses' S0).
     """
     from app.cmd_export import run as export_run
     from app.io_calib import write_json
