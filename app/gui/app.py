@@ -15,7 +15,6 @@ from PySide6 import QtCore, QtWidgets
 
 from app.gui.bridge import BridgeLogHandler, EventBridge, attach_log_handler, detach_log_handler
 from app.gui.calib_page import CalibrationPage
-from app.gui.capture import warm_kernels
 from app.gui.capture_page import CapturePage
 from app.gui.controllers import DeviceSet
 from app.gui.devices_page import DevicesPage
@@ -24,6 +23,7 @@ from app.gui.jobs import Job
 from app.gui.sessions_page import SessionsPage
 from app.gui.simbench import BenchEnded, BenchKeeper, Endpoints, SimBench
 from app.gui.window import MainWindow
+from app.warmup import warm_kernels
 
 log = logging.getLogger(__name__)
 
@@ -32,7 +32,7 @@ log = logging.getLogger(__name__)
 REPLAY_POLARIZER = ("replay: the polarizer answers only the recorded capture's commands; "
                     "Capture on the Capture page replays them (not opened live)")
 
-WARM = "compile the polarization kernels"
+WARM = "compile the numba kernels"
 
 
 @dataclass

@@ -77,15 +77,6 @@ def polar_images(session_dir: Path, angles_deg: tuple[float, ...]) -> PolarImage
     return PolarImages(st[0], dop, aop)
 
 
-def warm_kernels() -> None:
-    """Run ``fusion.polarization``'s compiled kernels once on a tiny stack (a job at app start):
-    on a fresh machine numba compiles them at the first call (~6 s), which must not hold the
-    first capture's S0/DoP/AoP."""
-    stack = [np.full((4, 4), 10.0 + i, np.float32) for i in range(len(NOMINAL_ANGLES_DEG))]
-    st = polarization.stokes(stack, list(NOMINAL_ANGLES_DEG))
-    polarization.dop_aop(st, s0_floor=1.0)
-
-
 def load_session_images(session_dir: Path, emit: Emit,
                         angles_deg: tuple[float, ...] = NOMINAL_ANGLES_DEG) -> int:
     """Emit the ExposureMean of each angle a session holds and, with all four, its PolarImages
