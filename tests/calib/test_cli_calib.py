@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -34,13 +35,18 @@ def test_panorama_map_names_the_pixel_of_every_slot(board_sessions, tmp_path):
     assert main(["lidar", "panorama", str(session), "--out", str(out)]) == 2  # exists
 
 
+def _true_k_json(session: Path, tmp_path: Path) -> Path:
+    """The sim's true intrinsics of ``session`` as a K.json (the bench camera known)."""
+    k_json = tmp_path / "K.json"
+    k_json.write_text(json.dumps(json.loads((session / "truth.json").read_text())["intrinsics"]))
+    return k_json
+
+
 def test_board_calibrate_then_export(board_sessions, tmp_path, capsys):
     from fusion.exports import kitti_project, parse_kitti_calib
 
     sessions = board_sessions([0, 1, 2])
-    truth = json.loads((sessions[0] / "truth.json").read_text())
-    k_json = tmp_path / "K.json"
-    k_json.write_text(json.dumps(truth["intrinsics"]))
+    k_json = _true_k_json(sessions[0], tmp_path)
     calib = tmp_path / "calib.json"
     args = ["calibrate", "--board", *map(str, sessions), "--K", str(k_json), "--out", str(calib)]
     assert main(args) == 0
@@ -63,9 +69,7 @@ def test_board_calibrate_then_export(board_sessions, tmp_path, capsys):
 
 def test_table4_prints_a_row_per_method_beside_the_paper(board_sessions, tmp_path, capsys):
     sessions = board_sessions([0, 1, 2])
-    truth = json.loads((sessions[0] / "truth.json").read_text())
-    k_json = tmp_path / "K.json"
-    k_json.write_text(json.dumps(truth["intrinsics"]))
+    k_json = _true_k_json(sessions[0], tmp_path)
     out = tmp_path / "table4.json"
     assert main(["calibrate", "--table4", *map(str, sessions), "--K", str(k_json),
                  "--out", str(out)]) == 0

@@ -18,6 +18,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,29 @@ def _pump(app: QtWidgets.QApplication, seconds: float) -> None:
     while time.monotonic() < end:
         app.processEvents(QtCore.QEventLoop.ProcessEventsFlag.AllEvents, 20)
         time.sleep(0.005)
+
+def _wait_for(app: QtWidgets.QApplication, ready: Callable[[], bool], what: str,
+              timeout_s: float = 60.0) -> None:
+    """Pump events until ``ready()``, then 2 s more for the rates to settle; a bench that
+    never gets there is an error naming ``what``, not a figure taken on no data."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not ready():
+        _pump(app, 0.1)
+    if not ready():
+        raise RuntimeError(f"no {what} within {timeout_s:.0f} s")
+    _pump(app, 2.0)
+
+
+def _spin(view: object) -> QtCore.QTimer:
+    """A started timer turning ``view`` by 1° every 20 ms (a CloudView; others stay still)."""
+    from app.gui.views import CloudView
+
+    spin = QtCore.QTimer()
+    spin.setInterval(20)
+    if isinstance(view, CloudView):
+        spin.timeout.connect(lambda: view.orbit(1.0, 0.0))
+    spin.start()
+    return spin
 
 
 def screens(out: Path, sessions_dir: Path | None = None) -> dict[str, object]:
@@ -104,7 +128,6 @@ class LoopLatency:
 def live(seconds: float) -> dict[str, object]:
     from app.gui.app import build
     from app.gui.simbench import SimBench
-    from app.gui.views import CloudView
     from sim.bench import default_cal_path
 
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
@@ -112,21 +135,13 @@ def live(seconds: float) -> dict[str, object]:
         g = build(bench.start(), cal=str(default_cal_path()))
         g.window.show()
         page = g.window.page("Devices")
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and page.lidar.last_panorama is None:
-            _pump(app, 0.1)
-        _pump(app, 2.0)
+        _wait_for(app, lambda: page.lidar.last_panorama is not None, "a LiDAR panorama")
         cam, lidar = g.devices.camera, g.devices.lidar
         assert cam is not None and lidar is not None
         drop0, frames0 = cam.dropped, cam.frames
         lost0 = lidar.counters()["packets"]["missing"]
         rx0 = lidar.counters()["packets"]["received"]
-        view = page.lidar.cloud
-        spin = QtCore.QTimer()
-        spin.setInterval(20)
-        if isinstance(view, CloudView):
-            spin.timeout.connect(lambda: view.orbit(1.0, 0.0))
-        spin.start()
+        spin = _spin(page.lidar.cloud)
         latency = LoopLatency()
         t0 = time.monotonic()
         while time.monotonic() - t0 < seconds:
@@ -155,7 +170,6 @@ def capture(out: Path, frames_per_angle: int) -> dict[str, object]:
 
     from app.gui.app import build
     from app.gui.simbench import SimBench
-    from app.gui.views import CloudView
     from sim.bench import default_cal_path
 
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
@@ -163,17 +177,9 @@ def capture(out: Path, frames_per_angle: int) -> dict[str, object]:
         g = build(bench.start(), cal=str(default_cal_path()), sessions_dir=out.parent)
         g.window.show()
         devices, page = g.window.page("Devices"), g.window.page("Capture")
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and (devices.lidar.last_panorama is None or
-                                               not page.start_btn.isEnabled()):
-            _pump(app, 0.1)
-        _pump(app, 2.0)
-        view = devices.lidar.cloud
-        spin = QtCore.QTimer()
-        spin.setInterval(20)
-        if isinstance(view, CloudView):
-            spin.timeout.connect(lambda: view.orbit(1.0, 0.0))
-        spin.start()
+        _wait_for(app, lambda: devices.lidar.last_panorama is not None
+                  and page.start_btn.isEnabled(), "a LiDAR panorama and Start enabled")
+        spin = _spin(devices.lidar.cloud)
         page.out.setText(str(out))
         page.frames.setValue(frames_per_angle)
         prof = cProfile.Profile() if os.environ.get("GL_PROBE_PROFILE") else None
