@@ -25,11 +25,14 @@ _EXPOSURE_DTYPES = (np.float32, np.float64, np.uint8, np.uint16)
 def warm_kernels() -> float:
     """Compile or load every kernel; return the process CPU time it took, in seconds."""
     from drivers.ml30s.fastdecode import ready
-    from fusion.polarization import dop_aop, stokes
+    from fusion.polarization import dop_aop, stokes, stokes_dop_aop
 
     t0_s = time.process_time()
+    angles = [0.0, 45.0, 90.0, 135.0]
     for dtype in _EXPOSURE_DTYPES:
-        dop_aop(stokes(np.ones((4, 8, 8), dtype), [0.0, 45.0, 90.0, 135.0]))
+        images = np.ones((4, 8, 8), dtype)
+        dop_aop(stokes(images, angles))
+        stokes_dop_aop(images, angles)
     ready()
     cpu_s = time.process_time() - t0_s
     log.info("compiled kernels ready in %.1f s of CPU", cpu_s)

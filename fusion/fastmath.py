@@ -7,6 +7,8 @@ numpy operations instead, the Stokes + DoP + AoP of a PAL frame set is ~50 passe
 below ~4.5 ms; OpenCV's ``phase`` is one SIMD pass but only good to 1.7e-4 rad. These kernels,
 compiled with numba (cached on disk, so only the first run on a machine compiles them), do the
 whole computation in one pass per function, with the same arithmetic as the numpy version had.
+:func:`stokes_dop_aop_into` chains the two a row at a time, so that DoP and AoP read each row's
+Stokes planes from the core's cache, not back from memory (a PAL set's planes are 5 MB).
 
 The arctangent (:func:`atan2`):
 
@@ -159,37 +161,43 @@ def _aop_deg(r):
     return a
 
 
-@_jit
-def _dop_aop_kernel(s0, s1, s2, floor, dop, aop, k, scale):
-    """DoP and AoP (degrees) of flat float32 Stokes planes; S0 ≤ ``floor`` is NaN in both.
+@_inline
+def _dop_aop_span(a0, a1, a2, floor, dc, tc, k, scale, idx):
+    """DoP and AoP (degrees) of at most ``idx.size`` elements of flat float32 Stokes planes;
+    S0 ≤ ``floor`` is NaN in both.
 
     atan2(S2, −S1) = 180° − atan2(S2, S1) (mod 360°), so AoP = 90° − ½·atan2(S2, −S1), which
     lands in [0°, 180°] without a branch.
     """
     nan = np.float32(np.nan)
+    special = False
+    for i in range(a0.size):
+        a, b, c = a0[i], a1[i], a2[i]
+        mag = np.float32(math.sqrt(b * b + c * c))
+        # min(√(S1² + S2²), S0)/S0 is min(DoP, 1) where S0 > 0; a NaN in either stays NaN.
+        d = (a if mag > a else mag) / a
+        r = _atan2_fast(c, -b, k)
+        special |= r != r
+        t = _aop_deg(r)
+        if a <= floor:  # NaN S0 compares False and gives NaN by itself
+            d = nan
+            t = nan
+        dc[i] = d
+        tc[i] = t
+    if special:
+        for i in idx[:_specials(a2, a1, idx)]:
+            if not a0[i] <= floor:
+                tc[i] = _aop_deg(_atan2_special(a2[i], -a1[i], scale))
+
+
+@_jit
+def _dop_aop_kernel(s0, s1, s2, floor, dop, aop, k, scale):
+    """:func:`_dop_aop_span` over whole flat planes, a chunk of ``BLOCK`` at a time."""
     idx = np.empty(BLOCK, np.int64)
     for start in range(0, s0.size, BLOCK):
         end = start + BLOCK
-        a0, a1, a2, dc, tc = s0[start:end], s1[start:end], s2[start:end], dop[start:end], \
-            aop[start:end]
-        special = False
-        for i in range(a0.size):
-            a, b, c = a0[i], a1[i], a2[i]
-            mag = np.float32(math.sqrt(b * b + c * c))
-            # min(√(S1² + S2²), S0)/S0 is min(DoP, 1) where S0 > 0; a NaN in either stays NaN.
-            d = (a if mag > a else mag) / a
-            r = _atan2_fast(c, -b, k)
-            special |= r != r
-            t = _aop_deg(r)
-            if a <= floor:  # NaN S0 compares False and gives NaN by itself
-                d = nan
-                t = nan
-            dc[i] = d
-            tc[i] = t
-        if special:
-            for i in idx[:_specials(a2, a1, idx)]:
-                if not a0[i] <= floor:
-                    tc[i] = _aop_deg(_atan2_special(a2[i], -a1[i], scale))
+        _dop_aop_span(s0[start:end], s1[start:end], s2[start:end], floor, dop[start:end],
+                      aop[start:end], k, scale, idx)
 
 
 def dop_aop_into(s0: np.ndarray, s1: np.ndarray, s2: np.ndarray, *, s0_floor: float,
@@ -201,56 +209,74 @@ def dop_aop_into(s0: np.ndarray, s1: np.ndarray, s2: np.ndarray, *, s0_floor: fl
                     90.0 / np.pi)
 
 
-@_jit
-def _stokes_kernel(stack, pinv, saturation, check, out, flags):
-    """out[k] = Σᵢ pinv[k, i]·stack[i] per pixel in float32 (each exposure rounded to float32
-    first), a row at a time so that the planes' partial sums stay in the core's cache; NaN in
-    all planes where an exposure is at or above ``saturation`` (when ``check``; a NaN exposure
-    makes the pixel's maximum NaN, which compares below)."""
-    n, h, w = stack.shape
+@_inline
+def _stokes_row(stack, pinv, saturation, check, out, flags, r):
+    """out[k, r] = Σᵢ pinv[k, i]·stack[i, r] for row ``r`` in float32 (each exposure rounded to
+    float32 first), so that the planes' partial sums stay in the core's cache; NaN in all planes
+    where an exposure is at or above ``saturation`` (when ``check``; a NaN exposure makes the
+    pixel's maximum NaN, which compares below)."""
+    n, _, w = stack.shape
     nan = np.float32(np.nan)
-    for r in range(h):
-        o0, o1, o2 = out[0, r], out[1, r], out[2, r]
-        p0, p1, p2 = pinv[0, 0], pinv[1, 0], pinv[2, 0]
-        row = stack[0, r]
+    o0, o1, o2 = out[0, r], out[1, r], out[2, r]
+    p0, p1, p2 = pinv[0, 0], pinv[1, 0], pinv[2, 0]
+    row = stack[0, r]
+    for c in range(w):
+        v = np.float32(row[c])
+        o0[c] = p0 * v
+        o1[c] = p1 * v
+        o2[c] = p2 * v
+    for i in range(1, n):
+        p0, p1, p2 = pinv[0, i], pinv[1, i], pinv[2, i]
+        row = stack[i, r]
         for c in range(w):
             v = np.float32(row[c])
-            o0[c] = p0 * v
-            o1[c] = p1 * v
-            o2[c] = p2 * v
-        for i in range(1, n):
-            p0, p1, p2 = pinv[0, i], pinv[1, i], pinv[2, i]
+            o0[c] += p0 * v
+            o1[c] += p1 * v
+            o2[c] += p2 * v
+    if check:
+        # Saturated: some exposure ≥ saturation and none NaN (numpy's maximum of the
+        # exposures would be NaN, which compares below), as flags, so that it stays SIMD.
+        hit, nan_in = flags[0], flags[1]
+        for c in range(w):
+            hit[c] = False
+            nan_in[c] = False
+        for i in range(n):
             row = stack[i, r]
             for c in range(w):
-                v = np.float32(row[c])
-                o0[c] += p0 * v
-                o1[c] += p1 * v
-                o2[c] += p2 * v
-        if check:
-            # Saturated: some exposure ≥ saturation and none NaN (numpy's maximum of the
-            # exposures would be NaN, which compares below), as flags, so that it stays SIMD.
-            hit, nan_in = flags[0], flags[1]
-            for c in range(w):
-                hit[c] = False
-                nan_in[c] = False
-            for i in range(n):
-                row = stack[i, r]
-                for c in range(w):
-                    hit[c] |= row[c] >= saturation
-                    nan_in[c] |= row[c] != row[c]
-            for c in range(w):
-                if hit[c] and not nan_in[c]:
-                    o0[c] = nan
-                    o1[c] = nan
-                    o2[c] = nan
+                hit[c] |= row[c] >= saturation
+                nan_in[c] |= row[c] != row[c]
+        for c in range(w):
+            if hit[c] and not nan_in[c]:
+                o0[c] = nan
+                o1[c] = nan
+                o2[c] = nan
 
 
-def stokes_into(stack: np.ndarray, pinv: np.ndarray, *, saturation: float | None,
-                out: np.ndarray) -> None:
-    """Fill ``out`` (3, H, W) float32 with ``pinv`` (3, N) float32 applied to ``stack``
-    (N, H, W, any real dtype) per pixel: the arithmetic of :func:`fusion.polarization.stokes`,
-    which checks the arguments."""
-    flags = np.empty((2, stack.shape[2]), np.bool_)
+@_jit
+def _stokes_kernel(stack, pinv, saturation, check, out, flags):
+    """:func:`_stokes_row` for every row."""
+    for r in range(stack.shape[1]):
+        _stokes_row(stack, pinv, saturation, check, out, flags, r)
+
+
+@_jit
+def _stokes_dop_aop_kernel(stack, pinv, saturation, check, out, flags, floor, dop, aop, k,
+                           scale):
+    """Stokes, then DoP and AoP, a row at a time: each row's S0, S1, S2 are read back from the
+    core's cache while they are still there, not from memory in a second pass."""
+    idx = np.empty(BLOCK, np.int64)
+    w = stack.shape[2]
+    for r in range(stack.shape[1]):
+        _stokes_row(stack, pinv, saturation, check, out, flags, r)
+        for start in range(0, w, BLOCK):
+            end = start + BLOCK
+            _dop_aop_span(out[0, r, start:end], out[1, r, start:end], out[2, r, start:end],
+                          floor, dop[r, start:end], aop[r, start:end], k, scale, idx)
+
+
+def _saturation_test(stack: np.ndarray, saturation: float | None
+                     ) -> tuple[bool, float | np.generic]:
+    """Whether to test for saturation, and the level to test ``stack`` against."""
     check = saturation is not None
     level = 0.0 if saturation is None else float(saturation)
     threshold: float | np.generic = level
@@ -259,8 +285,28 @@ def stokes_into(stack: np.ndarray, pinv: np.ndarray, *, saturation: float | None
         # frame set as float64): v ≥ s ⟺ v ≥ ⌈s⌉ for an integer v.
         info = np.iinfo(stack.dtype)
         if not level <= info.max:  # above every value, or NaN: nothing saturates
-            check = False
-            threshold = stack.dtype.type(0)
-        else:
-            threshold = stack.dtype.type(info.min if level <= info.min else math.ceil(level))
+            return False, stack.dtype.type(0)
+        threshold = stack.dtype.type(info.min if level <= info.min else math.ceil(level))
+    return check, threshold
+
+
+def stokes_into(stack: np.ndarray, pinv: np.ndarray, *, saturation: float | None,
+                out: np.ndarray) -> None:
+    """Fill ``out`` (3, H, W) float32 with ``pinv`` (3, N) float32 applied to ``stack``
+    (N, H, W, any real dtype) per pixel: the arithmetic of :func:`fusion.polarization.stokes`,
+    which checks the arguments."""
+    flags = np.empty((2, stack.shape[2]), np.bool_)
+    check, threshold = _saturation_test(stack, saturation)
     _stokes_kernel(stack, pinv, threshold, check, out, flags)
+
+
+def stokes_dop_aop_into(stack: np.ndarray, pinv: np.ndarray, *, saturation: float | None,
+                        s0_floor: float, out: np.ndarray, dop: np.ndarray,
+                        aop_deg: np.ndarray) -> None:
+    """:func:`stokes_into`, then :func:`dop_aop_into` on its result (``dop`` and ``aop_deg``
+    (H, W) float32, C-contiguous), in one pass over memory: the arithmetic of
+    :func:`fusion.polarization.stokes_dop_aop`, which checks the arguments."""
+    flags = np.empty((2, stack.shape[2]), np.bool_)
+    check, threshold = _saturation_test(stack, saturation)
+    _stokes_dop_aop_kernel(stack, pinv, threshold, check, out, flags, np.float32(s0_floor), dop,
+                           aop_deg, _constants(90.0 / np.pi), 90.0 / np.pi)

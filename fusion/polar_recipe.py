@@ -101,14 +101,18 @@ def analyse(
     if saturation is None and np.issubdtype(stack.dtype, np.integer):
         saturation = float(np.iinfo(stack.dtype).max)
     images = stack.astype(np.float32) - np.float32(black_level)
-    raw_s = polarization.stokes(
-        images,
-        angles_deg,
-        extinction_ratio=extinction_ratio,
-        saturation=None if saturation is None else saturation - black_level,
-    )
-    s = polarization.filter_stokes(raw_s, method=filter, sigma_px=sigma_px, radius_px=radius_px)
-    dop, aop = polarization.dop_aop(s, s0_floor=s0_floor)
+    level = None if saturation is None else saturation - black_level
+    if filter == "none":  # nothing between the Stokes planes and DoP/AoP: one pass over memory
+        s, dop, aop = polarization.stokes_dop_aop(images, angles_deg,
+                                                  extinction_ratio=extinction_ratio,
+                                                  saturation=level, s0_floor=s0_floor)
+        raw_s = s
+    else:
+        raw_s = polarization.stokes(images, angles_deg, extinction_ratio=extinction_ratio,
+                                    saturation=level)
+        s = polarization.filter_stokes(raw_s, method=filter, sigma_px=sigma_px,
+                                       radius_px=radius_px)
+        dop, aop = polarization.dop_aop(s, s0_floor=s0_floor)
     if noise_dn is not None:
         var = np.full(images.shape, noise_dn**2, dtype=np.float32)
         svar = polarization.stokes_variance(var, angles_deg, extinction_ratio=extinction_ratio)

@@ -165,20 +165,31 @@ def stokes(
     ndarray of shape (3, H, W), float32
         S0, S1, S2 in the images' units.
     """
+    stack, pinv, saturation = _stokes_inputs(images, angles_deg, extinction_ratio, transmission,
+                                             saturation)
+    # One compiled pass (fusion.fastmath): a float32 BLAS product with N = 3 or 4 is memory
+    # bound and took 2.4 ms for a PAL frame set, and the saturation mask another pass.
+    from fusion import fastmath  # numba's import (~0.5 s) only where Stokes are computed
+
+    s = np.empty((3, *stack.shape[1:]), np.float32)
+    fastmath.stokes_into(stack, pinv, saturation=saturation, out=s)
+    return s
+
+
+def _stokes_inputs(images: Sequence[np.ndarray] | np.ndarray,
+                   angles_deg: Sequence[float] | np.ndarray, extinction_ratio: float | None,
+                   transmission: float, saturation: float | None,
+                   ) -> tuple[np.ndarray, np.ndarray, float | None]:
+    """:func:`stokes`'s arguments checked: the (N, H, W) stack, the float32 solver, and the
+    saturation level with its dtype default."""
     stack = _as_stack(images)
-    n, h, w = stack.shape
+    n = stack.shape[0]
     if len(angles_deg) != n:
         raise ValueError(f"angles_deg has {len(angles_deg)} angles for {n} images")
     pinv = _solver_f32(angles_deg, extinction_ratio, transmission)
     if saturation is None and np.issubdtype(stack.dtype, np.integer):
         saturation = float(np.iinfo(stack.dtype).max)
-    # One compiled pass (fusion.fastmath): a float32 BLAS product with N = 3 or 4 is memory
-    # bound and took 2.4 ms for a PAL frame set, and the saturation mask another pass.
-    from fusion import fastmath  # numba's import (~0.5 s) only where Stokes are computed
-
-    s = np.empty((3, h, w), np.float32)
-    fastmath.stokes_into(stack, pinv, saturation=saturation, out=s)
-    return s
+    return stack, pinv, saturation
 
 
 def _solver_f32(angles_deg: Sequence[float] | np.ndarray, extinction_ratio: float | None,
@@ -222,9 +233,7 @@ def dop_aop(stokes: np.ndarray, *, s0_floor: float = 0.0) -> tuple[np.ndarray, n
     s = np.asarray(stokes)
     if s.ndim != 3 or s.shape[0] != 3:
         raise ValueError(f"stokes must have shape (3, H, W), got {s.shape}")
-    if not s0_floor >= 0:
-        # Below 0 a pixel with S0 ≤ 0 would get a negative or infinite DoP.
-        raise ValueError(f"s0_floor must be >= 0, got {s0_floor!r}")
+    _check_s0_floor(s0_floor)
     from fusion import fastmath
 
     s = np.ascontiguousarray(s, dtype=np.float32)
@@ -235,6 +244,53 @@ def dop_aop(stokes: np.ndarray, *, s0_floor: float = 0.0) -> tuple[np.ndarray, n
     fastmath.dop_aop_into(s[0].reshape(-1), s[1].reshape(-1), s[2].reshape(-1),
                           s0_floor=float(s0_floor), dop=dop.reshape(-1), aop_deg=aop.reshape(-1))
     return dop, aop
+
+
+def _check_s0_floor(s0_floor: float) -> None:
+    if not s0_floor >= 0:
+        # Below 0 a pixel with S0 ≤ 0 would get a negative or infinite DoP.
+        raise ValueError(f"s0_floor must be >= 0, got {s0_floor!r}")
+
+
+def stokes_dop_aop(
+    images: Sequence[np.ndarray] | np.ndarray,
+    angles_deg: Sequence[float] | np.ndarray,
+    *,
+    extinction_ratio: float | None = None,
+    transmission: float = 1.0,
+    saturation: float | None = None,
+    s0_floor: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`stokes`, then :func:`dop_aop` of it, in one pass over memory.
+
+    The arrays are those of the two calls, element for element; each row's Stokes planes are read
+    back from the core's cache rather than from memory (a PAL frame set's three planes are 5 MB,
+    past this machine kind's L2), which is most of the second call's time. Use the two calls
+    where the Stokes image is filtered in between.
+
+    Parameters
+    ----------
+    images, angles_deg, extinction_ratio, transmission, saturation : as for :func:`stokes`.
+    s0_floor : as for :func:`dop_aop`.
+
+    Returns
+    -------
+    stokes : ndarray (3, H, W), float32
+    dop : ndarray (H, W), float32
+    aop_deg : ndarray (H, W), float32
+    """
+    stack, pinv, saturation = _stokes_inputs(images, angles_deg, extinction_ratio, transmission,
+                                             saturation)
+    _check_s0_floor(s0_floor)
+    from fusion import fastmath
+
+    h, w = stack.shape[1:]
+    s = np.empty((3, h, w), np.float32)
+    dop = np.empty((h, w), np.float32)
+    aop = np.empty((h, w), np.float32)
+    fastmath.stokes_dop_aop_into(stack, pinv, saturation=saturation, s0_floor=float(s0_floor),
+                                 out=s, dop=dop, aop_deg=aop)
+    return s, dop, aop
 
 
 def mean_frames(frames: Sequence[np.ndarray] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:

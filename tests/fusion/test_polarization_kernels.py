@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from fusion.fastmath import BLOCK
-from fusion.polarization import dop_aop, stokes, stokes_solver
+from fusion.polarization import dop_aop, stokes, stokes_dop_aop, stokes_solver
 
 TOL_RAD = 1e-6
 ANGLES = [0.0, 44.9, 90.1, 135.0]
@@ -146,3 +146,33 @@ def test_dop_aop_takes_strided_and_float64_stokes():
     d2, a2 = dop_aop(np.ascontiguousarray(view, dtype=np.float32))
     np.testing.assert_array_equal(d1, d2)
     np.testing.assert_array_equal(a1, a2)
+
+
+@pytest.mark.parametrize(("dtype", "width"), [(np.float32, 720), (np.uint8, 720),
+                                              (np.uint16, BLOCK + 37), (np.float64, 3)])
+def test_stokes_dop_aop_is_the_two_calls_element_for_element(dtype, width):
+    """The one-pass entry point gives the very arrays of stokes() then dop_aop(), NaN for NaN,
+    with saturated, NaN, zero and below-floor pixels, and rows wider than a kernel block."""
+    rng = np.random.default_rng(9)
+    top = 255 if dtype is np.uint8 else 1000
+    images = rng.integers(0, top, (4, 11, width)).astype(dtype)
+    images[1, ::3, ::7] = np.iinfo(dtype).max if np.issubdtype(dtype, np.integer) else np.nan
+    images[:, 5, : width // 2] = 0
+    for kwargs in ({}, {"saturation": top * 0.9, "s0_floor": float(top) / 2},
+                   {"extinction_ratio": 50.0, "s0_floor": 0.0}):
+        floor = kwargs.pop("s0_floor", 0.0)
+        s, dop, aop = stokes_dop_aop(images, ANGLES, s0_floor=floor, **kwargs)
+        s_ref = stokes(images, ANGLES, **kwargs)
+        dop_ref, aop_ref = dop_aop(s_ref, s0_floor=floor)
+        np.testing.assert_array_equal(s, s_ref)
+        np.testing.assert_array_equal(dop, dop_ref)
+        np.testing.assert_array_equal(aop, aop_ref)
+        assert np.isnan(dop).any() and (~np.isnan(dop)).any()
+
+
+def test_stokes_dop_aop_refuses_what_the_two_calls_refuse():
+    images = np.ones((4, 2, 2), np.float32)
+    with pytest.raises(ValueError, match="s0_floor"):
+        stokes_dop_aop(images, ANGLES, s0_floor=-1.0)
+    with pytest.raises(ValueError, match="angles"):
+        stokes_dop_aop(images, ANGLES[:3])
