@@ -32,15 +32,47 @@ def simd_level() -> str:
     return f"numpy on {simd[0] if simd else 'no SIMD found'}"
 
 
-def _stokes_case() -> Measurement:
-    from fusion.polarization import dop_aop, stokes
+def _stokes_case(one_pass: bool = True) -> Measurement:
+    from fusion.polarization import dop_aop, stokes, stokes_dop_aop
 
     rng = np.random.default_rng(0)
     images = rng.uniform(0, 255, (4, 576, 720)).astype(np.float32)
     angles = [0.0, 44.9, 90.1, 135.0]
-    median = cpu_ms(lambda: dop_aop(stokes(images, angles)))
-    return Measurement(median, "ms",
-                       f"4 x 720x576 float32, {ON_ONE_CORE}, {CPU_TIME}, {simd_level()}")
+    fn = (lambda: stokes_dop_aop(images, angles)) if one_pass else (
+        lambda: dop_aop(stokes(images, angles)))
+    how = "stokes_dop_aop" if one_pass else "stokes, then dop_aop"
+    return Measurement(cpu_ms(fn), "ms", f"4 x 720x576 float32, {how}, {ON_ONE_CORE}, "
+                       f"{CPU_TIME}, {simd_level()}{_numba_target()}")
+
+
+# What numpy and numba leave out to run as on an AVX2 machine without AVX-512: numpy's dispatch
+# stops at X86_V3 (its float32 arctan2 then runs one element at a time), numba compiles for
+# Haswell. The memory system stays this machine's.
+AS_AVX2 = {"NPY_DISABLE_CPU_FEATURES": "X86_V4", "NUMBA_CPU_NAME": "haswell"}
+
+_CASE_SCRIPT = """
+import sys
+from tests.bench import bench_fusion
+m = getattr(bench_fusion, sys.argv[1])()
+print(m.median)
+print(m.on)
+"""
+
+
+def _numba_target() -> str:
+    name = os.environ.get("NUMBA_CPU_NAME")
+    return f", numba for {name}" if name else ""
+
+
+def _as_avx2(case: str) -> Measurement:
+    """``case`` (a function of this module) measured in a process set up by :data:`AS_AVX2`."""
+    import subprocess
+    import sys
+
+    run = subprocess.run([sys.executable, "-c", _CASE_SCRIPT, case], check=True, text=True,
+                         capture_output=True, env={**os.environ, **AS_AVX2})
+    value, note = run.stdout.strip().splitlines()[-2:]
+    return Measurement(float(value), "ms", note)
 
 
 def _polanalyser_case() -> Measurement:
@@ -105,12 +137,12 @@ def _atan2_case(which: str) -> Measurement:
 
 
 def _stokes_u8_case() -> Measurement:
-    from fusion.polarization import dop_aop, stokes
+    from fusion.polarization import stokes_dop_aop
 
     rng = np.random.default_rng(0)
     images = rng.integers(0, 256, (4, 576, 720), dtype=np.uint8)
     angles = [0.0, 45.0, 90.0, 135.0]
-    median = cpu_ms(lambda: dop_aop(stokes(images, angles)))
+    median = cpu_ms(lambda: stokes_dop_aop(images, angles))
     return Measurement(median, "ms",
                        f"4 x 720x576 uint8 + saturation mask, {ON_ONE_CORE}, {CPU_TIME}")
 
@@ -129,9 +161,15 @@ def _calibration_case(method: str, k_given: bool) -> Measurement:
 def cases() -> list[Case]:
     out = [
         Case("stokes+dop+aop 4x720x576 float32", _stokes_case),
+        Case("stokes+dop+aop 4x720x576 float32 (two calls)",
+             functools.partial(_stokes_case, False)),
         Case("stokes+dop+aop 4x720x576 uint8", _stokes_u8_case),
         Case("stokes+dop+aop 4x720x576 float32 (polanalyser, for comparison)",
              _polanalyser_case),
+        Case("stokes+dop+aop 4x720x576 float32 as on AVX2",
+             functools.partial(_as_avx2, "_stokes_case")),
+        Case("stokes+dop+aop 4x720x576 float32 (polanalyser) as on AVX2",
+             functools.partial(_as_avx2, "_polanalyser_case")),
         Case("stokes + lidar kernels first run (compile)",
              functools.partial(_kernel_compile_case, True)),
         Case("stokes + lidar kernels later runs (cached)",
