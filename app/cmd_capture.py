@@ -46,6 +46,7 @@ from app.benchcfg import BenchConfig, load_bench_config
 from app.cmd_sim import _scene_arg  # the one check of a scene name, as sim serve makes it
 from app.common import EXIT_DEVICE, emit, number_arg, to_json
 from drivers.errors import DriverError, LinkLost
+from drivers.session import open_session
 
 log = logging.getLogger(__name__)
 
@@ -206,6 +207,20 @@ def wire_bench(*, polarizer: str | None, camera: str | None, lidar: str | None,
               "lidar": {"source": lidar}, **(info or {})})
 
 
+def _check_replayable(replay: Path) -> None:
+    """Refuse a recording whose capture did not end: its replay runs out of frames before a
+    capture of it can finish, which would read as a device failure."""
+    manifest = open_session(replay).manifest
+    if manifest.get("complete", True) is True:
+        return
+    cut = manifest.get("interrupted") or {}
+    how = " ".join(str(x) for x in (cut.get("why"), "during", cut.get("during")) if x) or \
+        str(manifest.get("status") or "not finished")
+    raise ValueError(f"--replay: {replay}: its capture is incomplete ({how}), so a capture of "
+                     f"its replay cannot finish; `polarfuse sim replay {replay}` streams what it "
+                     "holds")
+
+
 @contextlib.contextmanager
 def open_bench(args: argparse.Namespace, cfg: BenchConfig) -> Iterator[BenchDevices]:
     """The devices the options name; a ``--sim`` or ``--replay`` child lives inside the block."""
@@ -240,6 +255,7 @@ def open_bench(args: argparse.Namespace, cfg: BenchConfig) -> Iterator[BenchDevi
         replay = Path(args.replay)
         if not (replay / "session.json").is_file():
             raise ValueError(f"--replay: {replay}: not a session folder")
+        _check_replayable(replay)
         child = ChildBench(["sim", "replay", str(replay), "--lidar-port", str(port)],
                            what=f"sim replay {replay}")
         cal = replay / "streams" / "lidar.cal"

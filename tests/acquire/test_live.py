@@ -93,6 +93,14 @@ def test_kill_9_mid_capture_leaves_an_intact_incomplete_session(tmp_path) -> Non
     while time.monotonic() < t_end and [k for k in kids if _alive(k)]:
         time.sleep(0.2)
     assert kids and not [k for k in kids if _alive(k)], "a sim process outlived the capture"
+    # Its replay would run out of frames before a capture of it could finish: refused as bad
+    # input, naming the folder, before any bench starts or any output is made.
+    again = _capture("--replay", str(out), "--frames-per-angle", "8", "--out",
+                     str(tmp_path / "KR"))
+    _, stderr = again.communicate(timeout=60)
+    assert again.returncode == 2, stderr
+    assert f"{out}: its capture is incomplete" in stderr
+    assert not (tmp_path / "KR").exists()
 
 
 def test_capture_of_a_replay_keeps_the_recorded_frames(rendered, tmp_path) -> None:
