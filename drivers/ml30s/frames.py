@@ -73,7 +73,7 @@ class _Open:
 
     number: int
     layout: Layout
-    buf: np.ndarray  # (packets, 1304) uint8
+    buf: np.ndarray  # (packets, 1304) uint8; a row holds a packet only where ``filled``
     filled: np.ndarray  # (packets,) bool
     t_dev: np.ndarray  # (packets,) int64 device time of each placed packet
     t_host: np.ndarray  # (packets,) int64 host time of arrival
@@ -344,8 +344,10 @@ class FrameAssembler:
         self.layout = layout
         P = layout.packets
         frame = _Open(
+            # Only the rows of placed packets are ever read (decode_frame skips the others),
+            # so the 208 kB buffer is not cleared: 0.02 ms a frame of memset.
             number=self._frames_opened, layout=layout,
-            buf=np.zeros((P, PACKET_LEN), dtype=np.uint8), filled=np.zeros(P, dtype=bool),
+            buf=np.empty((P, PACKET_LEN), dtype=np.uint8), filled=np.zeros(P, dtype=bool),
             t_dev=np.zeros(P, dtype=np.int64), t_host=np.zeros(P, dtype=np.int64),
             t_min=0, t_max=0, last_seq=-1, first_of_stream=self._stream_start,
         )  # fmt: skip
@@ -529,8 +531,9 @@ def decode_frame(
 
     Parameters
     ----------
-    packets : (layout.packets, 1304) uint8, row ``seq`` = the packet of that seq (zeros if absent).
-    filled : (layout.packets,) bool, which rows hold a received packet.
+    packets : (layout.packets, 1304) uint8, row ``seq`` = the packet of that seq.
+    filled : (layout.packets,) bool, which rows hold a received packet (the others are not
+        read: their slots decode as zero words).
     t_dev_ns : (layout.packets,) int64, each packet's device time.
     cal : angle table (None: ``xyz`` is NaN).
     tables : ``(slot_tables(layout), arange(n_slots))`` when the caller keeps them.
@@ -540,15 +543,16 @@ def decode_frame(
     )  # fmt: skip
     from drivers.ml30s.fastdecode import decode_slots  # numba's import only where it decodes
 
-    words = point_words(packets)
     plus = layout.model in (MODEL_ML30S_PLUS, MODEL_ML30S_PLUS_EP1)
     far = cal is not None and plus_correction and plus and layout.echo == 1
     axes = cal.directions_by_axis(layout, exact_pi=exact_pi) if cal is not None else None
     xyz, distance, reflectivity, flags, missing, valid, t_ns = decode_slots(
-        words, filled, t_dev_ns, axes, st.time_offset_ns)
+        packets, filled, t_dev_ns, axes, st.time_offset_ns[:POINTS_PER_PACKET])
     if far:
         assert cal is not None
         azi, ele = cal.angles_rad(layout, exact_pi=exact_pi)
+        words = point_words(packets)
+        words[~np.asarray(filled, dtype=bool)] = 0  # rows of absent packets are not read
         dist64 = (words.reshape(-1) >> 13) * RANGE_UNIT_M
         xyz = plus_far_correction(dist64, azi, ele, st.fov, per_group=layout.per_group).astype(
             np.float32)
