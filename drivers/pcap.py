@@ -46,6 +46,7 @@ MAGIC_NS = 0xA1B23C4D
 PCAPNG_SHB = 0x0A0D0D0A
 SNAPLEN = 262144
 CHUNK_BYTES = 1 << 22  # how much of a capture one batch of records covers
+_RECORD_ROOM = 16 + 65536  # a record header and a jumbo frame: what a chunk's torn end can be
 
 LINKTYPE_NULL = 0
 LINKTYPE_ETHERNET = 1
@@ -327,7 +328,10 @@ def _classic_chunks(
         if store is not None and len(store) >= need:
             buf = store
         else:
-            buf = bytearray(need)
+            # Room for a torn record on top of the chunk, so the next chunk (the chunk plus
+            # this one's torn tail) still fits: sized at ``need`` alone it was made afresh for
+            # most chunks, zeroed and faulted in, 4 MiB each (0.02 ms a frame of replay).
+            buf = bytearray(need + (_RECORD_ROOM if reuse else 0))
             store = buf if reuse else None
         buf[: len(tail)] = tail
         got = _read_into(f, memoryview(buf)[len(tail) : need])
