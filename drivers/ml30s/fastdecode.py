@@ -71,6 +71,8 @@ def _decode(packets, filled, t_dev_ns, axes, offset_ns, xyz, distance, reflectiv
 def _frozen(a: np.ndarray, dtype: type) -> np.ndarray:
     """``a`` as a read-only C-contiguous array of ``dtype`` (a view when it already is one),
     so every caller's arrays take the one compiled specialisation :func:`ready` loads."""
+    if a.dtype == dtype and not a.flags.writeable and a.flags.c_contiguous:
+        return a  # the cached tables
     v: np.ndarray = np.ascontiguousarray(a, dtype=dtype).view()
     v.setflags(write=False)
     return v

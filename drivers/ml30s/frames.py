@@ -134,6 +134,7 @@ class FrameAssembler:
         self._layouts: dict[tuple[int, int, int], Layout] = {}
         self._last_t_min: int | None = None  # device time of the last frame delivered
         self._last_delivered: _Open | None = None  # its packets, to know a late repeat
+        self._spare: _Open | None = None  # the one delivered before it: arrays to reuse
         self._profile: dict[Layout, np.ndarray] = {}
         self._cal_stream = CalCollector(source="CAL packets on the data port")
         self.frames_lost = 0
@@ -243,8 +244,8 @@ class FrameAssembler:
             cur.filled[at] = True
             cur.t_dev[at] = t
             cur.t_host[at] = th[rows]
-            cur.t_min = min(cur.t_min, int(t.min()))
-            cur.t_max = max(cur.t_max, int(t.max()))
+            cur.t_min = min(cur.t_min, int(t[0]))  # times never fall within a run
+            cur.t_max = max(cur.t_max, int(t[-1]))
             cur.last_seq = int(s[-1])
             cur.stats.received += k
             self.totals.received += k
@@ -263,7 +264,9 @@ class FrameAssembler:
         the run, once the open one holds ``hold_packets``).
         """
         cur, prev = self._cur, self._prev
-        if cur is None or not h.fast[i] or h.layout[h.kind[i]] != cur.layout:
+        if cur is None or cur.last_seq >= cur.layout.packets - 1:
+            return 0  # a full frame: the next packet opens one (every frame ends so)
+        if not h.fast[i] or h.layout[h.kind[i]] != cur.layout:
             return 0
         # The run may go past the packet whose placement delivers the held frame: push would
         # place each later one in the open frame too (it fits, and is checked below as neither
@@ -323,8 +326,11 @@ class FrameAssembler:
         offsets = self._offsets(cur.layout)
         # Compare with the received packet nearest in seq, so an unlearned, irregular timing
         # profile has the least room to mislead.
-        have = np.flatnonzero(cur.filled)
-        s0 = int(have[np.abs(have - seq).argmin()])
+        if cur.filled[seq]:  # the usual case: seq 0 opening the next frame
+            s0 = seq
+        else:
+            have = np.flatnonzero(cur.filled)
+            s0 = int(have[np.abs(have - seq).argmin()])
         start_cur = int(cur.t_dev[s0]) - int(offsets[s0])
         k = round((t - int(offsets[seq]) - start_cur) / FRAME_PERIOD_NS)
         if k > MAX_LOST_FRAMES:
@@ -343,13 +349,23 @@ class FrameAssembler:
             log.info("capture mode changed from %s to %s", self.layout.name, layout.name)
         self.layout = layout
         P = layout.packets
+        spare, self._spare = self._spare, None
+        if spare is not None and len(spare.filled) == P:
+            # The arrays of the frame delivered two frames ago, which nothing reads any more:
+            # a fresh 208 kB buffer a frame is fresh memory (page faults, cache misses) to
+            # write every packet into. Only the rows of placed packets are ever read
+            # (decode_frame skips the others), so the buffer is not cleared.
+            buf, filled, t_dev, t_host = spare.buf, spare.filled, spare.t_dev, spare.t_host
+            filled[:] = False
+            t_dev[:] = 0
+            t_host[:] = 0
+        else:
+            buf = np.empty((P, PACKET_LEN), dtype=np.uint8)
+            filled = np.zeros(P, dtype=bool)
+            t_dev, t_host = np.zeros(P, dtype=np.int64), np.zeros(P, dtype=np.int64)
         frame = _Open(
-            # Only the rows of placed packets are ever read (decode_frame skips the others),
-            # so the 208 kB buffer is not cleared: 0.02 ms a frame of memset.
-            number=self._frames_opened, layout=layout,
-            buf=np.empty((P, PACKET_LEN), dtype=np.uint8), filled=np.zeros(P, dtype=bool),
-            t_dev=np.zeros(P, dtype=np.int64), t_host=np.zeros(P, dtype=np.int64),
-            t_min=0, t_max=0, last_seq=-1, first_of_stream=self._stream_start,
+            number=self._frames_opened, layout=layout, buf=buf, filled=filled, t_dev=t_dev,
+            t_host=t_host, t_min=0, t_max=0, last_seq=-1, first_of_stream=self._stream_start,
         )  # fmt: skip
         frame.stats.malformed += self._pending_malformed
         self._pending_malformed = 0
@@ -445,9 +461,10 @@ class FrameAssembler:
             partial=bool(lo > 0 or hi < len(filled) - 1),
         )
         self._last_t_min = frame.t_min
+        self._spare = self._last_delivered  # no longer needed to tell a late repeat
         self._last_delivered = frame
         self.frames_delivered += 1
-        if lf.complete:
+        if filled.all():  # lf.complete, from 160 packets rather than 51,200 slots
             self.complete_frames += 1
             self._profile[frame.layout] = frame.t_dev - frame.t_dev[0]
         return lf
@@ -491,14 +508,18 @@ class _BatchHeaders:
         keys = (pk[:, 1303].astype(np.int64) << 16) | (pk[:, 1302].astype(np.int64) << 8) | (
             b2 >> 6
         )  # fmt: skip
-        uniq, kind = np.unique(keys, return_inverse=True)
+        if len(keys) and (keys == keys[0]).all():  # one capture mode: no sort
+            uniq, kind = keys[:1], np.zeros(len(keys), dtype=np.int64)
+        else:
+            uniq, kind = np.unique(keys, return_inverse=True)
         layouts: list[Layout | None] = []
         for key in uniq.tolist():
             tkey = (key >> 16, (key >> 8) & 0xFF, key & 0xFF)
             lay = asm._layouts.get(tkey)
             if lay is None:
                 try:
-                    lay = layout_of(*tkey, ep1=asm.ep1)
+                    # Kept where push keeps the layouts it met, so a stream compares one object.
+                    lay = asm._layouts[tkey] = layout_of(*tkey, ep1=asm.ep1)
                 except ValueError:
                     lay = None
             layouts.append(lay)

@@ -27,6 +27,8 @@ to a calibration row and field of view (FOV 0–7) by the model's table (§2.7, 
 from __future__ import annotations
 
 import calendar
+import dataclasses
+import functools
 import logging
 import struct
 from dataclasses import dataclass
@@ -54,7 +56,7 @@ _DOWNSAMPLE_CODES = {0: 1, 1: 2, 2: 4}
 _PTP_TIME = struct.Struct(">HIHH")  # 48-bit seconds as high 16 + low 32 bits, ms, µs
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Layout:
     """How one capture mode lays its points into packets and frames.
 
@@ -77,6 +79,30 @@ class Layout:
     packets: int
     rows: int
     fire_interval_ns: float
+
+    # A stream compares and hashes its layout several times a frame (the open frames', the
+    # table caches' keys); the generated methods build a 9-tuple each time. The tuple and
+    # its hash are kept, never pickled (a str's hash differs between processes).
+    def __eq__(self, other: object) -> bool:
+        if self is other:
+            return True
+        if other.__class__ is not self.__class__:
+            return NotImplemented
+        return self._key == other._key
+
+    def __hash__(self) -> int:
+        return self._hash
+
+    @functools.cached_property
+    def _key(self) -> tuple[object, ...]:
+        return tuple(getattr(self, f.name) for f in dataclasses.fields(self))
+
+    @functools.cached_property
+    def _hash(self) -> int:
+        return hash(self._key)
+
+    def __getstate__(self) -> dict[str, object]:
+        return {k: v for k, v in self.__dict__.items() if k not in ("_key", "_hash")}
 
     @property
     def n_slots(self) -> int:

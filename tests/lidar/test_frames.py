@@ -327,3 +327,24 @@ def test_repeat_arriving_after_its_frame_was_delivered_is_a_duplicate_not_late(a
     late[100] ^= 0xFF
     frames, asm = _run(None, [*clean[:150], *clean[151:200], (0, bytes(late)), *clean[200:]])
     assert (asm.totals.out_of_order, asm.totals.duplicated, asm.totals.missing) == (1, 0, 1)
+
+
+@pytest.mark.parametrize("batch", [0, 100_000])
+def test_a_late_repeat_still_finds_the_frame_delivered_last_when_buffers_are_reused(
+    a1: Capture, batch: int
+) -> None:
+    # A frame's arrays are reused two deliveries later; the frame delivered last must keep
+    # its packets, or a late repeat of one of them reads as a late packet instead.
+    clean = a1.payloads()
+    cal = load_calibration(a1.cal)
+    ref, _ = _run(cal, clean)
+    # Frame 5 delivered (frame 6 held 32 packets), frame 6 still held, frame 7 open on the
+    # arrays of frame 4: a repeat of frame 5 now is too late to place, and is a duplicate.
+    at = 7 * 160 + 10
+    arrivals = [*clean[:at], clean[5 * 160 + 20], *clean[at:]]
+    got, asm = _run(cal, arrivals, batch=batch)
+    assert asm.totals.duplicated == 1 and asm.totals.out_of_order == 0
+    assert [f.stats.duplicated for f in got] == [int(i == 7) for i in range(len(got))]
+    for g, r in zip(got, ref, strict=True):
+        for name in ("xyz", "distance", "flags", "t_ns", "valid", "missing"):
+            np.testing.assert_array_equal(getattr(g, name), getattr(r, name), name)

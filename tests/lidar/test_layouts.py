@@ -73,3 +73,16 @@ def test_synthetic_frame_decodes_to_its_rows_fovs_and_ranges(
     # Both returns of every fire are present once.
     key = (row * 8 + fov) * 2 + ret
     assert np.unique(key).size == key.size == 51200 * echo
+
+
+def test_layouts_made_apart_are_one_key_and_pickle_without_their_hash() -> None:
+    import pickle
+
+    from drivers.ml30s import layout_of
+
+    a, b = layout_of(0x04, 0xFF, 1), layout_of(0x04, 0xFF, 1)
+    assert a is not b and a == b and hash(a) == hash(b) and {a: 1}[b] == 1
+    assert a != layout_of(0x04, 0, 2) and a != layout_of(0x80, 1, 1) and a != "ML30S"
+    back = pickle.loads(pickle.dumps(a))
+    assert "_hash" in a.__dict__ and "_hash" not in back.__dict__  # a str hashes per process
+    assert back == a and hash(back) == hash(a)
