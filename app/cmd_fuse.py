@@ -173,6 +173,10 @@ def metrics(res: Any, *, n_frames: int) -> dict[str, Any]:
                 "step_snr": round(blob.edge.snr, 2),
                 "weights_s0_s1_s2": np.round(blob.edge.weights, 4).tolist()}},
         "target_notes": list(res.target_notes),
+        "depth_model": res.depth_model,
+        "depth_models": {m: None if t is None else t.as_json()
+                         for m, t in res.targets_by_model.items()},
+        "paper_polar_fit": None if res.polar_depth is None else res.polar_depth.as_json(),
         "timings_s": {k: round(v, 4) for k, v in res.timings_s.items()},
     }
 

@@ -10,6 +10,9 @@
 5. Behind the pane: the target segmented in the image (``fusion.fill``), the floor fitted in
    front of the glass, the target ranged (``fusion.ranging``: contact or bounds), and the
    target's pixels back-projected into image-derived points with a per-point σ.
+   The paper's M_polar reading (``fusion.paperpolar``: depth regressed on DoP, AoP, S0 around
+   the pane) ranges the same target as a second depth model; ``depth_model`` picks which one
+   gives ``target`` and the image-derived points, and ``targets_by_model`` holds both.
 
 The GUI and the CLI call :func:`fuse`; it reads and writes nothing.
 """
@@ -27,12 +30,15 @@ from fusion.cloud import SOURCE_IMAGE, Cloud, accumulate
 from fusion.fill import TargetBlob, find_target, footprint_mask, image_points
 from fusion.glass import Glass, blind_zone, find_glass
 from fusion.glass_image import PaneOutline, refine_outline
+from fusion.paperpolar import PAPER_POLAR, PolarDepth, fit_polar_depth, polar_target
 from fusion.projection import Projection, colour_points, edge_strength, project_points, splat_for
 from fusion.ranging import BOUNDS, Floor, Target, camera_rays, fit_floor, range_target, ray_plane
 
 log = logging.getLogger(__name__)
 
 ANGLES_DEG = (0.0, 45.0, 90.0, 135.0)
+GEOMETRY = "geometry"  # depth from the floor contact or the bounds (fusion.ranging)
+DEPTH_MODELS = (GEOMETRY, PAPER_POLAR)
 Progress = Callable[[str, float], None]
 
 
@@ -62,6 +68,9 @@ class FuseResult:
     timings_s : wall time of each step.
     target_notes : why no target was found (each smoothing tried and its reason), else empty.
     outline : the camera's check of the pane's outline (which sides it saw through, moved).
+    depth_model : which of :data:`DEPTH_MODELS` gave ``target`` and ``image_cloud``.
+    targets_by_model : the target as each depth model ranges it (None where it could not).
+    polar_depth : the paper-polar regression (None where too few points were around the pane).
     """
 
     stokes: np.ndarray
@@ -80,6 +89,9 @@ class FuseResult:
     timings_s: dict[str, float] = field(default_factory=dict)
     target_notes: list[str] = field(default_factory=list)
     outline: PaneOutline | None = None
+    depth_model: str = GEOMETRY
+    targets_by_model: dict[str, Target | None] = field(default_factory=dict)
+    polar_depth: PolarDepth | None = None
 
 
 def polarization_maps(images: dict[float, np.ndarray], *, sigma_px: float = 1.5
@@ -98,9 +110,10 @@ def polarization_maps(images: dict[float, np.ndarray], *, sigma_px: float = 1.5
 
 def fuse(images: dict[float, np.ndarray], dirs_lidar: np.ndarray, range_m: np.ndarray,
          intensity: np.ndarray, camera: Camera, *, progress: Progress | None = None,
-         seed: int = 0) -> FuseResult:
+         seed: int = 0, depth_model: str = GEOMETRY) -> FuseResult:
     """Fuse one session (module docstring). ``images`` keyed by 0, 45, 90, 135 (degrees),
-    DN above black; ``range_m``/``intensity`` (K, S) per frame and slot; ``dirs_lidar`` (S, 3).
+    DN above black; ``range_m``/``intensity`` (K, S) per frame and slot; ``dirs_lidar`` (S, 3);
+    ``depth_model`` one of :data:`DEPTH_MODELS`.
 
     Raises
     ------
@@ -108,6 +121,8 @@ def fuse(images: dict[float, np.ndarray], dirs_lidar: np.ndarray, range_m: np.nd
     FuseError : no pane in the cloud.
     """
     report = progress or (lambda _step, _f: None)
+    if depth_model not in DEPTH_MODELS:
+        raise ValueError(f"depth_model {depth_model!r}: expected one of {', '.join(DEPTH_MODELS)}")
     w, h = camera.size
     for a in ANGLES_DEG:
         if a not in images:
@@ -153,31 +168,50 @@ def fuse(images: dict[float, np.ndarray], dirs_lidar: np.ndarray, range_m: np.nd
     corners_uv, _ = project_points(glass.corners_lidar, camera.K, camera.dist, camera.R,
                                    camera.t)
     why: list[str] = []
-    blob = find_target(S_raw, footprint_mask(corners_uv, camera.size), why=why)
+    footprint = footprint_mask(corners_uv, camera.size)
+    blob = find_target(S_raw, footprint, why=why)
     # The floor in front of the glass: points on the sensors' side of the pane's plane.
     front = cloud.xyz_m @ glass.plane[:3] + glass.plane[3] > 0.05
     floor = fit_floor(cloud.select(front), seed=seed)
-    target = None
+    by_model: dict[str, Target | None] = dict.fromkeys(DEPTH_MODELS)
     if blob is not None and floor is not None:
-        target = range_target(blob, floor, glass.plane, K=camera.K, dist=camera.dist,
-                              R=camera.R, t=camera.t)
-    image_cloud, image_uv = _image_cloud(blob, target, camera, cloud.n_slots)
+        by_model[GEOMETRY] = range_target(blob, floor, glass.plane, K=camera.K,
+                                          dist=camera.dist, R=camera.R, t=camera.t)
+    uv = image_points(blob) if blob is not None else np.zeros((0, 2))
+    origin, rays = camera_rays(uv, K=camera.K, dist=camera.dist, R=camera.R, t=camera.t)
+    polar = fit_polar_depth(cloud.xyz_m, proj.uv_px, proj.visible, proj.dop, proj.aop_deg,
+                            proj.s0, camera_origin=origin, footprint=footprint, exclude=clear)
+    polar_pts = None
+    if polar is not None and blob is not None:
+        got = polar_target(polar, uv, origin, rays, dop=dop, aop_deg=aop, s0=S[0])
+        if got is not None:
+            by_model[PAPER_POLAR], polar_pts = got
+    target = by_model[depth_model]
+    if depth_model == PAPER_POLAR and target is not None and polar_pts is not None:
+        image_cloud = Cloud.from_points(polar_pts.xyz_m, n_slots=cloud.n_slots,
+                                        range_sigma_m=polar_pts.sigma_m, source=SOURCE_IMAGE)
+        image_uv = polar_pts.uv_px
+    else:  # the geometry's front face (nothing where the chosen model has no target)
+        image_cloud, image_uv = _image_cloud(target if depth_model == GEOMETRY else None, uv,
+                                             origin, rays, cloud.n_slots)
     lap("target", 1.0)
     return FuseResult(S, dop, aop, edge, cloud, proj, glass, floor, blob, target, image_cloud,
-                      image_uv, corners_uv, tim, [] if blob is not None else why, outline)
+                      image_uv, corners_uv, tim, [] if blob is not None else why, outline,
+                      depth_model, by_model, polar)
 
 
-def _image_cloud(blob: TargetBlob | None, target: Target | None, camera: Camera,
+def _empty(n_slots: int) -> Cloud:
+    return Cloud.from_points(np.zeros((0, 3)), n_slots=n_slots, source=SOURCE_IMAGE)
+
+
+def _image_cloud(target: Target | None, uv: np.ndarray, origin: np.ndarray, d: np.ndarray,
                  n_slots: int) -> tuple[Cloud, np.ndarray]:
-    """The target's pixels put where its range says: on the front face standing on the contact
-    line (σ = the range's σ), or for bounds on a face halfway through the interval (σ = the
-    interval's half-width / √3, a uniform spread's σ). Returns the cloud and each point's pixel
-    (M, 2)."""
-    empty = Cloud.from_points(np.zeros((0, 3)), n_slots=n_slots, source=SOURCE_IMAGE)
-    if blob is None or target is None:
-        return empty, np.zeros((0, 2))
-    uv = image_points(blob)
-    origin, d = camera_rays(uv, K=camera.K, dist=camera.dist, R=camera.R, t=camera.t)
+    """The target's pixels ``uv`` (M, 2), with camera rays ``d`` (M, 3) from ``origin``, put
+    where its range says: on the front face standing on the contact line (σ = the range's σ),
+    or for bounds on a face halfway through the interval (σ = the interval's half-width / √3,
+    a uniform spread's σ). Returns the cloud and each point's pixel (M, 2)."""
+    if target is None or uv.shape[0] == 0:
+        return _empty(n_slots), np.zeros((0, 2))
     c = target.contact_lidar
     if target.case == BOUNDS:
         near, far = target.range_interval_m

@@ -83,13 +83,16 @@ def camera_rays(uv_px: np.ndarray, *, K: np.ndarray, dist: np.ndarray, R: np.nda
     import cv2
 
     uv = np.asarray(uv_px, float).reshape(-1, 1, 2)
+    origin = -np.asarray(R, float).T @ np.asarray(t, float)
+    if uv.shape[0] == 0:
+        return origin, np.zeros((0, 3))
     und = cv2.undistortPoints(uv, np.asarray(K, float), np.asarray(dist, float).ravel(),
                               criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40,
                                         1e-10)).reshape(-1, 2)
     d_cam = np.column_stack([und, np.ones(len(und))])
     d = d_cam @ np.asarray(R, float)  # Rᵀ·d_cam, row-wise
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    return -np.asarray(R, float).T @ np.asarray(t, float), d
+    return origin, d
 
 
 def ray_plane(origin: np.ndarray, dirs: np.ndarray, plane: np.ndarray) -> np.ndarray:

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from fusion.paperpolar import PAPER_POLAR
 from fusion.pipeline import FuseResult
 from fusion.projection import colour_map_rgb, normalise, polar_rgb
 from fusion.ranging import BOUNDS
@@ -189,9 +190,33 @@ def _target_text(res: FuseResult) -> str:
         return (f"<b>bounds</b>: the target's floor contact is hidden; it stands between "
                 f"{near:.2f} m (the pane) and {far:.2f} m (where its lowest visible sight line "
                 f"meets the floor). No point range is claimed.")
+    if t.case == PAPER_POLAR:
+        return (f"<b>paper-polar</b>: range {t.range_m:.3f} m ± {t.range_sigma_m:.3f} m (1σ), "
+                f"the median of the target's pixels put at the depth the paper's M_polar "
+                f"reading (depth regressed on DoP, AoP and S0 around the pane) gives them.")
     return (f"<b>contact</b>: range {t.range_m:.3f} m ± {t.range_sigma_m:.3f} m (1σ) to the "
             f"nearest point of its ground footprint; width {t.size_m[0]:.2f} m, height "
             f"{t.size_m[1]:.2f} m.")
+
+
+def _models_text(res: FuseResult) -> str:
+    """Each depth model's answer on this session, side by side (the chosen one marked)."""
+    parts = []
+    for m, t in res.targets_by_model.items():
+        mark = " (used)" if m == res.depth_model else ""
+        if t is None:
+            parts.append(f"{m}{mark}: no target")
+        elif t.range_m is None:
+            near, far = t.range_interval_m
+            parts.append(f"{m}{mark}: {t.case}, between {near:.2f} and {far:.2f} m")
+        else:
+            parts.append(f"{m}{mark}: {t.case}, {t.range_m:.3f} m ± {t.range_sigma_m:.3f} m")
+    fit = res.polar_depth
+    if fit is not None:
+        parts.append(f"paper-polar's regression of depth on DoP, AoP, S0: {fit.n_points} LiDAR "
+                     f"points around the pane, R² {fit.r2:.2f}, residual σ {fit.sigma_m:.3f} m, "
+                     f"depths learnt {fit.depth_span_m[0]:.2f}–{fit.depth_span_m[1]:.2f} m")
+    return "Depth models: " + "; ".join(html.escape(p) for p in parts) + "."
 
 
 def render_html(res: FuseResult, *, exposures: dict[float, np.ndarray], title: str,
@@ -240,6 +265,7 @@ td {{ padding: 0.2em 0.8em; border-bottom: 1px solid #eee; }}
 </style></head><body>
 <h1>{html.escape(title)}</h1>
 <p>{_target_text(res)}</p>
+<p>{_models_text(res)}</p>
 <p>Pane: {res.glass.pane_slots.size} LiDAR points, plane RMS {res.glass.rms_m * 100:.2f} cm;
 {int(res.glass.blind_slots.sum())} beams cross it (the blind zone).
 LiDAR points in the camera's view: {int(res.projection.in_image.sum())}, coloured (seen):
