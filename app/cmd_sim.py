@@ -334,12 +334,17 @@ def cmd_truth_calib(args: argparse.Namespace) -> int:
 def cmd_score(args: argparse.Namespace) -> int:
     from app.common import to_json
     from drivers.fileio import atomic_write_text
-    from sim.score import TRUTH_MARK, score, truth_panel_html
+    from sim.score import TRUTH_MARK, score, score_models, truth_panel_html
 
     session = Path(args.session)
     fdir = Path(args.fusion_dir) if args.fusion_dir else session / "fusion"
-    result = score(_read_doc(session / "truth.json"), _read_doc(fdir / "glass.json"),
-                   _read_doc(fdir / "target.json"))
+    truth = _read_doc(session / "truth.json")
+    result = score(truth, _read_doc(fdir / "glass.json"), _read_doc(fdir / "target.json"))
+    if (fdir / "metrics.json").is_file():  # each depth model's answer, side by side
+        doc = _read_doc(fdir / "metrics.json")
+        models = doc.get("depth_models") if isinstance(doc, dict) else None
+        if models is not None:
+            result["depth_models"] = score_models(truth, models)
     atomic_write_text(fdir / "score.json", to_json(result) + "\n")
     report = fdir / "report.html"
     if report.is_file():
@@ -355,5 +360,9 @@ def cmd_score(args: argparse.Namespace) -> int:
         else:
             lines.append(f"{t['name']}: interval holds the truth "
                          f"({t['true_range_m']:.3f} m): {t['interval_contains_truth']}")
+    for m, t in result.get("depth_models", {}).items():
+        if t is not None and "range_error_m" in t:
+            lines.append(f"  depth model {m}: range {t['range_m']:.3f} m, error "
+                         f"{t['range_error_pct']:+.2f} %, σ {t['sigma_pct']:.2f} %")
     emit(args, result, text="\n".join(lines))
     return 0

@@ -11,7 +11,8 @@ session (what ``polarfuse sim truth-calib`` writes).
 * target — matched to the truth's nearest target: the range error against ``footprint_range_m``
   (metres and % of range) and whether it lies within 2σ (contact); whether the interval holds
   the truth and its width against the geometric interval (bounds); the lateral error of the
-  centre (across the horizontal line of sight, metres).
+  centre (across the horizontal line of sight, metres). A target of any case with a range and
+  a σ (contact, paper-polar) gets the range error.
 """
 
 from __future__ import annotations
@@ -68,7 +69,7 @@ def _target_score(truth_targets: list[dict[str, Any]], found: dict[str, Any]) ->
         out["interval_width_m"] = round(far - near, 4)
         out["geometric_width_m"] = round(geo[1] - geo[0], 4)
         out["width_ratio"] = round((far - near) / max(geo[1] - geo[0], 1e-9), 4)
-    if found["case"] == "contact" and found.get("range_m") is not None:
+    if found.get("range_m") is not None and found.get("range_sigma_m") is not None:
         err = float(found["range_m"]) - true_r
         sig = float(found["range_sigma_m"])
         out.update({"range_m": found["range_m"], "range_error_m": round(err, 4),
@@ -94,6 +95,16 @@ def score(truth: dict[str, Any], glass_doc: dict[str, Any], target_doc: dict[str
     }
 
 
+def score_models(truth: dict[str, Any], depth_models: dict[str, Any]) -> dict[str, Any]:
+    """Each depth model's target (``metrics.json``'s ``depth_models``: model → target record
+    or null) scored as :func:`score` scores ``target.json``'s: model → its score or None."""
+    truth_targets = [t for t in truth.get("targets", []) if "footprint_range_m" in t]
+    if not isinstance(depth_models, dict):
+        raise ValueError("metrics.json: depth_models must be {model: target | null}")
+    return {m: _target_score(truth_targets, t) if t and truth_targets else None
+            for m, t in depth_models.items()}
+
+
 TRUTH_MARK = "<!--truth-panel-->"
 
 
@@ -115,6 +126,16 @@ def truth_panel_html(result: dict[str, Any]) -> str:
         if "width_ratio" in t and t["case"] == "bounds":
             rows.append(("interval width / geometric", f"{t['width_ratio']:.2f}"))
         rows.append(("lateral error of the centre", f"{100 * t['lateral_error_m']:.1f} cm"))
+    for m, t in (result.get("depth_models") or {}).items():
+        if t is None:
+            rows.append((f"depth model {m}", "no target"))
+        elif "range_error_m" in t:
+            rows.append((f"depth model {m}", f"range error {100 * t['range_error_m']:+.1f} cm "
+                         f"({t['range_error_pct']:+.2f} %), σ {t['sigma_pct']:.2f} %, within "
+                         f"2σ: {t['within_2_sigma']}"))
+        else:
+            rows.append((f"depth model {m}", f"{t['case']}: interval holds the truth: "
+                         f"{t['interval_contains_truth']}"))
     body = "".join(f"<tr><td>{html.escape(a)}</td><td>{html.escape(b)}</td></tr>"
                    for a, b in rows)
     return f"<h2>Against the simulator's truth</h2><table>{body}</table>"
