@@ -23,6 +23,8 @@ from app.common import EXIT_OK, EXIT_USAGE, emit, to_json
 
 log = logging.getLogger(__name__)
 
+# fusion.pipeline.DEPTH_MODELS, spelt here so the command line starts without numpy.
+DEPTH_MODELS = ("geometry", "paper-polar")
 OUTPUTS = ("fused.ply", "glass.json", "target.json", "metrics.json", "report.html")
 
 
@@ -35,6 +37,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                    help="CALIB.json {K, dist, R, t, size} (default: SESSION/calibration.json)")
     p.add_argument("--out", default=None, help="output folder (default: SESSION/fusion/)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    p.add_argument("--depth-model", choices=DEPTH_MODELS, default=DEPTH_MODELS[0],
+                   help="what fixes the target's depth: geometry (the floor contact, or bounds "
+                        "where it is hidden; default) or paper-polar (the paper's M_polar read as "
+                        "depth regressed on DoP, AoP, S0); metrics.json holds both")
     p.set_defaults(func=cmd_fuse)
 
 
@@ -64,7 +70,8 @@ def cmd_fuse(args: argparse.Namespace) -> int:
     calib = Path(args.calib) if args.calib else session / "calibration.json"
     bar = _Bar()
     try:
-        files, summary = fuse_session(session, calib, progress=bar)
+        files, summary = fuse_session(session, calib, progress=bar,
+                                      depth_model=args.depth_model)
         bar.done()
         write_outputs(out, files, overwrite=args.overwrite)
     except (InputError, OutputError, ValueError) as exc:
@@ -76,9 +83,9 @@ def cmd_fuse(args: argparse.Namespace) -> int:
     if t is None:
         notes = summary.get("target_notes") or []
         text = f"{out}: pane found, no target behind it" + (f" ({notes[-1]})" if notes else "")
-    elif t["case"] == "contact":
-        text = (f"{out}: target at {t['range_m']:.3f} ± {t['range_sigma_m']:.3f} m (contact); "
-                f"report {out / 'report.html'}")
+    elif t["range_m"] is not None:
+        text = (f"{out}: target at {t['range_m']:.3f} ± {t['range_sigma_m']:.3f} m "
+                f"({t['case']}); report {out / 'report.html'}")
     else:
         near, far = t["range_interval_m"]
         text = f"{out}: target between {near:.2f} and {far:.2f} m (bounds); report " \
@@ -87,9 +94,10 @@ def cmd_fuse(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def fuse_session(session: Path, calib_path: Path, *, progress: Any = None
-                 ) -> tuple[dict[str, bytes], dict[str, Any]]:
-    """Fuse ``session`` with ``calib_path``; returns the output files' bytes and a summary."""
+def fuse_session(session: Path, calib_path: Path, *, progress: Any = None,
+                 depth_model: str = DEPTH_MODELS[0]) -> tuple[dict[str, bytes], dict[str, Any]]:
+    """Fuse ``session`` with ``calib_path`` (``depth_model`` as :func:`fusion.pipeline.fuse`'s);
+    returns the output files' bytes and a summary."""
     from app.fuse_inputs import InputError, read_calib, read_session
     from fusion.pipeline import Camera, FuseError, fuse
     from fusion.report import render_html
@@ -105,7 +113,8 @@ def fuse_session(session: Path, calib_path: Path, *, progress: Any = None
     cam = Camera(cal.K, cal.dist, cal.R, cal.t, cal.size)
     images = {float(a): im for a, im in inp.images.items()}
     try:
-        res = fuse(images, inp.dirs_lidar, inp.range_m, inp.intensity, cam, progress=progress)
+        res = fuse(images, inp.dirs_lidar, inp.range_m, inp.intensity, cam, progress=progress,
+                   depth_model=depth_model)
     except FuseError as exc:
         raise InputError(f"{session}: {exc}") from exc
     t0 = time.perf_counter()
@@ -122,6 +131,7 @@ def fuse_session(session: Path, calib_path: Path, *, progress: Any = None
         "report.html": page.encode("utf-8"),
     }
     return files, {"session": str(session), "target": target, "glass": glass,
+                   "depth_model": depth_model,
                    "target_notes": list(res.target_notes),
         "pane_outline": None if res.outline is None else res.outline.as_json(),
                    "timings_s": {k: round(v, 4) for k, v in res.timings_s.items()}}
