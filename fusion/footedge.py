@@ -91,9 +91,11 @@ def _bands(prof: np.ndarray, v: float, *, gap_px: int, band_px: int
 
 
 def step_fit(prof: np.ndarray, v: float, *, reach_px: int, blur_px: float,
-             margin_px: int = 6, step_px: float = 0.25) -> tuple[float, float, float] | None:
+             margin_px: int = 6, step_px: float = 0.25, sign: int = 0
+             ) -> tuple[float, float, float] | None:
     """(row, its σ, the step's size over its σ) of the step in ``prof`` (H,) within
-    ``reach_px`` of ``v``.
+    ``reach_px`` of ``v``; with ``sign`` +1 (−1) only a step down (up) from the rows above
+    to the rows below counts, 0 either.
 
     Least squares of a + b·(r − v) + c·L(e − r) over the window, L the step blurred by
     ``blur_px`` (a logistic close to the normal CDF: a hard step's residual has kinks at the
@@ -125,19 +127,25 @@ def step_fit(prof: np.ndarray, v: float, *, reach_px: int, blur_px: float,
         XtX[:, 1, 0], XtX[:, 2, 0], XtX[:, 2, 1] = XtX[:, 0, 1], XtX[:, 0, 2], XtX[:, 1, 2]
         Xty = np.column_stack([np.full(cand.size, sy), np.full(cand.size, sxy), L @ y])
         coef = np.linalg.solve(XtX, Xty[:, :, None])[:, :, 0]
-        return yy - np.einsum("ci,ci->c", coef, Xty), coef
+        sse = yy - np.einsum("ci,ci->c", coef, Xty)
+        if sign:  # a step of the wrong sense is no candidate (its fit is a noise dip)
+            sse = np.where(sign * coef[:, 2] > 0, sse, np.inf)
+        return sse, coef
 
     # Whole pixels first, then ``step_px`` within a pixel of the best.
     coarse = np.arange(lo + margin_px, hi - margin_px, 1.0)
     if coarse.size == 0:
         return None
-    best = float(coarse[int(np.argmin(sse_at(coarse)[0]))])
+    sse_c = sse_at(coarse)[0]
+    if not np.isfinite(sse_c).any():
+        return None
+    best = float(coarse[int(np.argmin(sse_c))])
     cand = np.arange(max(best - 1.0, lo + margin_px), min(best + 1.0, hi - margin_px) + 1e-9,
                      step_px)
     sse, coef = sse_at(cand)
     k = int(np.argmin(sse))
     e = float(cand[k])
-    if 0 < k < cand.size - 1:
+    if 0 < k < cand.size - 1 and np.isfinite(sse[k - 1]) and np.isfinite(sse[k + 1]):
         den = sse[k - 1] - 2 * sse[k] + sse[k + 1]
         if den > 0:
             e += 0.5 * step_px * float(sse[k - 1] - sse[k + 1]) / den
@@ -260,7 +268,8 @@ def _edge_line(g_prof: np.ndarray, groups: list[np.ndarray], u0: int, v: float, 
     nothing = (uc, None, np.zeros((2, 2)))
 
     def fit(p: np.ndarray) -> tuple[float, float, float] | None:
-        return step_fit(p, v, reach_px=reach_px, blur_px=blur_px)
+        # The weights make the target above brighter than the floor below: a step down.
+        return step_fit(p, v, reach_px=reach_px, blur_px=blur_px, sign=1)
 
     whole = _jackknife(g_prof, fit)
     if whole is None:

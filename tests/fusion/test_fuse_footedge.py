@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from fusion.fill import find_target, footprint_mask, segment_target
-from fusion.footedge import foot_edge
+from fusion.footedge import foot_edge, step_fit
 from tests.fusion.fuse_sessions import fuse_session
 
 __all__ = ["fuse_session"]
@@ -58,6 +58,24 @@ def test_foot_edge_is_unbiased_and_its_sigma_covers_the_truth():
     assert np.mean(np.abs(errs_a) <= 2 * sig_a) >= 0.9
     # The σ is no blanket: it is within a factor 2.5 of the errors' own spread.
     assert np.median(sig_a) < 2.5 * np.std(errs_a)
+
+
+def test_step_fit_keeps_to_the_step_of_the_sense_asked():
+    # A step down at row 50 (the rows above brighter, as the foot's weighted profile is) in a
+    # window that also holds a larger step up at row 30 (at 10⁻³ lx a half-width's profile
+    # has such dips): with the sense free the larger wins; asked for a step down, the fit
+    # finds row 50 (within a pixel: the other step's tail leans on the linear trend).
+    r = np.arange(100, dtype=float)
+    blur = 2.5
+
+    def above(e: float) -> np.ndarray:
+        return 1.0 / (1 + np.exp(-1.702 * (e - r) / blur))
+
+    prof = above(50) - 2.0 * above(30) + 0.01 * np.random.default_rng(0).standard_normal(100)
+    free, down, up = (step_fit(prof, 46.0, reach_px=24, blur_px=blur, sign=s) for s in (0, 1, -1))
+    assert free is not None and down is not None and up is not None
+    assert abs(free[0] - 30.0) < 0.5 and abs(up[0] - 30.0) < 0.5
+    assert abs(down[0] - 50.0) < 1.5
 
 
 def test_polarized_floor_sharpens_the_foot():
