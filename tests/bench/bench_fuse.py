@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -122,34 +123,107 @@ def _report_case() -> Measurement:
 
 
 @functools.cache
-def _scored(scene: str, seed: int, lux: float, fpa: int) -> dict[str, Any]:
-    """The score (``sim.score``) of the target fused from one session; {} when none."""
+def _scored_models(scene: str, seed: int, lux: float, fpa: int) -> dict[str, dict[str, Any]]:
+    """The score (``sim.score``) of the target as each depth model ranges it in one fusion of
+    one session, by model; {} for a model that reported none."""
     from sim.score import score
 
     inp, cam, truth = _inputs(scene, seed, lux, fpa, None)
     res = _fuse(inp, cam)
-    t = res.target
-    s = score(truth, {"glass": res.glass.as_json()},
-              {"targets": [t.as_json()] if t is not None else []})
-    return dict(s["targets"][0]) if s["targets"] else {}
+    out = {}
+    for model, t in res.targets_by_model.items():
+        s = score(truth, {"glass": res.glass.as_json()},
+                  {"targets": [t.as_json()] if t is not None else []})
+        out[model] = dict(s["targets"][0]) if s["targets"] else {}
+    return out
 
 
-def _sweep(lux: float, fpa: int, what: str, seeds: range = range(10)) -> Measurement:
-    """Over seeds: ``within2sigma`` — seeds with |error| ≤ 2σ; ``max_err`` — worst |error| %;
-    ``max_sigma`` — largest σ %; ``max_lateral`` — worst lateral centre error, cm."""
-    rows = [_scored("glass-door", seed, lux, fpa) for seed in seeds]
-    ok = [r for r in rows if "range_error_pct" in r]
-    label = f"glass-door seeds 0-9, {lux:g} lx, {fpa} frames/angle"
-    if what == "within2sigma":
-        return Measurement(sum(r["within_2_sigma"] for r in ok), "of 10", label)
-    if what == "max_err":
-        return Measurement(max((abs(r["range_error_pct"]) for r in ok), default=float("nan")),
-                           "% of range", label)
-    if what == "max_sigma":
-        return Measurement(max((r["sigma_pct"] for r in ok), default=float("nan")),
-                           "% of range", label)
-    return Measurement(max((100 * r["lateral_error_m"] for r in ok), default=float("nan")),
-                       "cm", label)
+def _scored(scene: str, seed: int, lux: float, fpa: int) -> dict[str, Any]:
+    """The score of the target the default (geometry) depth model ranges; {} when none."""
+    from fusion.pipeline import GEOMETRY
+
+    return _scored_models(scene, seed, lux, fpa)[GEOMETRY]
+
+
+# The issue's done-when for the seed sweeps.
+GOAL_WITHIN = 9  # of 10 seeds with |error| ≤ 2σ
+GOAL_SIGMA_PCT = 2.0
+GOAL_ERROR_PCT = 2.0
+GOAL_LATERAL_CM = 5.0
+
+
+def sweep_rows(lux: float, fpa: int, seeds: range = range(10)) -> list[dict[str, Any]]:
+    """One row per seed on glass-door: range error and σ (% of the true range), |error|/σ and
+    the lateral centre error (cm); ``error_pct`` None where no target was reported. ``pp_*``:
+    the paper-polar depth model's error and σ on the same fusion, beside them."""
+    from fusion.paperpolar import PAPER_POLAR
+
+    rows = []
+    for seed in seeds:
+        r = _scored("glass-door", seed, lux, fpa)
+        pp = _scored_models("glass-door", seed, lux, fpa)[PAPER_POLAR]
+        err, sig = r.get("range_error_pct"), r.get("sigma_pct")
+        rows.append({"seed": seed, "error_pct": err, "sigma_pct": sig,
+                     "pp_error_pct": pp.get("range_error_pct"), "pp_sigma_pct": pp.get("sigma_pct"),
+                     "z": None if err is None or not sig else abs(err) / sig,
+                     "lateral_cm": None if "lateral_error_m" not in r
+                     else 100 * r["lateral_error_m"], "within": bool(r.get("within_2_sigma"))})
+    return rows
+
+
+def sweep_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The done-when over a sweep's rows: seeds within 2σ, worst |error|, σ and lateral error,
+    and whether each goal holds (a seed with no target fails every goal it has no number for)."""
+    ok = [r for r in rows if r["error_pct"] is not None]
+    n = len(rows)
+    worst = {"max_err_pct": max((abs(r["error_pct"]) for r in ok), default=float("nan")),
+             "max_sigma_pct": max((r["sigma_pct"] for r in ok), default=float("nan")),
+             "max_lateral_cm": max((r["lateral_cm"] for r in ok), default=float("nan"))}
+    full = len(ok) == n
+    return {"within": sum(r["within"] for r in rows), "of": n, "ranged": len(ok), **worst,
+            "pass": {"within": sum(r["within"] for r in rows) >= GOAL_WITHIN * n / 10,
+                     "sigma": full and worst["max_sigma_pct"] <= GOAL_SIGMA_PCT,
+                     "error": full and worst["max_err_pct"] <= GOAL_ERROR_PCT,
+                     "lateral": full and worst["max_lateral_cm"] <= GOAL_LATERAL_CM}}
+
+
+def _fmt(x: float | None, spec: str) -> str:
+    """``x`` in ``spec``; a dash as wide where there is no number."""
+    width = int("".join(c for c in spec.split(".")[0] if c.isdigit()) or 0)
+    return "—".rjust(width) if x is None else format(x, spec)
+
+
+def print_sweep(lux: float, fpa: int, rows: list[dict[str, Any]], summ: dict[str, Any]) -> None:
+    """The per-seed table and the summary against the goals, on stderr (beside the bench's
+    progress lines; the table row carries the summary)."""
+    out = [f"glass-door, {lux:g} lx, {fpa} frames per angle:",
+           "  seed  error %   σ %   |err|/σ  lateral cm   paper-polar: error %   σ %"]
+    out += [f"  {r['seed']:>4}  {_fmt(r['error_pct'], '+7.3f')}  {_fmt(r['sigma_pct'], '5.3f')}"
+            f"  {_fmt(r['z'], '7.2f')}  {_fmt(r['lateral_cm'], '10.2f')}"
+            f"  {_fmt(r['pp_error_pct'], '+20.2f')}  {_fmt(r['pp_sigma_pct'], '5.2f')}"
+            for r in rows]
+    p = summ["pass"]
+    out.append(f"  |error| ≤ 2σ in {summ['within']} of {summ['of']} (goal ≥ {GOAL_WITHIN}: "
+               f"{'ok' if p['within'] else 'FAIL'}); ranged {summ['ranged']} of {summ['of']}; "
+               f"max σ {summ['max_sigma_pct']:.3f} % of range (≤ {GOAL_SIGMA_PCT:g}: "
+               f"{'ok' if p['sigma'] else 'FAIL'}); max |error| {summ['max_err_pct']:.3f} % "
+               f"(≤ {GOAL_ERROR_PCT:g}: {'ok' if p['error'] else 'FAIL'}); max lateral error "
+               f"{summ['max_lateral_cm']:.2f} cm (≤ {GOAL_LATERAL_CM:g}: "
+               f"{'ok' if p['lateral'] else 'FAIL'})")
+    print("\n".join(out), file=sys.stderr, flush=True)
+
+
+def _sweep(lux: float, fpa: int) -> Measurement:
+    rows = sweep_rows(lux, fpa)
+    summ = sweep_summary(rows)
+    print_sweep(lux, fpa, rows, summ)
+    verdict = "all goals met" if all(summ["pass"].values()) else "FAILS " + ", ".join(
+        k for k, v in summ["pass"].items() if not v)
+    return Measurement(summ["within"], f"of {summ['of']} within 2σ",
+                       f"glass-door seeds 0-9, {lux:g} lx, {fpa} f/angle: max σ "
+                       f"{summ['max_sigma_pct']:.2f} %, max |err| {summ['max_err_pct']:.2f} %, "
+                       f"max lateral {summ['max_lateral_cm']:.1f} cm, ranged {summ['ranged']}; "
+                       f"{verdict}")
 
 
 # -- range against light: a figure ------------------------------------------------------------
@@ -241,9 +315,8 @@ def cases() -> list[Case]:
     out = [Case("fuse one session", _fuse_case), Case("fuse: Open3D ICP, same cloud", _icp_case),
            Case("fuse / ICP time", _ratio_case), Case("fuse report.html", _report_case)]
     for lux, fpa in ((1e-2, 25), (1e-3, 100), (1e-3, 25)):
-        for what in ("within2sigma", "max_err", "max_sigma", "max_lateral"):
-            out.append(Case(f"fuse sweep {what} {lux:g} lx {fpa} f/angle",
-                            functools.partial(_sweep, lux, fpa, what)))
+        out.append(Case(f"fuse sweep {lux:g} lx {fpa} f/angle", functools.partial(_sweep, lux,
+                                                                                  fpa)))
     out.append(Case("fuse sweep range vs light plot", _plot_case))
     return out
 
