@@ -21,7 +21,8 @@ The command line takes the same requests as JSON lines on stdin (``Bench.control
 ``{"cmd": "stop", "device": "camera"}``, ``{"cmd": "start", "device": "camera"}``,
 ``{"cmd": "reset", "device": "polarizer"}``, ``{"cmd": "status"}``, and answers each with one
 JSON line on stdout: ``{"ok": true, ..., "devices": {"camera": "stopped", ...}}`` or
-``{"ok": false, "error": "..."}``.
+``{"ok": false, "error": "..."}``; the status answer carries ``stats`` (``Bench.stats``: frames
+planned, rendered, skipped behind, dropped for slow clients, LiDAR packets sent).
 
 The camera renders in a process of its own (its numpy work would otherwise share one interpreter
 lock with the pty server and the LiDAR's pacing); that process dies with its parent, ``kill -9``
@@ -323,6 +324,8 @@ class Bench:
             return {"ok": False, "error": str(exc), "devices": self.device_states()}
         answer: dict[str, Any] = {"ok": True, "cmd": cmd, "devices": self.device_states(),
                                   "endpoints": self.endpoints()}
+        if cmd == "status":  # the sender's own frame accounting, beside what a receiver counts
+            answer["stats"] = self.stats()
         if device is not None:
             answer["device"] = device
         return answer

@@ -198,7 +198,12 @@ def test_control_lines_on_stdin_stop_and_start_a_device_and_kill_9_leaves_no_chi
         bad = ask('{"cmd": "stop", "device": "toaster"}')
         assert not bad["ok"] and "toaster" in bad["error"]
         assert not ask("stop lidar")["ok"]  # not JSON: answered, not fatal
-        assert ask('{"cmd": "status"}')["devices"]["lidar"] == "running"
+        status = ask('{"cmd": "status"}')
+        assert status["devices"]["lidar"] == "running"
+        # The sender's own accounting: every planned frame was rendered or skipped behind.
+        st = status["stats"]
+        assert st["camera_frames"] > 0
+        assert st["frames_rendered"] + st["frames_skipped_behind"] <= st["camera_frames"]
 
         # kill -9 of the bench: its camera process goes too, and held none of its pipes.
         kids = _children(proc.pid)
