@@ -19,6 +19,7 @@ from app.gui.capture_page import CapturePage
 from app.gui.controllers import DeviceSet
 from app.gui.devices_page import DevicesPage
 from app.gui.fusion_page import FusionPage
+from app.gui.heap import freeze_startup
 from app.gui.jobs import Job
 from app.gui.sessions_page import SessionsPage
 from app.gui.simbench import BenchEnded, BenchKeeper, Endpoints, SimBench
@@ -33,6 +34,12 @@ REPLAY_POLARIZER = ("replay: the polarizer answers only the recorded capture's c
                     "Capture on the Capture page replays them (not opened live)")
 
 WARM = "compile the numba kernels"
+
+
+def _warm() -> None:
+    """Compile the kernels, then freeze what the compile left alive (``app.gui.heap``)."""
+    warm_kernels()
+    freeze_startup(collect=False)
 
 
 @dataclass
@@ -84,7 +91,7 @@ def build(endpoints: Endpoints, *, cal: str | None = None, sessions_dir: Path | 
     CALIB.json and the Calibration page's K.json. A QApplication must exist."""
     bridge = EventBridge()
     handler = attach_log_handler(bridge)
-    Job(WARM, warm_kernels, emit=bridge.post).start()  # the first capture must not compile
+    Job(WARM, _warm, emit=bridge.post).start()  # the first capture must not compile
     devices = DeviceSet(endpoints, emit=bridge.post, cal=cal)
     window = MainWindow(bridge)
     window.add_page(DevicesPage(devices, bridge), "Devices")
@@ -99,6 +106,7 @@ def build(endpoints: Endpoints, *, cal: str | None = None, sessions_dir: Path | 
     bridge.other.connect(gui.bench_ended)
     if session is not None:
         window.set_session(session)
+    freeze_startup(collect=True)  # before any device streams: the loop's work starts here
     if connect:
         devices.connect_all()
     return gui

@@ -231,3 +231,27 @@ def test_a_stream_connected_with_nothing_yet_is_amber_not_green():
     late = health.lidar_state(url="u", packets_per_s=0, lost_recent=0, counters=c,
                               since_last_s=2.0)
     assert late.health is health.Health.RED  # and red once it has waited too long
+
+
+def test_start_up_objects_are_frozen_out_of_the_collector(qtbot):
+    """After start-up (the window built, the kernels warmed) a full collection walks only what
+    was made since, not the app's start-up objects: one walk of those held every thread
+    90-100 ms (``app.gui.heap``)."""
+    import gc
+
+    from app.gui.app import WARM, build
+    from app.gui.jobs import JobDone
+
+    g = build(Endpoints(), connect=False)
+    qtbot.addWidget(g.window)
+    done: list[JobDone] = []
+    g.bridge.other.connect(lambda ev: done.append(ev) if isinstance(ev, JobDone) else None)
+    try:
+        qtbot.waitUntil(lambda: any(ev.name == WARM for ev in done), timeout=120_000)
+        assert all(ev.ok for ev in done), done
+        frozen = gc.get_freeze_count()
+        assert frozen > 50_000  # the app's start-up objects, numba's dispatchers among them
+        assert len(gc.get_objects()) < 0.05 * frozen
+    finally:
+        g.close()
+        gc.unfreeze()
