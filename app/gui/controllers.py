@@ -239,6 +239,11 @@ class StreamController(DeviceController):
         if src is not None:
             src.close()
 
+    def counters(self) -> dict[str, Any]:
+        """The open source's own counters (``{}`` while none is open)."""
+        src = self._src
+        return {} if src is None else dict(src.counters())
+
     def _take(self, item: Any) -> None:
         raise NotImplementedError
 
@@ -366,10 +371,6 @@ class LidarController(StreamController):
         kept = values[keep]
         return LidarScan(frame, self.cal, chan, np.ascontiguousarray(frame.xyz[keep], np.float32),
                          kept, colour_levels(kept), pano, pano_levels)
-
-    def counters(self) -> dict[str, Any]:
-        src = self._src
-        return {} if src is None else dict(src.counters())
 
     def _report(self, now: float) -> None:
         if now - self._last_state < STATE_PERIOD_S:

@@ -16,6 +16,7 @@ import os
 import subprocess
 import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 from tests.bench.run import Case, Measurement
@@ -68,6 +69,20 @@ def _floor() -> dict[str, float]:
     return _probe("floor", str(FLOOR_S))
 
 
+def _loop_cases(what: str, probe: Callable[[], dict[str, float]]) -> list[Case]:
+    """The event-loop figures of one probe: the longest stall (a 10 ms timer's lateness) and
+    its p99; of the longest, the GUI thread's own CPU and its wait for a core; the most CPU
+    the GUI thread spent between two ticks; the longest garbage-collector pause."""
+    rows = [("longest event-loop stall", "loop_latency_max_ms"),
+            ("event-loop stall p99", "loop_latency_p99_ms"),
+            ("longest stall: GUI thread's own CPU", "loop_stall_run_ms"),
+            ("longest stall: GUI thread waiting for a core", "loop_stall_wait_ms"),
+            ("most GUI-thread CPU between two ticks", "loop_run_max_ms"),
+            ("longest garbage-collector pause", "gc_pause_max_ms")]
+    return [Case(f"{what}, {name}",
+                 lambda key=key: Measurement(probe()[key], "ms", _on())) for name, key in rows]
+
+
 def cases() -> list[Case]:
     if xvfb_path() is None:
         return []
@@ -88,22 +103,18 @@ def cases() -> list[Case]:
              lambda: Measurement(_orbit()["set_cloud_ms"], "ms", _on())),
         Case("gui 3D view set_cloud to turn, turning, still: longest event-loop stall",
              lambda: Measurement(_orbit()["max_loop_latency_ms"], "ms", _on())),
-        Case(f"gui live bench {LIVE_S:g} s + 3D turning, longest event-loop stall",
-             lambda: Measurement(_live()["loop_latency_max_ms"], "ms", _on())),
-        Case(f"gui live bench {LIVE_S:g} s + 3D turning, event-loop stall p99",
-             lambda: Measurement(_live()["loop_latency_p99_ms"], "ms", _on())),
+        *_loop_cases(f"gui live bench {LIVE_S:g} s + 3D turning", _live),
         Case(f"gui live bench {LIVE_S:g} s, camera frames dropped by the capture",
-             lambda: Measurement(_live()["camera_dropped"], "frames", _on())),
+             lambda: Measurement(_live()["camera_reader_dropped"]
+                                 + _live()["camera_sender_dropped_slow_client"], "frames", _on())),
+        Case(f"gui live bench {LIVE_S:g} s, camera frames the sim skipped (never sent)",
+             lambda: Measurement(_live()["camera_sender_skipped"], "frames", _on())),
+        Case(f"gui live bench {LIVE_S:g} s, camera sequence gaps seen by the app",
+             lambda: Measurement(_live()["camera_seq_gaps"], "frames", _on())),
         Case(f"gui live bench {LIVE_S:g} s, camera frames captured",
              lambda: Measurement(_live()["camera_frames"], "frames", _on())),
         Case(f"gui live bench {LIVE_S:g} s + 3D turning, LiDAR packets lost",
              lambda: Measurement(_live()["lidar_lost"], "packets", _on())),
-        Case(f"gui capture {CAPTURE_FRAMES}/angle + 3D turning, longest event-loop stall",
-             lambda: Measurement(_capture()["loop_latency_max_ms"], "ms", _on())),
-        Case(f"gui capture {CAPTURE_FRAMES}/angle + 3D turning, event-loop stall p99",
-             lambda: Measurement(_capture()["loop_latency_p99_ms"], "ms", _on())),
-        Case(f"gui idle one-label app {FLOOR_S:g} s, longest event-loop stall (the machine's)",
-             lambda: Measurement(_floor()["loop_latency_max_ms"], "ms", _on())),
-        Case(f"gui idle one-label app {FLOOR_S:g} s, event-loop stall p99 (the machine's)",
-             lambda: Measurement(_floor()["loop_latency_p99_ms"], "ms", _on())),
+        *_loop_cases(f"gui capture {CAPTURE_FRAMES}/angle + 3D turning", _capture),
+        *_loop_cases(f"gui idle one-label app {FLOOR_S:g} s (the machine's)", _floor),
     ]

@@ -14,6 +14,7 @@ GUI thread's event-loop latency from Start until S0/DoP/AoP are shown.
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import sys
@@ -99,24 +100,63 @@ def screens(out: Path, sessions_dir: Path | None = None) -> dict[str, object]:
     return result
 
 
+def _thread_times_s() -> tuple[float, float]:
+    """The calling thread's (CPU time run, time runnable but waiting for a core) so far, s:
+    Linux's schedstat; elsewhere its CPU time and 0."""
+    try:
+        with open("/proc/thread-self/schedstat") as f:
+            run_ns, wait_ns, _ = f.read().split()
+        return int(run_ns) / 1e9, int(wait_ns) / 1e9
+    except OSError:
+        return time.thread_time(), 0.0
+
+
 class LoopLatency:
-    """A 10 ms timer on the GUI thread: how late each tick fires is how long the loop was held."""
+    """A 10 ms precise timer on the GUI thread: how late each tick fires is how long the loop
+    was held (the figure, a timer's lateness and nothing else).
+
+    Beside it, to tell whose a stall was: between two ticks, the GUI thread's own CPU time and
+    its time runnable but waiting for a core another process or thread held (schedstat); and
+    every pause of the cyclic garbage collector (a collection on any thread holds them all).
+    """
 
     TICK_S = 0.01
 
     def __init__(self) -> None:
         self.lateness: list[float] = []
-        self._last = time.perf_counter()
+        self.run_s: list[float] = []
+        self.wait_s: list[float] = []
+        self.gc_pauses: list[tuple[int, float]] = []  # (generation, seconds)
+        self._gc_t0 = 0.0
+        gc.callbacks.append(self._gc)
         self.timer = QtCore.QTimer()
+        # PySide makes its Qt enums on first use (tens of ms for Qt's namespace): the clock
+        # starts after that, with the timer, or the first tick would time the probe itself.
         self.timer.setTimerType(QtCore.Qt.TimerType.PreciseTimer)
         self.timer.setInterval(round(self.TICK_S * 1000))
         self.timer.timeout.connect(self._tick)
+        self._last = time.perf_counter()
+        self._times = _thread_times_s()
         self.timer.start()
+
+    def _gc(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._gc_t0 = time.perf_counter()
+        else:
+            self.gc_pauses.append((info["generation"], time.perf_counter() - self._gc_t0))
 
     def _tick(self) -> None:
         now = time.perf_counter()
+        times = _thread_times_s()
         self.lateness.append(now - self._last - self.TICK_S)
-        self._last = now
+        self.run_s.append(times[0] - self._times[0])
+        self.wait_s.append(times[1] - self._times[1])
+        self._last, self._times = now, times
+
+    def stop(self) -> None:
+        self.timer.stop()
+        if self._gc in gc.callbacks:
+            gc.callbacks.remove(self._gc)
 
     def worst_ms(self) -> float:
         return 1000 * max(self.lateness, default=0.0)
@@ -124,8 +164,47 @@ class LoopLatency:
     def p99_ms(self) -> float:
         return 1000 * float(np.percentile(self.lateness, 99)) if self.lateness else 0.0
 
+    def summary(self) -> dict[str, float]:
+        """The figures: the longest stall and the p99 (ms); of the longest, the GUI thread's
+        own CPU and its wait for a core; the most GUI-thread CPU between two ticks (the app's
+        longest hold of its own loop); the longest collector pause and the full collections."""
+        worst = int(np.argmax(self.lateness)) if self.lateness else None
+        return {"loop_latency_max_ms": self.worst_ms(), "loop_latency_p99_ms": self.p99_ms(),
+                "loop_stall_run_ms": 1000 * self.run_s[worst] if worst is not None else 0.0,
+                "loop_stall_wait_ms": 1000 * self.wait_s[worst] if worst is not None else 0.0,
+                "loop_stall_tick": worst if worst is not None else -1,
+                "loop_run_max_ms": 1000 * max(self.run_s, default=0.0),
+                "gc_pause_max_ms": 1000 * max((p for _, p in self.gc_pauses), default=0.0),
+                "gc_full_collections": sum(1 for g, _ in self.gc_pauses if g == 2)}
+
+
+def _run_loop(app: QtWidgets.QApplication, seconds: float,
+              until: Callable[[], bool] | None = None) -> None:
+    """The event loop itself (``exec``, as ``polarfuse gui`` runs it, not a polling loop) for
+    ``seconds`` or until ``until()``, looked at every 50 ms."""
+    loop = QtCore.QEventLoop()
+    t0 = time.monotonic()
+    check = QtCore.QTimer()
+    check.setInterval(50)
+    check.timeout.connect(lambda: loop.quit() if time.monotonic() - t0 >= seconds or
+                          (until is not None and until()) else None)
+    check.start()
+    loop.exec()
+    check.stop()
+
+
+def _sender_stats(bench: object) -> dict[str, int]:
+    """The sim bench's own frame accounting (``sim serve``'s status answer)."""
+    child = getattr(bench, "child", None)
+    assert child is not None
+    stats: dict[str, int] = child.ask({"cmd": "status"}, "stats")
+    return stats
+
 
 def live(seconds: float) -> dict[str, object]:
+    """Camera frames are counted at both ends: the sender's (frames planned, skipped behind by
+    its renderer, dropped for a client that did not read: ``sim serve``'s own counters) and the
+    receiver's (sequence gaps, the reader queue's drops)."""
     from app.gui.app import build
     from app.gui.simbench import SimBench
     from sim.bench import default_cal_path
@@ -138,21 +217,27 @@ def live(seconds: float) -> dict[str, object]:
         _wait_for(app, lambda: page.lidar.last_panorama is not None, "a LiDAR panorama")
         cam, lidar = g.devices.camera, g.devices.lidar
         assert cam is not None and lidar is not None
-        drop0, frames0 = cam.dropped, cam.frames
+        drop0, frames0, cc0 = cam.dropped, cam.frames, cam.counters()
         lost0 = lidar.counters()["packets"]["missing"]
         rx0 = lidar.counters()["packets"]["received"]
+        sent0 = _sender_stats(bench)
         spin = _spin(page.lidar.cloud)
         latency = LoopLatency()
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < seconds:
-            app.processEvents(QtCore.QEventLoop.ProcessEventsFlag.AllEvents, 50)
-            time.sleep(0.001)
+        _run_loop(app, seconds)
         spin.stop()
-        latency.timer.stop()
+        latency.stop()
+        sent1, cc1 = _sender_stats(bench), cam.counters()
         c = lidar.counters()["packets"]
-        result = {"seconds": seconds, "loop_latency_max_ms": latency.worst_ms(),
-                  "loop_latency_p99_ms": latency.p99_ms(),
+        result = {"seconds": seconds, **latency.summary(),
                   "camera_frames": cam.frames - frames0, "camera_dropped": cam.dropped - drop0,
+                  "camera_seq_gaps": cc1["seq_gaps"] - cc0["seq_gaps"],
+                  "camera_reader_dropped": cc1["dropped"] - cc0["dropped"],
+                  "camera_planned": sent1["camera_frames"] - sent0["camera_frames"],
+                  "camera_sender_skipped": (sent1["frames_skipped_behind"]
+                                            - sent0["frames_skipped_behind"]),
+                  "camera_sender_dropped_slow_client": (
+                      sent1["frames_dropped_for_slow_clients"]
+                      - sent0["frames_dropped_for_slow_clients"]),
                   "camera_shown": g.bridge.counts["camera_out"],
                   "lidar_packets": c["received"] - rx0, "lidar_lost": c["missing"] - lost0,
                   "platform": app.platformName()}
@@ -188,17 +273,15 @@ def capture(out: Path, frames_per_angle: int) -> dict[str, object]:
         if prof is not None:
             prof.enable()
         page.start_btn.click()
-        while time.monotonic() - t0 < 240 and page.polar is None and \
-                (page.result is None or page.result.ok):
-            app.processEvents(QtCore.QEventLoop.ProcessEventsFlag.AllEvents, 50)
-            time.sleep(0.001)
+        _run_loop(app, 240, lambda: page.polar is not None or
+                  (page.result is not None and not page.result.ok))
         if prof is not None:
             prof.disable()
         spin.stop()
-        latency.timer.stop()
+        latency.stop()
         result: dict[str, object] = {
-            "capture_s": time.monotonic() - t0, "loop_latency_max_ms": latency.worst_ms(),
-            "loop_latency_p99_ms": latency.p99_ms(), "shown": page.polar is not None,
+            "capture_s": time.monotonic() - t0, **latency.summary(),
+            "shown": page.polar is not None,
             "error": None if page.result is None or page.result.ok else page.result.error,
             "platform": app.platformName()}
         if prof is not None:
@@ -211,18 +294,17 @@ def capture(out: Path, frames_per_angle: int) -> dict[str, object]:
 
 def floor(seconds: float) -> dict[str, object]:
     """An app of one label, idle: the event-loop latency the machine alone gives (the floor
-    the other figures stand on; on a shared machine it is the load, not the app)."""
+    the other figures stand on; on a shared machine it is the load, not the app). The label
+    is shown and painted before the timer starts: its first paint (fonts, the window's
+    mapping) is start-up, not idling."""
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
     label = QtWidgets.QLabel("idle")
     label.show()
+    _pump(app, 0.5)
     latency = LoopLatency()
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < seconds:
-        app.processEvents(QtCore.QEventLoop.ProcessEventsFlag.AllEvents, 50)
-        time.sleep(0.001)
-    latency.timer.stop()
-    return {"seconds": seconds, "loop_latency_max_ms": latency.worst_ms(),
-            "loop_latency_p99_ms": latency.p99_ms(), "platform": app.platformName()}
+    _run_loop(app, seconds)
+    latency.stop()
+    return {"seconds": seconds, **latency.summary(), "platform": app.platformName()}
 
 
 def orbit(n_points: int, seconds: float) -> dict[str, object]:
@@ -261,7 +343,7 @@ def orbit(n_points: int, seconds: float) -> dict[str, object]:
         _pump(app, 0.05)
     still_wait_s = time.perf_counter() - t_still
     view.repaint()
-    latency.timer.stop()
+    latency.stop()
     shot = shots.save(view, Path(os.environ.get("GL_PROBE_SHOT", "/dev/null/x.png"))) \
         if os.environ.get("GL_PROBE_SHOT") else shots.to_array(view.grab().toImage())
     return {"fps": fps, "points": n_points, "drawn_moving": int(np.median(drawn_moving)),
