@@ -31,6 +31,7 @@ included (``PR_SET_PDEATHSIG``), and never holds the parent's stdin or stdout.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import ctypes
 import logging
@@ -67,6 +68,9 @@ __all__ = ["DEVICES", "Bench", "check_wires", "die_with_parent"]
 
 LIDAR_SERIAL = "Z1AS0000SIM0000000"  # the ML30S serial scheme (ml30s.md §1.1), marked simulated
 DEVICES = ("camera", "lidar", "polarizer")
+# Frames the camera process may fall behind by before it drops one: a V4L2 card's usual ring of
+# 4 buffers (160 ms at 25 fps). With 1, a render held ~80 ms by a loaded core dropped a frame.
+BACKLOG_FRAMES = 4
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 
@@ -103,26 +107,31 @@ class _CameraWorker:
         self.skipped = 0
 
     def run(self) -> None:
+        pending: collections.deque[tuple[Any, ...]] = collections.deque()
         try:
             while True:
                 try:
-                    msgs = [self.conn.recv()]
+                    msgs = [] if pending else [self.conn.recv()]
                     while self.conn.poll(0):
                         msgs.append(self.conn.recv())
                 except EOFError:
                     break
                 if None in msgs:
                     break
-                # Behind (a loaded machine): only the newest plan is rendered, the older ones are
-                # dropped frames, as a card drops what nobody collected, so the stream's latency
-                # stays one frame instead of growing without bound.
-                plans = [m for m in msgs if m[0] == "plan"]
-                self.skipped += max(0, len(plans) - 1)
                 for m in msgs:
-                    if m[0] != "plan":
+                    if m[0] == "plan":
+                        pending.append(m)
+                    else:
                         self._handle(m)
-                if plans:
-                    self._handle(plans[-1])
+                # Behind (a loaded machine took the core a while): the plans wait, as exposed
+                # frames wait in a card's ring of buffers, and are rendered in turn; only past
+                # BACKLOG_FRAMES does the oldest go, a dropped frame, so the stream's latency
+                # stays bounded.
+                while len(pending) > BACKLOG_FRAMES:
+                    pending.popleft()
+                    self.skipped += 1
+                if pending:
+                    self._handle(pending.popleft())
         finally:
             if self.frames is not None:
                 self.frames.close()
