@@ -19,8 +19,11 @@ def _health(gui, device):
 @pytest.mark.slow
 def test_device_bar_lights_and_log(gui, qtbot, screenshots):
     bar = gui.window.device_bar
-    qtbot.waitUntil(lambda: _health(gui, "camera") in LIVE and _health(gui, "lidar") in LIVE
-                    and _health(gui, "polarizer") is not Health.OFF, timeout=WAIT_MS)
+    # Each light must come from its device's own reports. "Not grey" was not enough: on a
+    # loaded machine a first open can fail (the controller's HELLO unanswered within 0.5 s),
+    # and the red "lost" light it shows, retried a second later, carries no port or angle.
+    qtbot.waitUntil(lambda: all(_health(gui, d) in LIVE for d in ("camera", "lidar", "polarizer")),
+                    timeout=WAIT_MS)
     cam = bar.indicators["camera"].state
     assert cam is not None and cam.values["fps"] <= 27.5  # at most the bench's 25 fps
     lidar = bar.indicators["lidar"].state
@@ -59,7 +62,7 @@ def test_disconnect_and_reconnect_camera(gui, qtbot):
 def test_home_and_move_polarizer(gui, qtbot, screenshots):
     page = gui.window.page("Devices")
     pol = page.polarizer
-    qtbot.waitUntil(lambda: _health(gui, "polarizer") is not Health.OFF, timeout=WAIT_MS)
+    qtbot.waitUntil(lambda: _health(gui, "polarizer") in LIVE, timeout=WAIT_MS)  # connected
     pol.home_btn.click()
     qtbot.waitUntil(lambda: pol.message.text() == "home: done", timeout=40_000)
     qtbot.waitUntil(lambda: _health(gui, "polarizer") is Health.GREEN, timeout=WAIT_MS)
