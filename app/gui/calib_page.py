@@ -11,6 +11,8 @@ and a slot clicked on the panorama. Every change re-solves in a job (:mod:`app.g
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -19,13 +21,16 @@ from PySide6 import QtCore, QtWidgets
 
 from app.gui import calib_model as cm
 from app.gui import sessions
+from app.gui.imaging import Camera as ViewCamera
 from app.gui.jobs import Job, JobDone
 from app.gui.views import CloudView, ImagePanel
 from app.gui.window import MainWindow
 from fusion.camera import Camera
 
 LOAD, SOLVE, SAVE = "calibration load", "calibration solve", "calibration save"
-CORNER_RGBA = np.array([1.0, 0.1, 0.1, 1.0], np.float32)  # the board's corners in the cloud
+CORNER_RGBA = (1.0, 0.1, 0.1, 1.0)  # the board's corners in the cloud
+CORNER_MARK_PX = 4.0  # a corner apart from the next once the board fills BOARD_VIEW_SHARE
+BOARD_VIEW_SHARE = 0.25  # of the 3D view's width the board's corners span when a pose is shown
 POSE_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf")
 
 
@@ -47,6 +52,16 @@ def _marks(panel: ImagePanel, *, symbol: str, colour: str, size: int) -> pg.Scat
 def _at_centres(uv_px: np.ndarray) -> np.ndarray:
     """Pixel (u, v), (0, 0) the centre of the top-left pixel, as item coordinates."""
     return np.asarray(uv_px, np.float64).reshape(-1, 2) + 0.5
+
+
+def framing(camera: ViewCamera, xyz_m: np.ndarray, share: float = BOARD_VIEW_SHARE
+            ) -> ViewCamera:
+    """``camera`` centred on the points (N, 3) metres, as far from them as makes their widest
+    extent ``share`` of the view's width; its direction kept."""
+    span_m = max(float(np.ptp(xyz_m, axis=0).max()), 0.05)
+    distance_m = span_m / share / (2 * math.tan(math.radians(camera.fov_deg) / 2))
+    x, y, z = (float(c) for c in np.mean(xyz_m, axis=0))
+    return dataclasses.replace(camera, center_m=(x, y, z), distance_m=distance_m)
 
 
 class ResidualBars(pg.PlotWidget):
@@ -140,6 +155,8 @@ class CalibrationPage(QtWidgets.QWidget):
         self.pose_list = QtWidgets.QListWidget()
         self.pose_list.setObjectName("calib_poses")
         self.pose_list.setMinimumWidth(300)
+        self.pose_list.setWordWrap(True)  # a row too long for the list wraps, never cuts off
+        self.pose_list.setHorizontalScrollBarPolicy(QtCore.Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
         self.drop_btn = QtWidgets.QPushButton("Drop pair")
         self.drop_btn.setObjectName("calib_drop_pair")
         self.restore_btn = QtWidgets.QPushButton("Restore pairs")
@@ -297,7 +314,8 @@ class CalibrationPage(QtWidgets.QWidget):
         text = f"{name} · {len(view.found.pairs)} pairs"
         if self.solved is not None and i in self.solved.pose_index:
             e = cm.per_pose_errors(self.solved)[self.solved.pose_index.index(i)]
-            text += (f" · fit {e['fit_e_avg_px']:.2f} · held out {e['heldout_e_avg_px']:.2f} px "
+            # The errors on a line of their own: one line was wider than the list.
+            text += (f"\nfit {e['fit_e_avg_px']:.2f} px · held out {e['heldout_e_avg_px']:.2f} px "
                      f"(max {e['heldout_e_max_px']:.2f})")
         elif i in self.selection.dropped_poses:
             text += ", left out"
@@ -488,7 +506,11 @@ class CalibrationPage(QtWidgets.QWidget):
         self.cloud.set_cloud(view.cloud.xyz_m, values=view.cloud.intensity, cmap="viridis")
         corners = (view.found.pairs.xyz_m if isinstance(view.found, cm.PosePairs)
                    else np.zeros((0, 3)))
-        self.cloud.set_points("corners", corners, np.tile(CORNER_RGBA, (len(corners), 1)))
+        # Markers, not a point layer: a point layer draws at the cloud's 1-2 px, lost among
+        # the board's own returns; and the view turns to the board, where they stand apart.
+        self.cloud.set_markers("corners", corners, colour=CORNER_RGBA, size_px=CORNER_MARK_PX)
+        if len(corners):
+            self.cloud.set_camera(framing(self.cloud.camera, corners))
 
     # ------------------------------------------------------------------ saving
     @QtCore.Slot()

@@ -470,8 +470,11 @@ class CloudView(QtWidgets.QWidget):
         self._changed()
 
     def points_in(self, name: str) -> int:
-        """Points of the layer ``name`` as shown now (0: none, or still being made)."""
+        """Points of the layer ``name`` as shown now, markers included (0: none, or still
+        being made)."""
         layer = self._layers.get(name)
+        if isinstance(layer, _Markers):
+            return len(layer.xyz_m)
         return len(layer) if isinstance(layer, _Points) else 0
 
     def layer_names(self) -> list[str]:

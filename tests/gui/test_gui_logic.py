@@ -255,3 +255,19 @@ def test_start_up_objects_are_frozen_out_of_the_collector(qtbot):
     finally:
         g.close()
         gc.unfreeze()
+
+
+def test_calibration_view_frames_the_board():
+    """Shown a pose, the 3D view turns to its board: the corners' centre mid-view and a board
+    facing it ``share`` of the view's width wide (a flat board at the centre's depth: exact)."""
+    from app.gui.calib_page import framing
+    from app.gui.imaging import Camera
+
+    gx, gz = np.meshgrid(np.linspace(-0.3, 0.3, 8), np.linspace(-0.2, 0.2, 6))
+    board = np.column_stack([gx.ravel() + 1.5, np.full(gx.size, 4.0), gz.ravel() - 0.4])
+    cam = framing(Camera(elevation_deg=0.0), board, share=0.4)
+    assert cam.azimuth_deg == Camera().azimuth_deg  # its direction kept
+    u, v, depth = cam.project(np.vstack([board.mean(axis=0), board]), width_px=800,
+                              height_px=600)
+    assert np.allclose([u[0], v[0], depth[0]], [400, 300, cam.distance_m], atol=1e-6)
+    assert np.ptp(u[1:]) == pytest.approx(0.4 * 800, rel=1e-6)
