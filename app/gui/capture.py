@@ -33,6 +33,7 @@ from app.acquire import (
 )
 from app.cmd_capture import wire_bench
 from app.gui.controllers import DeviceSet
+from app.gui.imaging import colour_levels, stretch_u8
 from drivers.session import open_session
 from fusion import polarization
 
@@ -45,19 +46,31 @@ IMAGE_WAIT_S = 10.0  # an angle's mean is written while the next move runs
 
 @dataclass(frozen=True)
 class ExposureMean:
-    """The average of one angle's kept frames, as written: (H, W) float32 DN."""
+    """The average of one angle's kept frames, as written: (H, W) float32 DN; ``display`` is
+    it contrast-stretched to uint8 for the screen, made here, on the thread that read it (a
+    whole-image percentile is no work for the GUI thread)."""
 
     angle_deg: float
     image: np.ndarray
+    display: np.ndarray
+
+    @classmethod
+    def of(cls, angle_deg: float, image: np.ndarray) -> ExposureMean:
+        mean = image.astype(np.float32)
+        return cls(angle_deg, mean, stretch_u8(mean))
 
 
 @dataclass(frozen=True)
 class PolarImages:
-    """S0 (DN above black), DoP in [0, 1] and AoP in degrees [0, 180), each (H, W) float32."""
+    """S0 (DN above black), DoP in [0, 1] and AoP in degrees [0, 180), each (H, W) float32;
+    what the screen shows of them made beside (see ``ExposureMean``): S0 stretched to uint8,
+    and the DoP's colour levels."""
 
     s0: np.ndarray
     dop: np.ndarray
     aop_deg: np.ndarray
+    s0_display: np.ndarray
+    dop_levels: tuple[float, float]
 
 
 def image_rel(angle_deg: float) -> str:
@@ -74,7 +87,7 @@ def polar_images(session_dir: Path, angles_deg: tuple[float, ...]) -> PolarImage
     at = [float(reached.get(f"{a:g}", a)) for a in angles_deg]
     st = polarization.stokes(stack, at)
     dop, aop = polarization.dop_aop(st, s0_floor=1.0)
-    return PolarImages(st[0], dop, aop)
+    return PolarImages(st[0], dop, aop, stretch_u8(np.nan_to_num(st[0])), colour_levels(dop))
 
 
 def load_session_images(session_dir: Path, emit: Emit,
@@ -84,7 +97,7 @@ def load_session_images(session_dir: Path, emit: Emit,
     s = open_session(session_dir)
     found = [a for a in angles_deg if image_rel(a) in s.files]
     for a in found:
-        emit(ExposureMean(a, s.read_image(image_rel(a)).astype(np.float32)))
+        emit(ExposureMean.of(a, s.read_image(image_rel(a))))
     if len(found) == len(angles_deg):
         emit(polar_images(session_dir, angles_deg))
     return len(found)
@@ -130,7 +143,7 @@ class CaptureRun:
         except (OSError, ValueError) as exc:
             log.warning("capture: %s: %s", path, exc)
             return
-        self.emit(ExposureMean(angle_deg, image.astype(np.float32)))
+        self.emit(ExposureMean.of(angle_deg, image))
 
     def __call__(self) -> dict[str, Any]:
         """Run it (on a job thread): returns the capture's summary, ``aborted`` when cancelled."""

@@ -6,13 +6,11 @@ from __future__ import annotations
 import datetime as _dt
 from pathlib import Path
 
-import numpy as np
 from PySide6 import QtCore, QtWidgets
 
 from app.acquire import NOMINAL_ANGLES_DEG, CaptureEvent, CaptureSettings
 from app.gui.capture import CaptureRun, ExposureMean, PolarImages, load_session_images
 from app.gui.controllers import DeviceSet
-from app.gui.imaging import colour_levels, stretch_u8
 from app.gui.jobs import Job, JobDone
 from app.gui.views import ImagePanel
 from app.gui.window import MainWindow
@@ -154,11 +152,11 @@ class CapturePage(QtWidgets.QWidget):
         elif isinstance(ev, ExposureMean):
             panel = self.means.get(ev.angle_deg)
             if panel is not None:
-                panel.show_image(stretch_u8(ev.image), levels=(0, 255))
+                panel.show_image(ev.display, levels=(0, 255))
         elif isinstance(ev, PolarImages):
             self.polar = ev
-            self.s0.show_image(stretch_u8(np.nan_to_num(ev.s0)), levels=(0, 255))
-            self.dop.show_image(ev.dop, levels=colour_levels(ev.dop))
+            self.s0.show_image(ev.s0_display, levels=(0, 255))
+            self.dop.show_image(ev.dop, levels=ev.dop_levels)
             self.aop.show_image(ev.aop_deg, levels=(0.0, 180.0))
         elif isinstance(ev, JobDone) and ev.name == JOB:
             self.result = ev
