@@ -136,20 +136,25 @@ class DeviceController:
         self.last_error = ""
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        # start() and stop() come from different threads (a capture's end connects again while
+        # the window closes): a thread made but not yet started must never be seen by stop().
+        self._starting = threading.Lock()
 
     def start(self) -> None:
         """Start the thread (at once; after a ``stop`` still in progress, once that ends)."""
-        old = self._thread
-        if old is not None and old.is_alive():
-            if not self._stop.is_set():
+        with self._starting:
+            old = self._thread
+            if old is not None and old.is_alive():
+                if not self._stop.is_set():
+                    return
+                # Connect right after disconnect: the old thread must close the device first,
+                # and the caller (the GUI thread) must not wait for that.
+                threading.Thread(target=self._restart, args=(old,), daemon=True).start()
                 return
-            # Connect right after disconnect: the old thread must close the device first,
-            # and the caller (the GUI thread) must not wait for that.
-            threading.Thread(target=self._restart, args=(old,), daemon=True).start()
-            return
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name=f"gui {self.device}", daemon=True)
-        self._thread.start()
+            self._stop.clear()
+            thread = threading.Thread(target=self._run, name=f"gui {self.device}", daemon=True)
+            thread.start()
+            self._thread = thread
 
     def _restart(self, old: threading.Thread) -> None:
         old.join()
@@ -159,7 +164,8 @@ class DeviceController:
         """Ask the thread to end and wait up to ``timeout_s`` for it (None: do not wait, as
         the GUI thread calls it). The device is closed, not reset."""
         self._stop.set()
-        thread = self._thread
+        with self._starting:
+            thread = self._thread
         if timeout_s is not None and thread is not None and \
                 thread is not threading.current_thread():
             thread.join(timeout_s)

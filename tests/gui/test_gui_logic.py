@@ -271,3 +271,43 @@ def test_calibration_view_frames_the_board():
                               height_px=600)
     assert np.allclose([u[0], v[0], depth[0]], [400, 300, cam.distance_m], atol=1e-6)
     assert np.ptp(u[1:]) == pytest.approx(0.4 * 800, rel=1e-6)
+
+
+def test_a_controller_stopped_while_another_thread_starts_it_never_fails():
+    """A capture's end connects the devices again on its job thread while the window may be
+    closing them on the GUI thread: ``stop`` must never see a thread made but not started
+    ("cannot join thread before it is started")."""
+    import threading
+
+    from app.gui.controllers import DeviceController
+
+    class Idle(DeviceController):
+        def startup(self) -> None:
+            pass
+
+        def execute(self) -> None:
+            self._stop.wait()
+
+        def shutdown(self) -> None:
+            pass
+
+    ctl = Idle("nowhere", emit=lambda ev: None, retry_s=0.0)
+    errors: list[BaseException] = []
+
+    def starter() -> None:
+        try:
+            for _ in range(300):
+                ctl.start()
+        except BaseException as exc:  # what the race raised is the finding
+            errors.append(exc)
+
+    t = threading.Thread(target=starter)
+    t.start()
+    try:
+        while t.is_alive():
+            ctl.stop(timeout_s=1.0)
+    except RuntimeError as exc:
+        errors.append(exc)
+    t.join()
+    ctl.stop(timeout_s=1.0)
+    assert not errors, errors
