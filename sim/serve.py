@@ -68,9 +68,10 @@ __all__ = ["DEVICES", "Bench", "check_wires", "die_with_parent"]
 
 LIDAR_SERIAL = "Z1AS0000SIM0000000"  # the ML30S serial scheme (ml30s.md §1.1), marked simulated
 DEVICES = ("camera", "lidar", "polarizer")
-# Frames the camera process may fall behind by before it drops one: a V4L2 card's usual ring of
-# 4 buffers (160 ms at 25 fps). With 1, a render held ~80 ms by a loaded core dropped a frame.
-BACKLOG_FRAMES = 4
+# Frames the camera process may fall behind by before it drops one: a V4L2 card's ring of
+# buffers (4 to 32 on capture cards; 8 is 320 ms at 25 fps). With 1, a render held ~80 ms by a
+# loaded core dropped a frame; with 4, 18 frames in 60 s still went at a load of 4.4.
+BACKLOG_FRAMES = 8
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 
