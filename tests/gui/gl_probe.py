@@ -238,6 +238,10 @@ def live(seconds: float) -> dict[str, object]:
                   "camera_sender_dropped_slow_client": (
                       sent1["frames_dropped_for_slow_clients"]
                       - sent0["frames_dropped_for_slow_clients"]),
+                  "camera_sender_late": (sent1["camera_late_frames"]
+                                         - sent0["camera_late_frames"]),
+                  "camera_render_ms_max": sent1.get("render_ms_max", 0.0),
+                  "camera_render_cpu_ms_mean": sent1.get("render_cpu_ms_mean", 0.0),
                   "camera_shown": g.bridge.counts["camera_out"],
                   "lidar_packets": c["received"] - rx0, "lidar_lost": c["missing"] - lost0,
                   "platform": app.platformName()}

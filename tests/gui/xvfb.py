@@ -34,6 +34,10 @@ def xvfb(*, screen: str = "1400x1000x24") -> Iterator[str]:
                              "tcp", "-noreset"], pass_fds=(w,), stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     os.close(w)
+    if hasattr(os, "sched_setaffinity"):
+        # Every core, as a display server has: ``make bench`` pins its own process to one core,
+        # and a pinned Xvfb made the app's paints wait for that core.
+        os.sched_setaffinity(proc.pid, set(range(os.cpu_count() or 1)))
     try:
         with os.fdopen(r) as f:
             num = f.readline().strip()
