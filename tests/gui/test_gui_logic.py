@@ -231,3 +231,83 @@ def test_a_stream_connected_with_nothing_yet_is_amber_not_green():
     late = health.lidar_state(url="u", packets_per_s=0, lost_recent=0, counters=c,
                               since_last_s=2.0)
     assert late.health is health.Health.RED  # and red once it has waited too long
+
+
+def test_start_up_objects_are_frozen_out_of_the_collector(qtbot):
+    """After start-up (the window built, the kernels warmed) a full collection walks only what
+    was made since, not the app's start-up objects: one walk of those held every thread
+    90-100 ms (``app.gui.heap``)."""
+    import gc
+
+    from app.gui.app import WARM, build
+    from app.gui.jobs import JobDone
+
+    g = build(Endpoints(), connect=False)
+    qtbot.addWidget(g.window)
+    done: list[JobDone] = []
+    g.bridge.other.connect(lambda ev: done.append(ev) if isinstance(ev, JobDone) else None)
+    try:
+        qtbot.waitUntil(lambda: any(ev.name == WARM for ev in done), timeout=120_000)
+        assert all(ev.ok for ev in done), done
+        frozen = gc.get_freeze_count()
+        assert frozen > 50_000  # the app's start-up objects, numba's dispatchers among them
+        assert len(gc.get_objects()) < 0.05 * frozen
+    finally:
+        g.close()
+        gc.unfreeze()
+
+
+def test_calibration_view_frames_the_board():
+    """Shown a pose, the 3D view turns to its board: the corners' centre mid-view and a board
+    facing it ``share`` of the view's width wide (a flat board at the centre's depth: exact)."""
+    from app.gui.calib_page import framing
+    from app.gui.imaging import Camera
+
+    gx, gz = np.meshgrid(np.linspace(-0.3, 0.3, 8), np.linspace(-0.2, 0.2, 6))
+    board = np.column_stack([gx.ravel() + 1.5, np.full(gx.size, 4.0), gz.ravel() - 0.4])
+    cam = framing(Camera(elevation_deg=0.0), board, share=0.4)
+    assert cam.azimuth_deg == Camera().azimuth_deg  # its direction kept
+    u, v, depth = cam.project(np.vstack([board.mean(axis=0), board]), width_px=800,
+                              height_px=600)
+    assert np.allclose([u[0], v[0], depth[0]], [400, 300, cam.distance_m], atol=1e-6)
+    assert np.ptp(u[1:]) == pytest.approx(0.4 * 800, rel=1e-6)
+
+
+def test_a_controller_stopped_while_another_thread_starts_it_never_fails():
+    """A capture's end connects the devices again on its job thread while the window may be
+    closing them on the GUI thread: ``stop`` must never see a thread made but not started
+    ("cannot join thread before it is started")."""
+    import threading
+
+    from app.gui.controllers import DeviceController
+
+    class Idle(DeviceController):
+        def startup(self) -> None:
+            pass
+
+        def execute(self) -> None:
+            self._stop.wait()
+
+        def shutdown(self) -> None:
+            pass
+
+    ctl = Idle("nowhere", emit=lambda ev: None, retry_s=0.0)
+    errors: list[BaseException] = []
+
+    def starter() -> None:
+        try:
+            for _ in range(300):
+                ctl.start()
+        except BaseException as exc:  # what the race raised is the finding
+            errors.append(exc)
+
+    t = threading.Thread(target=starter)
+    t.start()
+    try:
+        while t.is_alive():
+            ctl.stop(timeout_s=1.0)
+    except RuntimeError as exc:
+        errors.append(exc)
+    t.join()
+    ctl.stop(timeout_s=1.0)
+    assert not errors, errors
