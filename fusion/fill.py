@@ -222,8 +222,8 @@ def _crossing(prof: np.ndarray, level: float, near: int) -> float | None:
 
 def find_target(stokes: np.ndarray, footprint: np.ndarray, *,
                 sigmas_px: tuple[float, ...] = (3.0, 6.0, 10.0), min_contrast: float = 6.0,
-                max_edge_rms_px: float = 2.0, min_foot_contrast: float = 4.0,
-                min_foot_snr: float = 4.0, max_foot_sigma_px: float = 4.0,
+                max_edge_rms_px: float = 2.0, min_foot_contrast: float = 3.5,
+                min_foot_snr: float = 3.0, max_foot_sigma_px: float = 4.0,
                 why: list[str] | None = None) -> TargetBlob | None:
     """The target in the Stokes image (3, H, W), at the least smoothing that gives a clean one.
 
@@ -235,6 +235,18 @@ def find_target(stokes: np.ndarray, footprint: np.ndarray, *,
     standard error, its row known to ``max_foot_sigma_px``. (At 10⁻³ lx a few frames per
     angle leave the target under the noise at 3 px; more blur finds it.) Each smoothing
     tried and refused appends its reason to ``why``.
+
+    The gates, as measured on glass-door and on the same room with nothing behind the door
+    (``sim/scenes/door-empty.json``; 10⁻³ lx × 25 frames per angle seeds 0–9, 10⁻² × 25 and
+    10⁻³ × 100 seeds 0–4). No one gate tells a target from the empty room. Its blobs with
+    floor below them stand out by up to 3.6 σ at 10⁻³ lx and 5.7 σ at 10⁻² lx, the cart's at
+    10⁻³ lx, 25 frames, by 2.5 σ at the least; some of the empty room's have a real step
+    below them (the floor meeting the far wall; one 74 × its error, its row known to 0.3 px),
+    others a wide one (a row known to 12.8 px, the step 9.9 × its error). Together the three
+    refuse every one of them: none of the 20 empty sessions gives a target at these gates
+    (the nearest, at 10⁻² lx, a blob of 3.05 σ with that 74 σ step), nor at the 4 σ and 4 of
+    before. With them glass-door at 10⁻³ lx, 25 frames is ranged on all ten seeds, nine within
+    2σ; at 4 σ and 4 it was six, five within 2σ.
     """
     from fusion.footedge import foot_edge
 

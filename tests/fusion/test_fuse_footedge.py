@@ -3,12 +3,15 @@
 Synthetic: a dark target standing on a brighter, polarizing floor, with white noise of known
 σ, drawn many times. Renders: glass-door at 10⁻³ lx, 100 frames per angle (range error ≤ 2 %,
 within 2σ) and 25 (the edge's σ covers the truth; the pipeline either ranges within 2σ or says
-why not).
+why not). Behind an empty door (``sim/scenes/door-empty.json``) no target is reported. The
+seed sweeps (coverage over seeds 0–9, false targets behind the empty door) are in
+``make bench``.
 """
 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -154,3 +157,13 @@ def _images(session):
     from app.fuse_inputs import read_session
 
     return {float(a): im for a, im in read_session(session).images.items()}
+
+
+@pytest.mark.slow
+def test_no_target_behind_an_empty_door(fuse_session, tmp_path):
+    # The empty room's nearest miss: at 10⁻² lx seed 2 a 3.05 σ blob over a real step.
+    scene = Path(__file__).resolve().parents[2] / "sim" / "scenes" / "door-empty.json"
+    res, truth = _fuse(fuse_session(str(scene), seed=2, lux=1e-2, frames_per_angle=25),
+                       tmp_path)
+    assert not truth["targets"]
+    assert res.target is None and res.target_notes
