@@ -34,7 +34,7 @@ def _session(scene: str, seed: int, lux: float, fpa: int) -> Path:
     from app.simrender import render_session
     from drivers.fileio import shared_data_dir
 
-    out = _TMP / f"{scene}-{seed}-{lux:g}-{fpa}"
+    out = _TMP / f"{Path(scene).stem}-{seed}-{lux:g}-{fpa}"
     if (out / "truth.json").is_file():
         return out
     render_session(out, scene=scene, seed=seed, lux=lux, frames_per_angle=fpa,
@@ -150,6 +150,9 @@ GOAL_WITHIN = 9  # of 10 seeds with |error| ≤ 2σ
 GOAL_SIGMA_PCT = 2.0
 GOAL_ERROR_PCT = 2.0
 GOAL_LATERAL_CM = 5.0
+GOALS = ("within", "sigma", "error", "lateral")
+# At 10⁻³ lx with 25 frames per angle the issue asks only that the 2σ coverage hold.
+CELL_GOALS = {(1e-2, 25): GOALS, (1e-3, 100): GOALS, (1e-3, 25): ("within",)}
 
 
 def sweep_rows(lux: float, fpa: int, seeds: range = range(10)) -> list[dict[str, Any]]:
@@ -171,20 +174,23 @@ def sweep_rows(lux: float, fpa: int, seeds: range = range(10)) -> list[dict[str,
     return rows
 
 
-def sweep_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
+def sweep_summary(rows: list[dict[str, Any]], goals: tuple[str, ...] = GOALS
+                  ) -> dict[str, Any]:
     """The done-when over a sweep's rows: seeds within 2σ, worst |error|, σ and lateral error,
-    and whether each goal holds (a seed with no target fails every goal it has no number for)."""
+    and whether each of ``goals`` holds (a seed with no target fails every goal it has no
+    number for)."""
     ok = [r for r in rows if r["error_pct"] is not None]
     n = len(rows)
     worst = {"max_err_pct": max((abs(r["error_pct"]) for r in ok), default=float("nan")),
              "max_sigma_pct": max((r["sigma_pct"] for r in ok), default=float("nan")),
              "max_lateral_cm": max((r["lateral_cm"] for r in ok), default=float("nan"))}
     full = len(ok) == n
+    held = {"within": sum(r["within"] for r in rows) >= GOAL_WITHIN * n / 10,
+            "sigma": full and worst["max_sigma_pct"] <= GOAL_SIGMA_PCT,
+            "error": full and worst["max_err_pct"] <= GOAL_ERROR_PCT,
+            "lateral": full and worst["max_lateral_cm"] <= GOAL_LATERAL_CM}
     return {"within": sum(r["within"] for r in rows), "of": n, "ranged": len(ok), **worst,
-            "pass": {"within": sum(r["within"] for r in rows) >= GOAL_WITHIN * n / 10,
-                     "sigma": full and worst["max_sigma_pct"] <= GOAL_SIGMA_PCT,
-                     "error": full and worst["max_err_pct"] <= GOAL_ERROR_PCT,
-                     "lateral": full and worst["max_lateral_cm"] <= GOAL_LATERAL_CM}}
+            "pass": {k: v for k, v in held.items() if k in goals}}
 
 
 def _fmt(x: float | None, spec: str) -> str:
@@ -203,27 +209,49 @@ def print_sweep(lux: float, fpa: int, rows: list[dict[str, Any]], summ: dict[str
             f"  {_fmt(r['pp_error_pct'], '+20.2f')}  {_fmt(r['pp_sigma_pct'], '5.2f')}"
             for r in rows]
     p = summ["pass"]
-    out.append(f"  |error| ≤ 2σ in {summ['within']} of {summ['of']} (goal ≥ {GOAL_WITHIN}: "
-               f"{'ok' if p['within'] else 'FAIL'}); ranged {summ['ranged']} of {summ['of']}; "
-               f"max σ {summ['max_sigma_pct']:.3f} % of range (≤ {GOAL_SIGMA_PCT:g}: "
-               f"{'ok' if p['sigma'] else 'FAIL'}); max |error| {summ['max_err_pct']:.3f} % "
-               f"(≤ {GOAL_ERROR_PCT:g}: {'ok' if p['error'] else 'FAIL'}); max lateral error "
-               f"{summ['max_lateral_cm']:.2f} cm (≤ {GOAL_LATERAL_CM:g}: "
-               f"{'ok' if p['lateral'] else 'FAIL'})")
+
+    def verdict(goal: str, limit: str) -> str:
+        return "" if goal not in p else f" ({limit}: {'ok' if p[goal] else 'FAIL'})"
+
+    out.append(f"  |error| ≤ 2σ in {summ['within']} of {summ['of']}"
+               f"{verdict('within', f'goal ≥ {GOAL_WITHIN}')}; ranged {summ['ranged']} of "
+               f"{summ['of']}; max σ {summ['max_sigma_pct']:.3f} % of range"
+               f"{verdict('sigma', f'≤ {GOAL_SIGMA_PCT:g}')}; max |error| "
+               f"{summ['max_err_pct']:.3f} %{verdict('error', f'≤ {GOAL_ERROR_PCT:g}')}; max "
+               f"lateral error {summ['max_lateral_cm']:.2f} cm"
+               f"{verdict('lateral', f'≤ {GOAL_LATERAL_CM:g}')}")
     print("\n".join(out), file=sys.stderr, flush=True)
 
 
 def _sweep(lux: float, fpa: int) -> Measurement:
     rows = sweep_rows(lux, fpa)
-    summ = sweep_summary(rows)
+    summ = sweep_summary(rows, CELL_GOALS.get((lux, fpa), GOALS))
     print_sweep(lux, fpa, rows, summ)
-    verdict = "all goals met" if all(summ["pass"].values()) else "FAILS " + ", ".join(
+    verdict = "its goals met" if all(summ["pass"].values()) else "FAILS " + ", ".join(
         k for k, v in summ["pass"].items() if not v)
     return Measurement(summ["within"], f"of {summ['of']} within 2σ",
                        f"glass-door seeds 0-9, {lux:g} lx, {fpa} f/angle: max σ "
                        f"{summ['max_sigma_pct']:.2f} %, max |err| {summ['max_err_pct']:.2f} %, "
                        f"max lateral {summ['max_lateral_cm']:.1f} cm, ranged {summ['ranged']}; "
                        f"{verdict}")
+
+
+EMPTY_SCENE = str(Path(__file__).resolve().parents[2] / "sim" / "scenes" / "door-empty.json")
+
+
+def _false_targets(lux: float, fpa: int, seeds: range = range(10)) -> Measurement:
+    """Targets reported behind an empty glass door (the glass-door room without the cart),
+    over seeds: each is a false target."""
+    found = []
+    for seed in seeds:
+        inp, cam, _ = _inputs(EMPTY_SCENE, seed, lux, fpa, None)
+        if _fuse(inp, cam).target is not None:
+            found.append(seed)
+    print(f"door-empty, {lux:g} lx, {fpa} frames per angle: a target reported on seeds "
+          f"{found or 'none'}", file=sys.stderr, flush=True)
+    return Measurement(len(found), f"of {len(seeds)} false targets",
+                       f"door-empty (glass-door without the cart) seeds 0-9, {lux:g} lx, "
+                       f"{fpa} f/angle (goal 0)")
 
 
 # -- range against light: a figure ------------------------------------------------------------
@@ -317,6 +345,9 @@ def cases() -> list[Case]:
     for lux, fpa in ((1e-2, 25), (1e-3, 100), (1e-3, 25)):
         out.append(Case(f"fuse sweep {lux:g} lx {fpa} f/angle", functools.partial(_sweep, lux,
                                                                                   fpa)))
+    for lux, fpa in ((1e-2, 25), (1e-3, 25)):
+        out.append(Case(f"fuse sweep false targets {lux:g} lx {fpa} f/angle",
+                        functools.partial(_false_targets, lux, fpa)))
     out.append(Case("fuse sweep range vs light plot", _plot_case))
     return out
 

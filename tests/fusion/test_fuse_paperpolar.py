@@ -72,7 +72,8 @@ def test_paper_polar_answers_the_surround_depth_and_geometry_beats_it(fuse_sessi
     """What the paper's reading measures behind a glass door (10⁻² lx, 25 frames per angle):
     a depth learnt from the wall and floor around the pane, whose features barely tell depths
     apart, answers a depth inside what it learnt — short of the cart standing behind the pane.
-    Measured on seeds 0–9: −26 … −30 % with σ ≈ 5 %; the geometry model −0.3 … +0.1 %."""
+    Measured on seeds 0–9 (``make bench``'s sweep): −25.9 … −31.6 % with σ 4.4–5.2 %; the
+    geometry model −0.26 … +0.09 %."""
     res, truth = _fused(fuse_session("glass-door"), tmp_path)
     r_true = truth["targets"][0]["footprint_range_m"]
     pp, geo = res.targets_by_model[PAPER_POLAR], res.targets_by_model[GEOMETRY]
