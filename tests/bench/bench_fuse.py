@@ -3,9 +3,13 @@ paper's baseline) on the same cloud, the report, and the range's accuracy over s
 
 The sessions are rendered once per run into a temporary folder, or into ``$BENCH_FUSE_DIR``
 where they are kept for the next run (the seed sweeps render 10 each: they take minutes;
-``-k fuse`` runs the timings alone, ``-k sweep`` the sweeps). The range-vs-light case draws
-``build/bench/fuse_range_vs_light.png``: range error against 10⁻³ … 10⁻¹ lx at 25 and 100
-frames per angle, seeds 0–2.
+``python -m tests.bench.bench_fuse`` runs the timings alone, ``-k sweep`` the sweeps). Each
+sweep on glass-door (10⁻² lx × 25 frames per angle, 10⁻³ × 100, 10⁻³ × 25; seeds 0–9) prints
+its per-seed table on stderr (range error, σ, |error|/σ, lateral error, and the paper-polar
+depth model's error beside them) and gives one row judged on the issue's done-when; two more
+count the targets reported behind an empty door (``sim/scenes/door-empty.json``). The
+range-vs-light case draws ``build/bench/fuse_range_vs_light.png``: range error against
+10⁻³ … 10⁻¹ lx at 25 and 100 frames per angle, seeds 0–2.
 """
 
 from __future__ import annotations
