@@ -28,7 +28,10 @@ features, learnt where the LiDAR does measure depth, applied where it does not.
 
 What to expect, and what the tests measure: depth is not a function of polarization. The
 regression learns the depth of the pane's surround from features that barely vary with it, so
-behind the glass it answers about the surround's depth, not the target's.
+behind the glass it answers about the surround's depth, not the target's. That does not hinge
+on ``reach_px``: on glass-door seed 0 (10⁻² lx, the cart's foot at 4.73 m) the median depth
+given to the cart's pixels is 3.63, 3.38 and 2.95 m for 40, 80 and 160 px, 3.04 m trained on
+the whole view (R² 0.02–0.28).
 """
 
 from __future__ import annotations
