@@ -71,12 +71,14 @@ def _floor() -> dict[str, float]:
 
 def _loop_cases(what: str, probe: Callable[[], dict[str, float]]) -> list[Case]:
     """The event-loop figures of one probe: the longest stall (a 10 ms timer's lateness) and
-    its p99; of the longest, the GUI thread's own CPU and its wait for a core; the most CPU
+    its p99; of the longest, the GUI thread's own CPU, its wait for a core and the rest, asleep
+    (on the interpreter lock another thread held, on Xvfb, or the tick's own wait); the most CPU
     the GUI thread spent between two ticks; the longest garbage-collector pause."""
     rows = [("longest event-loop stall", "loop_latency_max_ms"),
             ("event-loop stall p99", "loop_latency_p99_ms"),
             ("longest stall: GUI thread's own CPU", "loop_stall_run_ms"),
             ("longest stall: GUI thread waiting for a core", "loop_stall_wait_ms"),
+            ("longest stall + 10 ms tick: GUI thread asleep (GIL, X)", "loop_stall_asleep_ms"),
             ("most GUI-thread CPU between two ticks", "loop_run_max_ms"),
             ("longest garbage-collector pause", "gc_pause_max_ms")]
     return [Case(f"{what}, {name}",

@@ -166,12 +166,18 @@ class LoopLatency:
 
     def summary(self) -> dict[str, float]:
         """The figures: the longest stall and the p99 (ms); of the longest, the GUI thread's
-        own CPU and its wait for a core; the most GUI-thread CPU between two ticks (the app's
-        longest hold of its own loop); the longest collector pause and the full collections."""
+        own CPU, its wait for a core and its sleep; the most GUI-thread CPU between two ticks
+        (the app's longest hold of its own loop); the longest collector pause and the full
+        collections."""
         worst = int(np.argmax(self.lateness)) if self.lateness else None
         return {"loop_latency_max_ms": self.worst_ms(), "loop_latency_p99_ms": self.p99_ms(),
                 "loop_stall_run_ms": 1000 * self.run_s[worst] if worst is not None else 0.0,
                 "loop_stall_wait_ms": 1000 * self.wait_s[worst] if worst is not None else 0.0,
+                # the rest of that interval the thread slept: on the interpreter lock another
+                # thread held, on the display server, or in the tick's own 10 ms wait
+                "loop_stall_asleep_ms": (1000 * (self.TICK_S + self.lateness[worst]
+                                                 - self.run_s[worst] - self.wait_s[worst])
+                                         if worst is not None else 0.0),
                 "loop_stall_tick": worst if worst is not None else -1,
                 "loop_run_max_ms": 1000 * max(self.run_s, default=0.0),
                 "gc_pause_max_ms": 1000 * max((p for _, p in self.gc_pauses), default=0.0),
