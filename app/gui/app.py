@@ -19,7 +19,7 @@ from app.gui.capture_page import CapturePage
 from app.gui.controllers import DeviceSet
 from app.gui.devices_page import DevicesPage
 from app.gui.fusion_page import FusionPage
-from app.gui.heap import freeze_startup
+from app.gui.heap import freeze_startup, thaw
 from app.gui.jobs import Job
 from app.gui.sessions_page import SessionsPage
 from app.gui.simbench import BenchEnded, BenchKeeper, Endpoints, SimBench
@@ -81,6 +81,7 @@ class Gui:
         self.bridge.drain()
         self.bridge.stop()
         detach_log_handler(self.log_handler)
+        thaw()
 
 
 def build(endpoints: Endpoints, *, cal: str | None = None, sessions_dir: Path | None = None,

@@ -30,3 +30,10 @@ def freeze_startup(*, collect: bool) -> int:
     frozen = gc.get_freeze_count()
     log.debug("%d objects frozen out of the cyclic collector", frozen)
     return frozen
+
+
+def thaw() -> None:
+    """Give the frozen objects back to the collector (the app closing: what it made in cycles
+    is collectable again, as a process that builds the window more than once, a test run's,
+    needs)."""
+    gc.unfreeze()

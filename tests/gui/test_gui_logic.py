@@ -254,7 +254,7 @@ def test_start_up_objects_are_frozen_out_of_the_collector(qtbot):
         assert len(gc.get_objects()) < 0.05 * frozen
     finally:
         g.close()
-        gc.unfreeze()
+    assert gc.get_freeze_count() == 0  # closed, all collectable again
 
 
 def test_calibration_view_frames_the_board():
