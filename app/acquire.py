@@ -60,7 +60,7 @@ from drivers.polarizer_link import ByteLog, PolarizerLink
 from drivers.polarizer_protocol import DEG_PER_USTEP, NOMINAL_ANGLES_DEG, move_duration_s
 from drivers.session import SessionWriter
 from drivers.types import Frame, FrameSource, LidarFrame
-from fusion.polarization import mean_frames
+from fusion.polarization import frame_mean
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
@@ -338,12 +338,6 @@ def expected_bytes(settings: CaptureSettings, *, lidar: bool) -> int:
     pcap = duration_s * 1600 * 1360 if lidar else 0  # 1600 datagrams/s of 1304 B + headers
     cloud = duration_s * 10 * 51_200 * 13 if lidar else 0
     return int(1.5 * (png + tiffs + pcap + cloud)) + (1 << 20)
-
-
-def _mean_image(images: Sequence[np.ndarray]) -> np.ndarray:
-    if len(images) == 1:  # one frame is its own mean (mean_frames wants two for the variance)
-        return np.asarray(images[0], np.float32)
-    return mean_frames(np.stack(images))[0]
 
 
 class CaptureController:
@@ -824,7 +818,7 @@ class CaptureController:
         key = f"{angle:g}"
         self.kept[key] = [f.seq for f in kept]
         self.kept_t_ns[key] = [f.t_ns for f in kept]
-        mean = _mean_image([f.image for f in kept])
+        mean = frame_mean([f.image for f in kept])
         assert self.writer is not None
         self._write(self.writer.write_image, f"capture/I{round(angle):03d}.tiff", mean)
 
@@ -849,7 +843,7 @@ class CaptureController:
                 self._emit("dark", seq=frame.seq, kept=len(dark),
                            needed=self.settings.dark_frames)
         light(True)
-        mean = _mean_image([f.image for f in dark])
+        mean = frame_mean([f.image for f in dark])
         assert self.writer is not None
         self._write(self.writer.write_image, "capture/dark.tiff", mean)
         self.summary["black_level_dn"] = float(mean.mean())

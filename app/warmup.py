@@ -25,7 +25,7 @@ _EXPOSURE_DTYPES = (np.float32, np.float64, np.uint8, np.uint16)
 def warm_kernels() -> float:
     """Compile or load every kernel; return the process CPU time it took, in seconds."""
     from drivers.ml30s.fastdecode import ready
-    from fusion.polarization import dop_aop, stokes, stokes_dop_aop
+    from fusion.polarization import dop_aop, mean_frames, stokes, stokes_dop_aop
 
     t0_s = time.process_time()
     angles = [0.0, 45.0, 90.0, 135.0]
@@ -33,6 +33,7 @@ def warm_kernels() -> float:
         images = np.ones((4, 8, 8), dtype)
         dop_aop(stokes(images, angles))
         stokes_dop_aop(images, angles)
+        mean_frames(images)
     ready()
     cpu_s = time.process_time() - t0_s
     log.info("compiled kernels ready in %.1f s of CPU", cpu_s)

@@ -310,3 +310,50 @@ def stokes_dop_aop_into(stack: np.ndarray, pinv: np.ndarray, *, saturation: floa
     check, threshold = _saturation_test(stack, saturation)
     _stokes_dop_aop_kernel(stack, pinv, threshold, check, out, flags, np.float32(s0_floor), dop,
                            aop_deg, _constants(90.0 / np.pi), 90.0 / np.pi)
+
+
+@_inline
+def _row_sum(stack, r, acc):
+    """acc = Σᵢ stack[i, r] in float64, frame after frame (the order of numpy's sum over the
+    first axis, so the same roundings)."""
+    row = stack[0, r]
+    for c in range(acc.size):
+        acc[c] = np.float64(row[c])
+    for i in range(1, stack.shape[0]):
+        row = stack[i, r]
+        for c in range(acc.size):
+            acc[c] += np.float64(row[c])
+
+
+@_jit
+def _mean_var_kernel(stack, mean, var, with_var):
+    """Per pixel over the first axis: the mean, and (when ``with_var``) the unbiased variance of
+    the mean, float64 inside, as numpy's ``mean`` and ``var(ddof=1)`` compute them: a sum, then
+    the sum of squared deviations from that mean, each divided at the end."""
+    f, h, w = stack.shape
+    acc = np.empty(w, np.float64)
+    mu = np.empty(w, np.float64)
+    for r in range(h):
+        _row_sum(stack, r, acc)
+        for c in range(w):
+            mu[c] = acc[c] / f
+            mean[r, c] = np.float32(mu[c])
+        if with_var:
+            for c in range(w):
+                acc[c] = 0.0
+            for i in range(f):
+                row = stack[i, r]
+                for c in range(w):
+                    d = np.float64(row[c]) - mu[c]
+                    acc[c] += d * d
+            for c in range(w):
+                var[r, c] = np.float32(acc[c] / (f - 1) / f)
+
+
+def mean_var_into(stack: np.ndarray, *, mean: np.ndarray, var: np.ndarray | None) -> None:
+    """Fill ``mean`` (H, W) float32 with the per-pixel mean of ``stack`` (F, H, W, any real
+    dtype) and ``var`` (or skip it: None) with the variance of that mean: the arithmetic of
+    :func:`fusion.polarization.mean_frames`, which checks the arguments. One pass a row, with
+    the interpreter lock released: a capture's averages run beside a live display."""
+    with_var = var is not None
+    _mean_var_kernel(stack, mean, mean if var is None else var, with_var)

@@ -311,10 +311,29 @@ def mean_frames(frames: Sequence[np.ndarray] | np.ndarray) -> tuple[np.ndarray, 
     f = stack.shape[0]
     if f < 2:
         raise ValueError(f"frames: need at least 2 repeated frames to estimate noise, got {f}")
-    x = stack.astype(np.float64, copy=False)
-    mean = x.mean(axis=0)
-    var = x.var(axis=0, ddof=1) / f
-    return mean.astype(np.float32), var.astype(np.float32)
+    return _mean_var(stack, with_var=True)
+
+
+def frame_mean(frames: Sequence[np.ndarray] | np.ndarray) -> np.ndarray:
+    """The per-pixel average of F ≥ 1 frames (H, W), float32: :func:`mean_frames`'s mean, to the
+    bit, without its variance."""
+    stack = _as_stack(frames, "frames")
+    return _mean_var(stack, with_var=False)[0]
+
+
+def _mean_var(stack: np.ndarray, *, with_var: bool) -> tuple[np.ndarray, np.ndarray]:
+    # One compiled pass a row (fusion.fastmath), float64 inside as numpy's mean and var(ddof=1)
+    # are, so the same values; as numpy calls these took 0.3-0.6 s of a capture's end for 8
+    # frames an angle and held the interpreter lock between their passes.
+    from fusion import fastmath
+
+    if not np.issubdtype(stack.dtype, np.number) or np.issubdtype(stack.dtype, np.complexfloating):
+        raise ValueError(f"frames must be real numbers, got dtype {stack.dtype}")
+    stack = np.ascontiguousarray(stack)
+    mean = np.empty(stack.shape[1:], np.float32)
+    var = np.empty(stack.shape[1:], np.float32) if with_var else None
+    fastmath.mean_var_into(stack, mean=mean, var=var)
+    return mean, (mean if var is None else var)
 
 
 def stokes_variance(

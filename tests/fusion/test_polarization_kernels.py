@@ -11,7 +11,14 @@ import numpy as np
 import pytest
 
 from fusion.fastmath import BLOCK
-from fusion.polarization import dop_aop, stokes, stokes_dop_aop, stokes_solver
+from fusion.polarization import (
+    dop_aop,
+    frame_mean,
+    mean_frames,
+    stokes,
+    stokes_dop_aop,
+    stokes_solver,
+)
 
 TOL_RAD = 1e-6
 ANGLES = [0.0, 44.9, 90.1, 135.0]
@@ -176,3 +183,27 @@ def test_stokes_dop_aop_refuses_what_the_two_calls_refuse():
         stokes_dop_aop(images, ANGLES, s0_floor=-1.0)
     with pytest.raises(ValueError, match="angles"):
         stokes_dop_aop(images, ANGLES[:3])
+
+
+@pytest.mark.parametrize(("dtype", "n_frames"), [(np.uint8, 8), (np.uint16, 2), (np.float32, 3),
+                                                 (np.float64, 5)])
+def test_frame_averages_are_numpys_float64_mean_and_var_to_the_bit(dtype, n_frames):
+    """mean_frames and frame_mean against numpy's mean and var(ddof=1) / F in float64, rounded
+    to float32 once: the compiled pass keeps numpy's order of additions, so the bits agree,
+    NaN frames included."""
+    rng = np.random.default_rng(10)
+    stack = rng.normal(200, 60, (n_frames, 7, 2 * BLOCK + 3)).clip(0, 4000).astype(dtype)
+    if np.issubdtype(dtype, np.floating):
+        stack[1, 2, ::5] = np.nan
+    x = stack.astype(np.float64)
+    mean_ref = x.mean(axis=0).astype(np.float32)
+    var_ref = (x.var(axis=0, ddof=1) / n_frames).astype(np.float32)
+    mean, var = mean_frames(stack)
+    np.testing.assert_array_equal(mean, mean_ref)
+    np.testing.assert_array_equal(var, var_ref)
+    np.testing.assert_array_equal(frame_mean(stack), mean_ref)
+    np.testing.assert_array_equal(frame_mean(stack[:1]), stack[0].astype(np.float32))
+    np.testing.assert_array_equal(frame_mean(list(stack[::2])), x[::2].mean(axis=0)
+                                  .astype(np.float32))
+    with pytest.raises(ValueError, match="real numbers"):
+        frame_mean(stack.astype(np.complex64))
