@@ -231,7 +231,10 @@ class FrameAssembler:
         while i < n:
             k = self._in_order_run(pk, h, i)
             if k == 0:
-                out += self.push(pk[i].tobytes(), int(th[i]))
+                if self._opens_next(pk, h, i, int(th[i])):
+                    out = self._deliver_held(out)
+                else:
+                    out += self.push(pk[i].tobytes(), int(th[i]))
                 i += 1
                 continue
             cur = self._cur
@@ -254,6 +257,27 @@ class FrameAssembler:
             out = self._deliver_held(out)
             i += k
         return out
+
+    def _opens_next(self, pk: np.ndarray, h: _BatchHeaders, i: int, t_host_ns: int) -> bool:
+        """Open the next frame with datagram ``i`` as :meth:`push` would, where it plainly
+        starts one (every frame of a clean stream starts so); False, and nothing done, else.
+
+        Plainly: a valid packet of the open frame's layout whose slot that frame holds and
+        which is later than all of it, with no frame held before it. Such a packet is no
+        repeat (a repeat carries its original's time, at most the frame's latest), does not
+        fit (its slot is taken) and is not late, so push counts the frames lost between and
+        opens a frame with it; this does the same without push's per-packet checks.
+        """
+        cur = self._cur
+        if cur is None or self._prev is not None or not h.fast[i]:
+            return False
+        layout, seq, t = h.layout[h.kind[i]], int(h.seq[i]), int(h.t_ns[i])
+        if layout is not cur.layout or not cur.filled[seq] or t <= cur.t_max:
+            return False
+        self._count_lost_frames(cur, seq, t)
+        self._prev, self._cur = cur, self._open(layout)
+        self._place(self._cur, seq, t, pk[i], t_host_ns)
+        return True
 
     def _in_order_run(self, pk: np.ndarray, h: _BatchHeaders, i: int) -> int:
         """How many datagrams from ``i`` on :meth:`push` would place, in order, in the open frame.
@@ -394,8 +418,12 @@ class FrameAssembler:
         t_hi = int(frame.t_dev[seq + 1 :][upper].min()) if upper.any() else t
         return t_lo <= t <= t_hi
 
-    def _place(self, frame: _Open, seq: int, t: int, payload: bytes, t_host_ns: int) -> None:
-        frame.buf[seq] = np.frombuffer(payload, dtype=np.uint8)
+    def _place(
+        self, frame: _Open, seq: int, t: int, payload: bytes | np.ndarray, t_host_ns: int
+    ) -> None:
+        frame.buf[seq] = (
+            payload if isinstance(payload, np.ndarray) else np.frombuffer(payload, np.uint8)
+        )
         frame.filled[seq] = True
         frame.t_dev[seq] = t
         frame.t_host[seq] = t_host_ns

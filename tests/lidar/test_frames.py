@@ -348,3 +348,21 @@ def test_a_late_repeat_still_finds_the_frame_delivered_last_when_buffers_are_reu
     for g, r in zip(got, ref, strict=True):
         for name in ("xyz", "distance", "flags", "t_ns", "valid", "missing"):
             np.testing.assert_array_equal(getattr(g, name), getattr(r, name), name)
+
+
+def test_a_clean_stream_goes_by_push_only_for_its_first_packet(a1: Capture) -> None:
+    # Every later frame opens in bulk (push_batch's own path, checked above to give push's
+    # frames and counts), not one push per frame.
+    calls = []
+
+    class Counting(FrameAssembler):
+        def push(self, payload: bytes, t_host_ns: int) -> list[LidarFrame]:
+            calls.append(t_host_ns)
+            return super().push(payload, t_host_ns)
+
+    clean = a1.payloads()
+    asm = Counting(load_calibration(a1.cal))
+    pk = np.frombuffer(b"".join(p for _, p in clean), np.uint8).reshape(-1, 1304)
+    frames = asm.push_batch(pk, np.array([t for t, _ in clean], dtype=np.int64)) + asm.finish()
+    assert len(frames) == a1.frames and asm.totals.received == len(clean)
+    assert calls == [clean[0][0]]
