@@ -45,7 +45,11 @@ MAGIC_US = 0xA1B2C3D4
 MAGIC_NS = 0xA1B23C4D
 PCAPNG_SHB = 0x0A0D0D0A
 SNAPLEN = 262144
-CHUNK_BYTES = 1 << 22  # how much of a capture one batch of records covers
+# How much of a capture one batch of records covers. 1 MiB (~5 ML-30S frames) rather than
+# 4 MiB: the buffer, the frames decoded from it and their tables then share a core's L2
+# instead of the buffer evicting them every chunk; replay 0.46 -> 0.41 ms a frame (CPU
+# time, alternating in one process), while 512 kiB pays its per-chunk work too often.
+CHUNK_BYTES = 1 << 20
 _RECORD_ROOM = 16 + 65536  # a record header and a jumbo frame: what a chunk's torn end can be
 
 LINKTYPE_NULL = 0
@@ -322,15 +326,15 @@ def _classic_chunks(
     while True:
         # The last chunk's torn record first, then the file read straight in behind it: one
         # buffer a chunk (read() then tail + block was two), or with ``reuse`` one for the
-        # whole file: a fresh 4 MiB buffer costs its page faults every chunk, 0.1 ms a frame
-        # of replay in system time.
+        # whole file: a fresh buffer costs its page faults every chunk (4 MiB ones: 0.1 ms a frame
+        # of replay in system time).
         need = len(tail) + chunk_bytes
         if store is not None and len(store) >= need:
             buf = store
         else:
             # Room for a torn record on top of the chunk, so the next chunk (the chunk plus
             # this one's torn tail) still fits: sized at ``need`` alone it was made afresh for
-            # most chunks, zeroed and faulted in, 4 MiB each (0.02 ms a frame of replay).
+            # most chunks, zeroed and faulted in.
             buf = bytearray(need + (_RECORD_ROOM if reuse else 0))
             store = buf if reuse else None
         buf[: len(tail)] = tail
