@@ -9,7 +9,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from tests.bench.run import Case, Measurement, time_ms
+from tests.bench.run import Case, Measurement, as_avx2, simd_level, time_ms
 
 ON_ONE_CORE = "1 core, single-threaded BLAS"
 CPU_TIME = "thread CPU time"
@@ -18,18 +18,6 @@ CPU_TIME = "thread CPU time"
 def cpu_ms(fn: Callable[[], object]) -> float:
     """Median thread CPU time of ``fn()``, ms (:func:`tests.bench.run.time_ms`)."""
     return time_ms(fn, repeat=50, warmup=5, clock=time.thread_time_ns)
-
-
-def simd_level() -> str:
-    """The widest x86 SIMD level numpy's own loops run on here (its dispatch: X86_V4 is
-    AVX-512, where numpy's float32 arctan2 is vectorised; X86_V3 is AVX2)."""
-    from numpy._core._multiarray_umath import __cpu_features__ as found
-
-    for level, name in (("X86_V4", "AVX-512"), ("X86_V3", "AVX2"), ("X86_V2", "SSE4.2")):
-        if found.get(level):
-            return f"numpy on {name} ({level})"
-    simd = [k for k in ("ASIMD", "NEON", "VSX") if found.get(k)]
-    return f"numpy on {simd[0] if simd else 'no SIMD found'}"
 
 
 def _stokes_case(one_pass: bool = True) -> Measurement:
@@ -42,37 +30,7 @@ def _stokes_case(one_pass: bool = True) -> Measurement:
         lambda: dop_aop(stokes(images, angles)))
     how = "stokes_dop_aop" if one_pass else "stokes, then dop_aop"
     return Measurement(cpu_ms(fn), "ms", f"4 x 720x576 float32, {how}, {ON_ONE_CORE}, "
-                       f"{CPU_TIME}, {simd_level()}{_numba_target()}")
-
-
-# What numpy and numba leave out to run as on an AVX2 machine without AVX-512: numpy's dispatch
-# stops at X86_V3 (its float32 arctan2 then runs one element at a time), numba compiles for
-# Haswell. The memory system stays this machine's.
-AS_AVX2 = {"NPY_DISABLE_CPU_FEATURES": "X86_V4", "NUMBA_CPU_NAME": "haswell"}
-
-_CASE_SCRIPT = """
-import sys
-from tests.bench import bench_fusion
-m = getattr(bench_fusion, sys.argv[1])()
-print(m.median)
-print(m.on)
-"""
-
-
-def _numba_target() -> str:
-    name = os.environ.get("NUMBA_CPU_NAME")
-    return f", numba for {name}" if name else ""
-
-
-def _as_avx2(case: str) -> Measurement:
-    """``case`` (a function of this module) measured in a process set up by :data:`AS_AVX2`."""
-    import subprocess
-    import sys
-
-    run = subprocess.run([sys.executable, "-c", _CASE_SCRIPT, case], check=True, text=True,
-                         capture_output=True, env={**os.environ, **AS_AVX2})
-    value, note = run.stdout.strip().splitlines()[-2:]
-    return Measurement(float(value), "ms", note)
+                       f"{CPU_TIME}, {simd_level(numba=True)}")
 
 
 def _polanalyser_case() -> Measurement:
@@ -167,9 +125,9 @@ def cases() -> list[Case]:
         Case("stokes+dop+aop 4x720x576 float32 (polanalyser, for comparison)",
              _polanalyser_case),
         Case("stokes+dop+aop 4x720x576 float32 as on AVX2",
-             functools.partial(_as_avx2, "_stokes_case")),
+             functools.partial(as_avx2, __name__, "_stokes_case")),
         Case("stokes+dop+aop 4x720x576 float32 (polanalyser) as on AVX2",
-             functools.partial(_as_avx2, "_polanalyser_case")),
+             functools.partial(as_avx2, __name__, "_polanalyser_case")),
         Case("stokes + lidar kernels first run (compile)",
              functools.partial(_kernel_compile_case, True)),
         Case("stokes + lidar kernels later runs (cached)",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import resource
 import subprocess
@@ -12,20 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.bench.run import Case, Measurement
+from tests.bench.run import Case, Measurement, as_avx2, simd_level
 from tests.conftest import shared_data_dir
 
-
-def _simd() -> str:
-    """The widest x86 vector extension numpy found on this CPU (the figures depend on it)."""
-    try:
-        from numpy._core._multiarray_umath import __cpu_features__ as have
-    except ImportError:  # numpy < 2
-        from numpy.core._multiarray_umath import __cpu_features__ as have
-    return next((k for k in ("AVX512_SKX", "AVX512F", "AVX2", "SSE42") if have.get(k)), "no SIMD")
-
-
-ON_ONE_CORE = f"1 core, {_simd()}, CPU time"
+ON_ONE_CORE = f"1 core, {simd_level(numba=True)}, CPU time"
 
 
 def time_ms(fn: Callable[[], object], *, repeat: int = 30, warmup: int = 3) -> float:
@@ -237,6 +228,10 @@ def cases() -> list[Case]:
         Case("lidar assemble + decode, one push a packet", _push_case),
         Case("lidar pcap -> XYZ, per frame", _replay_frame_case),
         Case("lidar replay speed", _replay_speed_case),
+        Case("lidar pcap -> XYZ, per frame, as on AVX2",
+             functools.partial(as_avx2, __name__, "_replay_frame_case")),
+        Case("lidar replay speed, as on AVX2",
+             functools.partial(as_avx2, __name__, "_replay_speed_case")),
         Case("lidar pcap read rate", _pcap_read_case),
         Case("lidar receiver CPU at line rate", _receiver_cpu_case),
     ]

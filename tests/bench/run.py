@@ -52,6 +52,50 @@ def time_ms(fn: Callable[[], object], *, repeat: int = 30, warmup: int = 3,
     return statistics.median(samples)
 
 
+def simd_level(*, numba: bool = False) -> str:
+    """The widest x86 SIMD level numpy's own loops run on here (its dispatch: X86_V4 is
+    AVX-512, where numpy's float32 arctan2 is vectorised; X86_V3 is AVX2), and with ``numba``
+    the CPU numba compiles for."""
+    from numpy._core._multiarray_umath import __cpu_features__ as found
+
+    levels = [f"numpy on {name} ({level})" for level, name in
+              (("X86_V4", "AVX-512"), ("X86_V3", "AVX2"), ("X86_V2", "SSE4.2")) if found.get(level)]
+    other = [k for k in ("ASIMD", "NEON", "VSX") if found.get(k)]
+    text = levels[0] if levels else f"numpy on {other[0] if other else 'no SIMD found'}"
+    if numba:
+        from llvmlite import binding
+        from numba.core import config
+
+        text += f", numba for {config.CPU_NAME or binding.get_host_cpu_name()}"
+    return text
+
+
+# What numpy and numba leave out to run as on an x86 machine without AVX-512 (AVX2 only): numpy's
+# dispatch stops at X86_V3 (its float32 arctan2 then runs one element at a time), numba compiles
+# for Haswell. The caches and memory stay this machine's.
+AS_AVX2 = {"NPY_DISABLE_CPU_FEATURES": "X86_V4", "NUMBA_CPU_NAME": "haswell"}
+
+_CASE_SCRIPT = """
+import importlib, sys
+m = getattr(importlib.import_module(sys.argv[1]), sys.argv[2])()
+print(m.median)
+print(m.unit)
+print(m.on)
+"""
+
+
+def as_avx2(module: str, case: str) -> Measurement:
+    """``module.case()`` measured in a fresh process set up by :data:`AS_AVX2` (pinned to this
+    process's core), so an AVX-512 host also prints what an AVX2 machine's code paths give."""
+    import subprocess
+
+    run = subprocess.run([sys.executable, "-c", _CASE_SCRIPT, module, case], check=True,
+                         text=True, capture_output=True, env={**os.environ, **AS_AVX2})
+    median, unit, on = run.stdout.strip().splitlines()[-3:]
+    return Measurement(float(median), unit,
+                       f"{on} (as on AVX2)")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("-k", default="", help="run only cases whose name contains this")
