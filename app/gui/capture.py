@@ -85,8 +85,7 @@ def polar_images(session_dir: Path, angles_deg: tuple[float, ...]) -> PolarImage
     stack = [s.read_image(image_rel(a)).astype(np.float32) - np.float32(black)
              for a in angles_deg]
     at = [float(reached.get(f"{a:g}", a)) for a in angles_deg]
-    st = polarization.stokes(stack, at)
-    dop, aop = polarization.dop_aop(st, s0_floor=1.0)
+    st, dop, aop = polarization.stokes_dop_aop(stack, at, s0_floor=1.0)
     return PolarImages(st[0], dop, aop, stretch_u8(np.nan_to_num(st[0])), colour_levels(dop))
 
 
