@@ -51,6 +51,7 @@ class Gui:
     devices: DeviceSet
     log_handler: BridgeLogHandler
     keeper: BenchKeeper
+    capture: CapturePage | None = None
 
     def replay(self, session: Path) -> None:
         """Replay ``session`` through ``polarfuse sim replay`` and point every page at it (the
@@ -76,7 +77,11 @@ class Gui:
                 self.devices.disconnect(name)
 
     def close(self) -> None:
-        self.devices.close()
+        # The devices first, for good: a capture cancelled below connects them again at its
+        # end, and that must now do nothing (the bench would be talking to a closed app).
+        self.devices.end()
+        if self.capture is not None:
+            self.capture.end()
         self.keeper.close()
         self.bridge.drain()
         self.bridge.stop()
@@ -96,13 +101,13 @@ def build(endpoints: Endpoints, *, cal: str | None = None, sessions_dir: Path | 
     devices = DeviceSet(endpoints, emit=bridge.post, cal=cal)
     window = MainWindow(bridge)
     window.add_page(DevicesPage(devices, bridge), "Devices")
-    window.add_page(CapturePage(window, devices, folder=sessions_dir or Path.cwd(), cal=cal),
-                    "Capture")
+    capture = CapturePage(window, devices, folder=sessions_dir or Path.cwd(), cal=cal)
+    window.add_page(capture, "Capture")
     window.add_page(CalibrationPage(window, folder=sessions_dir, k_json=k_json), "Calibration")
     window.add_page(FusionPage(window, calib=calib), "Fusion")
     sessions_page = SessionsPage(window, folder=sessions_dir)
     window.add_page(sessions_page, "Sessions")
-    gui = Gui(window, bridge, devices, handler, BenchKeeper(emit=bridge.post))
+    gui = Gui(window, bridge, devices, handler, BenchKeeper(emit=bridge.post), capture)
     sessions_page.replay = gui.replay
     bridge.other.connect(gui.bench_ended)
     if session is not None:

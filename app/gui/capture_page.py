@@ -16,6 +16,7 @@ from app.gui.views import ImagePanel
 from app.gui.window import MainWindow
 
 JOB = "capture"
+CANCEL_WAIT_S = 30.0  # a cancelled capture stops within a frame or a move; slack for a loaded box
 
 
 class CapturePage(QtWidgets.QWidget):
@@ -28,6 +29,7 @@ class CapturePage(QtWidgets.QWidget):
         self.devices = devices
         self.cal = Path(cal) if cal else None
         self.run: CaptureRun | None = None
+        self.job: Job | None = None
         self.last_event: CaptureEvent | None = None
         self.result: JobDone | None = None
         self.polar: PolarImages | None = None
@@ -133,7 +135,7 @@ class CapturePage(QtWidgets.QWidget):
         self.overall.setValue(0)
         self.run = CaptureRun(out, self.devices, settings=settings, cal=self.cal,
                               emit=self.window_.bridge.post, overwrite=self.overwrite.isChecked())
-        Job(JOB, self.run, emit=self.window_.bridge.post).start()
+        self.job = Job(JOB, self.run, emit=self.window_.bridge.post).start()
         self.start_btn.setEnabled(False)
         self.cancel_btn.setEnabled(True)
         self.status.setText(f"capturing into {out} …")
@@ -144,6 +146,14 @@ class CapturePage(QtWidgets.QWidget):
         if self.run is not None:
             self.run.cancel()
             self.status.setText("cancelling …")
+
+    def end(self, timeout_s: float = CANCEL_WAIT_S) -> None:
+        """The app is closing: cancel a capture still running and wait up to ``timeout_s``
+        for it to close the devices it opened (the session is left readable, as Cancel
+        leaves it)."""
+        self.cancel()
+        if self.job is not None:
+            self.job.join(timeout_s)
 
     @QtCore.Slot(object)
     def _event(self, ev: object) -> None:

@@ -139,10 +139,15 @@ class DeviceController:
         # start() and stop() come from different threads (a capture's end connects again while
         # the window closes): a thread made but not yet started must never be seen by stop().
         self._starting = threading.Lock()
+        self._ended = False  # end() was called: the app is closing, nothing opens the device
 
     def start(self) -> None:
-        """Start the thread (at once; after a ``stop`` still in progress, once that ends)."""
+        """Start the thread (at once; after a ``stop`` still in progress, once that ends);
+        refused, with a log line, once :meth:`end` was called."""
         with self._starting:
+            if self._ended:
+                log.info("%s: not connected again, the app is closing", self.device)
+                return
             old = self._thread
             if old is not None and old.is_alive():
                 if not self._stop.is_set():
@@ -169,6 +174,13 @@ class DeviceController:
         if timeout_s is not None and thread is not None and \
                 thread is not threading.current_thread():
             thread.join(timeout_s)
+
+    def end(self, timeout_s: float | None = 5.0) -> None:
+        """Stop for good (the app is closing): every later ``start``, a pending restart's
+        included, is refused, so no job ending afterwards opens the device again."""
+        with self._starting:
+            self._ended = True
+        self.stop(timeout_s)
 
     def should_stop(self) -> bool:
         return self._stop.is_set()
@@ -493,6 +505,10 @@ class DeviceSet:
                  retry_s: float = 1.0) -> None:
         self.emit = emit
         self.retry_s = retry_s
+        # connect/retarget (job threads: a capture's end, a replay) against end (the window
+        # closing, GUI thread): once ended, no controller is made or started again.
+        self._lock = threading.RLock()
+        self.ended = False
         self._make(endpoints, cal)
 
     def retarget(self, endpoints: Any, *, cal: str | AngleTable | None = None,
@@ -501,8 +517,11 @@ class DeviceSet:
         devices), connected but those in ``leave`` ({device: why}, shown as its light's
         reason); the pages keep this object, so they follow."""
         self.close()
-        self._make(endpoints, cal)
-        self.connect_all(leave=leave)
+        with self._lock:
+            if self.ended:
+                return
+            self._make(endpoints, cal)
+            self.connect_all(leave=leave)
 
     def _make(self, endpoints: Any, cal: str | AngleTable | None) -> None:
         retry_s, emit = self.retry_s, self.emit
@@ -522,11 +541,16 @@ class DeviceSet:
         return ctl
 
     def connect(self, name: str) -> None:
-        ctl = self.get(name)
-        if ctl is None:
-            self.emit(health.off(name, f"no {name} given"))
-            return
-        ctl.start()
+        """Start ``name``'s controller; nothing once :meth:`end` was called."""
+        with self._lock:
+            if self.ended:
+                log.info("%s: not connected, the app is closing", name)
+                return
+            ctl = self.get(name)
+            if ctl is None:
+                self.emit(health.off(name, f"no {name} given"))
+                return
+            ctl.start()
 
     def disconnect(self, name: str) -> None:
         ctl = self.get(name)
@@ -542,8 +566,25 @@ class DeviceSet:
                 self.connect(name)
 
     def close(self, timeout_s: float = 5.0) -> None:
-        """Stop every controller and wait for each (at exit)."""
-        ctls = [c for c in (self.polarizer, self.camera, self.lidar) if c is not None]
+        """Stop every controller and wait for each (a capture borrowing the devices; the
+        set can be connected again)."""
+        self._stop_all(self._controllers(), timeout_s)
+
+    def end(self, timeout_s: float = 5.0) -> None:
+        """Stop every controller for good and wait for each (at exit): a ``connect`` or
+        ``retarget`` after this, from a capture or replay ending late, does nothing."""
+        with self._lock:
+            self.ended = True
+            ctls = self._controllers()
+            for c in ctls:
+                c.end(timeout_s=None)
+        self._stop_all(ctls, timeout_s)
+
+    def _controllers(self) -> list[DeviceController]:
+        return [c for c in (self.polarizer, self.camera, self.lidar) if c is not None]
+
+    @staticmethod
+    def _stop_all(ctls: list[DeviceController], timeout_s: float) -> None:
         for c in ctls:
             c.stop(timeout_s=None)
         for c in ctls:

@@ -87,3 +87,54 @@ def test_opened_session_shows_its_means_and_polarization(gui, qtbot, tmp_path, s
     assert np.nanmedian(page.polar.aop_deg) == pytest.approx(aop, abs=0.05)
     assert np.nanmedian(page.polar.s0) == pytest.approx(s0, rel=1e-3)
     assert all(p.shown == 1 for p in page.means.values())
+
+
+LINGER_S = 5.0  # what "a short while after close" allows the app's threads to end in
+
+
+@pytest.mark.slow
+def test_closing_the_window_mid_capture_opens_no_device_again(qtbot, sim_bench, cal_path,
+                                                               tmp_path):
+    """The capture's end connects the devices again; after the window closed it must not:
+    no controller running or holding its device, and no thread of the app left."""
+    import threading
+    import time
+
+    from app.gui.app import WARM, build
+    from app.gui.controllers import WorkerStatus
+
+    before = set(threading.enumerate())
+    g = build(sim_bench.endpoints, cal=cal_path, sessions_dir=tmp_path)
+    qtbot.addWidget(g.window)
+    g.window.show()
+    page = g.window.page("Capture")
+    _ready(g, qtbot)
+    # the kernels' first compile (a cold cache) is no thread the close could end
+    qtbot.waitUntil(lambda: all(t.name != f"job {WARM}" for t in threading.enumerate()),
+                    timeout=CAPTURE_MS)
+    page.out.setText(str(tmp_path / "closed"))
+    page.frames.setValue(8)
+    page.start_btn.click()
+    qtbot.waitUntil(lambda: page.last_event is not None
+                    and page.last_event.kind == "frame", timeout=CAPTURE_MS)
+    g.window.close()
+    t0 = time.monotonic()
+    g.close()  # what `run` does once the event loop returns
+    close_s = time.monotonic() - t0
+    deadline = time.monotonic() + LINGER_S
+    while time.monotonic() < deadline:
+        left = [t for t in threading.enumerate() if t not in before and t.is_alive()]
+        if not left:
+            break
+        time.sleep(0.1)
+    ctls = [g.devices.polarizer, g.devices.camera, g.devices.lidar]
+    assert all(c is not None for c in ctls)
+    time.sleep(1.5 * max(c.retry_s for c in ctls))  # a late start would be running by now
+    left = [t.name for t in threading.enumerate() if t not in before and t.is_alive()]
+    assert not left, f"threads left {LINGER_S} s after close ({close_s:.1f} s): {left}"
+    for c in ctls:
+        assert not c.running and c.status in (WorkerStatus.STOPPED, WorkerStatus.IDLE), c
+    assert g.devices.polarizer.pol is None
+    assert g.devices.camera._src is None and g.devices.lidar._src is None
+    s = open_session(tmp_path / "closed")  # the cancelled capture left it readable
+    assert s.manifest["complete"] is False

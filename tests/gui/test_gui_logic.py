@@ -311,3 +311,45 @@ def test_a_controller_stopped_while_another_thread_starts_it_never_fails():
     t.join()
     ctl.stop(timeout_s=1.0)
     assert not errors, errors
+
+
+def test_an_ended_device_set_refuses_every_later_connect():
+    """After ``end`` (the window closed) neither a connect, a retarget nor a restart queued
+    before it (connect right after disconnect) starts a controller again."""
+    import threading
+    import time
+
+    from app.gui.controllers import DeviceController, DeviceSet, WorkerStatus
+    from app.gui.simbench import Endpoints
+
+    opened: list[str] = []
+
+    class Slow(DeviceController):
+        def startup(self) -> None:
+            opened.append(self.endpoint)
+
+        def execute(self) -> None:
+            self._stop.wait()
+
+        def shutdown(self) -> None:
+            time.sleep(0.3)  # closing takes a while: a start meanwhile is queued as a restart
+
+    ctl = Slow("dev", emit=lambda ev: None, retry_s=0.0)
+    ctl.start()
+    deadline = time.monotonic() + 5.0
+    while ctl.status is not WorkerStatus.RUNNING and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert opened == ["dev"]
+    ctl.stop(timeout_s=None)
+    ctl.start()  # queued: runs once the old thread has closed the device
+    ctl.end(timeout_s=5.0)
+    time.sleep(0.5)
+    ctl.start()
+    assert opened == ["dev"] and not ctl.running
+    assert not [t for t in threading.enumerate() if t.name == "gui device"]
+
+    devices = DeviceSet(Endpoints(), emit=lambda ev: None)
+    devices.end()
+    devices.retarget(Endpoints(polarizer="/dev/null", camera="tcp://127.0.0.1:9"))
+    devices.connect_all()
+    assert devices.polarizer is None and devices.camera is None
