@@ -58,6 +58,8 @@ class PoseView:
     pano_corners_px : (N, 2) where the board's LiDAR corners fall on the panorama (NaN: no
         slot); s0_levels : S0's display levels (1st, 99.5th percentile). Both made with the
         rest on the job thread, so showing a pose computes nothing on the GUI thread.
+    images : {0, 45, 90, 135: (H, W) DN}, the per-angle images S0 was made of: a manual
+        pair's DoP and AoP are read off them as the board's own pairs' are.
     """
 
     session: Path
@@ -68,6 +70,7 @@ class PoseView:
     pano_map: dict[str, np.ndarray]
     pano_corners_px: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2)))
     s0_levels: tuple[float, float] = (0.0, 1.0)
+    images: dict[int, np.ndarray] = dataclasses.field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -103,7 +106,7 @@ def load_pose(session: str | Path, *, camera: Camera | None = None) -> PoseView:
     cloud = accumulate(fi.dirs_lidar, fi.range_m, fi.intensity)
     img, slot_map = panorama(fi.dirs_lidar, fi.intensity, fi.range_m > 0, px_per_deg=PX_PER_DEG)
     s0 = _s0(fi.images)
-    view = PoseView(root, found, s0, cloud, img, slot_map)
+    view = PoseView(root, found, s0, cloud, img, slot_map, images=dict(fi.images))
     lo, hi = (float(v) for v in np.percentile(s0, [1.0, 99.5]))
     return dataclasses.replace(view, pano_corners_px=corners_on_panorama(view),
                                s0_levels=(lo, hi if hi > lo else lo + 1.0))
@@ -111,12 +114,35 @@ def load_pose(session: str | Path, *, camera: Camera | None = None) -> PoseView:
 
 @dataclass(frozen=True)
 class ManualPair:
-    """A pair picked by hand on pose ``pose``: pixel (u, v) and the LiDAR point of ``slot``."""
+    """A pair picked by hand on pose ``pose``: pixel (u, v) and the LiDAR point of ``slot``,
+    with what the board's own pairs carry for paper-polar: DoP ([0, 1]) and AoP (degrees) at
+    the pixel, and the slot's reflectivity (0–255)."""
 
     pose: int
     uv_px: tuple[float, float]
     slot: int
     xyz_m: tuple[float, float, float]
+    dop: float
+    aop_deg: float
+    intensity: float
+
+
+def manual_pair(view: PoseView, pose: int, uv_px: tuple[float, float], slot: int
+                ) -> ManualPair | None:
+    """The pair of pixel ``uv_px`` and ``slot`` on ``view`` (pose ``pose``), its DoP, AoP and
+    reflectivity taken by the functions :func:`app.calib_board.pose_pairs` takes them by;
+    None when the slot kept no point."""
+    from app.calib_board import _polarization_at, _reflectivity_near
+
+    xyz = view.point_of_slot(slot)
+    if xyz is None:
+        return None
+    u, v = (float(c) for c in uv_px)
+    dop, aop = _polarization_at(view.images, np.array([[u, v]]))
+    x, y, z = (float(c) for c in xyz)
+    intensity = _reflectivity_near(view.cloud, xyz[None])
+    return ManualPair(pose, (u, v), slot, (x, y, z), float(dop[0]), float(aop[0]),
+                      float(intensity[0]))
 
 
 @dataclass(frozen=True)
@@ -167,7 +193,10 @@ def _pose_inputs(poses: list[PoseView], sel: Selection
         if picked:
             extra = Pairs(np.array([m.uv_px for _, m in picked]),
                           np.array([m.xyz_m for _, m in picked]),
-                          sigma_px=np.full(len(picked), MANUAL_SIGMA_PX), source=SOURCE)
+                          sigma_px=np.full(len(picked), MANUAL_SIGMA_PX),
+                          dop=np.array([m.dop for _, m in picked]),
+                          aop_deg=np.array([m.aop_deg for _, m in picked]),
+                          intensity=np.array([m.intensity for _, m in picked]), source=SOURCE)
             parts.append(dataclasses.replace(pp, pairs=extra))
             refs += [PairRef(i, k, manual=True) for k, _ in picked]
         pairs, _ = join(parts, SOURCE)

@@ -466,13 +466,12 @@ class CalibrationPage(QtWidgets.QWidget):
             self.status.setText("click a pixel on S0 first")
             return
         slot = view.slot_at(u_px, v_px)
-        xyz = None if slot is None else view.point_of_slot(slot)
-        if slot is None or xyz is None:
+        pair = None if slot is None else cm.manual_pair(view, i, self.pending_pixel, slot)
+        if pair is None:
             self.status.setText(f"no LiDAR return at panorama ({u_px:.0f}, {v_px:.0f}): "
                                 "pick a lit pixel")
             return
-        x, y, z = (float(c) for c in xyz)
-        self.selection.manual.append(cm.ManualPair(i, self.pending_pixel, slot, (x, y, z)))
+        self.selection.manual.append(pair)
         self.pending_pixel = None
         self.image_pick.setData([], [])
         self.add_btn.setChecked(False)
