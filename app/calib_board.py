@@ -65,7 +65,7 @@ class BoardMiss:
     why: str
 
 
-def _s0(images: dict[int, np.ndarray]) -> np.ndarray:
+def s0_image(images: dict[int, np.ndarray]) -> np.ndarray:
     return 0.5 * (images[0] + images[45] + images[90] + images[135])
 
 
@@ -80,7 +80,7 @@ def pose_pairs(session: str | Path, *, geometry: BoardGeometry = BENCH_BOARD,
 
     name = str(session)
     fi = read_session(session) if inputs is None else inputs
-    board_img = find_board(_s0(fi.images), geometry, camera=camera)
+    board_img = find_board(s0_image(fi.images), geometry, camera=camera)
     if board_img is None:
         return BoardMiss(name, "camera", f"no {geometry.cols}x{geometry.rows} checker in S0")
     cloud = accumulate(fi.dirs_lidar, fi.range_m, fi.intensity, min_returns=3)
@@ -113,9 +113,9 @@ def pose_pairs(session: str | Path, *, geometry: BoardGeometry = BENCH_BOARD,
         f_px = float(fi.images[0].shape[1])  # about the focal length of a 40–60° lens
     depth_m = np.maximum(xyz[:, 1], 0.1)  # the LiDAR's boresight is near the camera's
     sigma = np.sqrt(sig_img**2 + (f_px * sig_lid / depth_m) ** 2)
-    dop, aop = _polarization_at(fi.images, uv)
+    dop, aop = polarization_at(fi.images, uv)
     pairs = Pairs(uv, xyz, sigma_px=np.maximum(sigma, 0.05), dop=dop, aop_deg=aop,
-                  intensity=_reflectivity_near(cloud, xyz), source=name)
+                  intensity=reflectivity_near(cloud, xyz), source=name)
     h_px, w_px = fi.images[0].shape
     return PosePairs(name, pairs, board_img.corner_sigma_px, float(board.corner_sigma_m.mean()),
                      board, (int(w_px), int(h_px)))
@@ -144,7 +144,7 @@ def board_views(sessions: list[str | Path], *, geometry: BoardGeometry = BENCH_B
     corners, used, missed = [], [], []
     size: tuple[int, int] | None = None
     for i, session in enumerate(sessions):
-        s0 = _s0(read_session(session, max_frames=1).images)
+        s0 = s0_image(read_session(session, max_frames=1).images)
         shape = (int(s0.shape[1]), int(s0.shape[0]))
         if size is not None and shape != size:
             raise ValueError(f"{session}: images {shape[0]}x{shape[1]}, the first session's "
@@ -160,7 +160,7 @@ def board_views(sessions: list[str | Path], *, geometry: BoardGeometry = BENCH_B
     return BoardViews(corners, used, missed, size or (0, 0))
 
 
-def _polarization_at(images: dict[int, np.ndarray], uv: np.ndarray
+def polarization_at(images: dict[int, np.ndarray], uv: np.ndarray
                      ) -> tuple[np.ndarray, np.ndarray]:
     """DoP ([0, 1]) and AoP (degrees) at pixels (N, 2), nearest pixel (for paper-polar)."""
     h, w = images[0].shape
@@ -173,7 +173,7 @@ def _polarization_at(images: dict[int, np.ndarray], uv: np.ndarray
     return dop, np.degrees(0.5 * np.arctan2(s2, s1)) % 180.0
 
 
-def _reflectivity_near(cloud: Any, xyz: np.ndarray) -> np.ndarray:
+def reflectivity_near(cloud: Any, xyz: np.ndarray) -> np.ndarray:
     """The LiDAR reflectivity of the cloud point nearest each point (N, 3) (for paper-polar)."""
     from scipy.spatial import cKDTree
 

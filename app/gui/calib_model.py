@@ -96,7 +96,7 @@ class PoseView:
 
 def load_pose(session: str | Path, *, camera: Camera | None = None) -> PoseView:
     """Read one board session and find its board (seconds: run it on a job thread)."""
-    from app.calib_board import _s0  # the S0 the board is looked for in, as the command takes it
+    from app.calib_board import s0_image  # the S0 the board is found in, as the CLI takes it
     from app.cmd_panorama import panorama
     from app.fuse_inputs import read_session
 
@@ -105,7 +105,7 @@ def load_pose(session: str | Path, *, camera: Camera | None = None) -> PoseView:
     found = pose_pairs(root, camera=camera, inputs=fi)
     cloud = accumulate(fi.dirs_lidar, fi.range_m, fi.intensity)
     img, slot_map = panorama(fi.dirs_lidar, fi.intensity, fi.range_m > 0, px_per_deg=PX_PER_DEG)
-    s0 = _s0(fi.images)
+    s0 = s0_image(fi.images)
     view = PoseView(root, found, s0, cloud, img, slot_map, images=dict(fi.images))
     lo, hi = (float(v) for v in np.percentile(s0, [1.0, 99.5]))
     return dataclasses.replace(view, pano_corners_px=corners_on_panorama(view),
@@ -132,15 +132,15 @@ def manual_pair(view: PoseView, pose: int, uv_px: tuple[float, float], slot: int
     """The pair of pixel ``uv_px`` and ``slot`` on ``view`` (pose ``pose``), its DoP, AoP and
     reflectivity taken by the functions :func:`app.calib_board.pose_pairs` takes them by;
     None when the slot kept no point."""
-    from app.calib_board import _polarization_at, _reflectivity_near
+    from app.calib_board import polarization_at, reflectivity_near
 
     xyz = view.point_of_slot(slot)
     if xyz is None:
         return None
     u, v = (float(c) for c in uv_px)
-    dop, aop = _polarization_at(view.images, np.array([[u, v]]))
+    dop, aop = polarization_at(view.images, np.array([[u, v]]))
     x, y, z = (float(c) for c in xyz)
-    intensity = _reflectivity_near(view.cloud, xyz[None])
+    intensity = reflectivity_near(view.cloud, xyz[None])
     return ManualPair(pose, (u, v), slot, (x, y, z), float(dop[0]), float(aop[0]),
                       float(intensity[0]))
 

@@ -19,7 +19,7 @@ def view():
 
 
 def test_a_manual_pair_has_the_polarization_and_reflectivity_of_its_pixel_and_slot(view):
-    from app.calib_board import _polarization_at, _reflectivity_near
+    from app.calib_board import polarization_at, reflectivity_near
     from app.gui import calib_model as cm
 
     auto = view.found.pairs
@@ -29,9 +29,9 @@ def test_a_manual_pair_has_the_polarization_and_reflectivity_of_its_pixel_and_sl
     for uv in (tuple(auto.uv_px[0]), (0.31 * w, 0.77 * h)):  # a board corner; off the board
         pair = cm.manual_pair(view, 0, uv, slot)
         assert pair is not None and pair.slot == slot and np.allclose(pair.xyz_m, xyz)
-        dop, aop = _polarization_at(view.images, np.array([uv]))
+        dop, aop = polarization_at(view.images, np.array([uv]))
         assert (pair.dop, pair.aop_deg) == (dop[0], aop[0])
-        assert pair.intensity == _reflectivity_near(view.cloud, xyz[None])[0]
+        assert pair.intensity == reflectivity_near(view.cloud, xyz[None])[0]
         # and that is the slot's own reflectivity, as the cloud holds it
         k = int(np.flatnonzero(view.cloud.slot == slot)[0])
         assert pair.intensity == pytest.approx(float(view.cloud.intensity[k]), abs=0)
