@@ -4,11 +4,11 @@ The pane's visible corners (LiDAR frame) projected into the image bound its foot
 ``margin_px`` it keeps clear of the frame, which the two sensors see from slightly different
 places. Inside it, S0 (hot pixels removed by a 3 × 3 median, then a Gaussian of ``sigma_px``)
 is compared with the background of its own row: behind a pane stand a far wall and a floor, each
-level across a row but for the lens's fall-off, and the target covers less than half of the
-footprint's width, so a straight line along the row, started at its median and refitted around
-the target (:func:`row_background`), is the background. A pixel belongs to the target where it
-departs from its row by more than ``k_sigma`` times the residual's robust σ; the largest
-connected blob (after an opening and a closing) is the target.
+level across a row but for the lens's fall-off, and the target stands clear of the pane's sides
+(it may cover most of the row), so a straight line along the row, started through the row's two
+ends and refitted around the target (:func:`row_background`), is the background. A pixel
+belongs to the target where it departs from its row by more than ``k_sigma`` times the
+residual's robust σ; the largest connected blob (after an opening and a closing) is the target.
 
 Its lowest edge is found per column to a fraction of a pixel: the crossing, on the smoothed
 column profile, of the level halfway between the target just above the blob's lowest pixel and
@@ -97,21 +97,30 @@ def smooth_s0(s0: np.ndarray, *, sigma_px: float) -> np.ndarray:
     return cv2.GaussianBlur(a, (k, k), sigma_px)
 
 
-def row_background(sm: np.ndarray, footprint: np.ndarray, *, passes: int = 3) -> np.ndarray:
+def row_background(sm: np.ndarray, footprint: np.ndarray, *, passes: int = 3,
+                   band_frac: float = 0.03, min_band_px: int = 6) -> np.ndarray:
     """(H, W) background: per row a straight line in u through the footprint's background.
 
-    It starts at each row's median (the target covers less than half the row) and is refitted
-    by least squares to the pixels within 2.5 robust σ of it, ``passes`` times, so the lens's
-    fall-off toward the image's edge is followed while the target's pixels are left out.
+    It starts at the line through the medians of the row's two ends (``band_frac`` of its
+    footprint pixels at either side, at least ``min_band_px``): the target stands inside the
+    pane, clear of its sides, but may cover most of the row (a cart as wide as the door), so
+    the row's own median may be the target's level. The line is then refitted by least squares
+    to the pixels within 2.5 robust σ of it, ``passes`` times, so the lens's fall-off toward
+    the image's edge is followed while the target's pixels are left out.
     """
-    h, w = sm.shape
+    w = sm.shape[1]
     n = footprint.sum(axis=1)
-    srt = np.sort(np.where(footprint, sm, np.inf), axis=1)
-    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[:, None], axis=1)[:, 0]
-    hi = np.take_along_axis(srt, np.minimum(n // 2, w - 1)[:, None], axis=1)[:, 0]
-    a = np.where(n > 0, 0.5 * (lo + hi), 0.0)
-    b = np.zeros(h)
     u = np.arange(w, dtype=np.float64)[None, :]
+    rank = np.cumsum(footprint, axis=1) - 1  # each footprint pixel's place from the row's left
+    nb = np.maximum(np.round(band_frac * n), min_band_px)[:, None]
+    left = footprint & (rank < nb)
+    right = footprint & (rank >= n[:, None] - nb) & ~left
+    m_l, u_l = _band_median(sm, left), _band_mean_u(left, u)
+    m_r, u_r = _band_median(sm, right), _band_mean_u(right, u)
+    du = u_r - u_l
+    two = (left.sum(1) > 0) & (right.sum(1) > 0) & (du > 0)
+    b = np.where(two, (m_r - m_l) / np.where(two, du, 1.0), 0.0)
+    a = np.where(two, m_l - b * u_l, np.where(n > 0, _band_median(sm, footprint), 0.0))
     for _ in range(passes):
         bg = a[:, None] + b[:, None] * u
         res = sm - bg
@@ -124,6 +133,22 @@ def row_background(sm: np.ndarray, footprint: np.ndarray, *, passes: int = 3) ->
         a = np.where(ok, (s2 * t0 - s1 * t1) / np.where(ok, det, 1.0), a)
         b = np.where(ok, (s0 * t1 - s1 * t0) / np.where(ok, det, 1.0), b)
     return a[:, None] + b[:, None] * u
+
+
+def _band_median(sm: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """(H,) per row the median of ``sm`` over the pixels ``sel`` (0 where none)."""
+    w = sm.shape[1]
+    k = sel.sum(axis=1)
+    srt = np.sort(np.where(sel, sm, np.inf), axis=1)
+    lo = np.take_along_axis(srt, np.maximum((k - 1) // 2, 0)[:, None], axis=1)[:, 0]
+    hi = np.take_along_axis(srt, np.minimum(k // 2, w - 1)[:, None], axis=1)[:, 0]
+    return np.where(k > 0, 0.5 * (lo + hi), 0.0)
+
+
+def _band_mean_u(sel: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(H,) per row the mean column of the pixels ``sel`` (0 where none)."""
+    k = sel.sum(axis=1)
+    return np.where(k > 0, (sel * u).sum(axis=1) / np.maximum(k, 1), 0.0)
 
 
 def segment_target(s0: np.ndarray, footprint: np.ndarray, *, sigma_px: float = 3.0,

@@ -1,7 +1,8 @@
-"""Scene variants read from ``sim/scenes/*.json`` (the cart's distance, size and yaw; the door's
-place; a window with the cart close behind it), rendered at 10⁻² lx, 25 frames per angle: the
-range holds (contact: error ≤ 2 % of range and within 2σ, lateral ≤ 5 cm) and so do the bounds
-(the interval holds the truth, no wider than the geometric one + 10 %).
+"""Scene variants read from ``sim/scenes/*.json`` (the cart's distance, size and yaw, a cart as
+wide as most of the door; the door's place; a window with the cart close behind it), rendered
+at 10⁻² lx, 25 frames per angle: the range holds (contact: error ≤ 2 % of range and within 2σ,
+lateral ≤ 5 cm) and so do the bounds (the interval holds the truth, no wider than the geometric
+one + 10 %).
 """
 
 from __future__ import annotations
@@ -20,7 +21,8 @@ SCENES = Path(__file__).resolve().parents[2] / "sim" / "scenes"
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["door-cart-near", "door-cart-yawed", "door-shifted"])
+@pytest.mark.parametrize("name", ["door-cart-near", "door-cart-yawed", "door-shifted",
+                                  "door-cart-wide"])
 def test_contact_range_holds_on_variants(fuse_session, tmp_path, name):
     res, truth = _fused(fuse_session(str(SCENES / f"{name}.json")), tmp_path)
     t = res.target
