@@ -6,9 +6,10 @@ places. Inside it, S0 (hot pixels removed by a 3 × 3 median, then a Gaussian of
 is compared with the background of its own row: behind a pane stand a far wall and a floor, each
 level across a row but for the lens's fall-off, and the target stands clear of the pane's sides
 (it may cover most of the row), so a straight line along the row, started through the row's two
-ends and refitted around the target (:func:`row_background`), is the background. A pixel
-belongs to the target where it departs from its row by more than ``k_sigma`` times the
-residual's robust σ; the largest connected blob (after an opening and a closing) is the target.
+ends and refitted around the target (:func:`row_background`), is the background. What stands in
+front of the pane is first taken out of the footprint (:func:`less_nearer`). A pixel belongs to
+the target where it departs from its row by more than ``k_sigma`` times the residual's robust
+σ; the largest connected blob (after an opening and a closing) is the target.
 
 Its lowest edge is found per column to a fraction of a pixel: the crossing, on the smoothed
 column profile, of the level halfway between the target just above the blob's lowest pixel and
@@ -74,6 +75,28 @@ def footprint_mask(corners_uv: np.ndarray, size: tuple[int, int], *, margin_px: 
     if margin_px > 0:
         m = cv2.erode(m, np.ones((2 * margin_px + 1, 2 * margin_px + 1), np.uint8))
     return m.astype(bool)
+
+
+def less_nearer(footprint: np.ndarray, zbuffer_m: np.ndarray, pane_depth_m: float, *,
+                in_front_m: float = 0.15, grow_px: int = 3) -> np.ndarray:
+    """``footprint`` less the pixels where the LiDAR sees a surface nearer than the pane.
+
+    Something standing in front of the glass (a cabinet beside a door) hides part of it from
+    the camera; what the camera sees there is that surface, not what stands behind the pane,
+    and no background along the row runs through it. ``zbuffer_m`` (H, W) is the projection's
+    depth buffer (camera z, metres; the pane's own returns left out), ``pane_depth_m`` the
+    pane's nearest camera depth: a pixel whose buffer is ``in_front_m`` nearer than that is
+    taken out, grown by ``grow_px`` for the blur at the surface's outline.
+    """
+    import cv2
+
+    near = footprint & (zbuffer_m < pane_depth_m - in_front_m)
+    if not near.any():
+        return footprint
+    if grow_px > 0:
+        k = np.ones((2 * grow_px + 1, 2 * grow_px + 1), np.uint8)
+        near = cv2.dilate(near.astype(np.uint8), k).astype(bool)
+    return footprint & ~near
 
 
 def destripe(img: np.ndarray, *, width_px: int = 15) -> np.ndarray:

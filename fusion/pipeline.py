@@ -27,7 +27,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from fusion.cloud import SOURCE_IMAGE, Cloud, accumulate
-from fusion.fill import TargetBlob, find_target, footprint_mask, image_points
+from fusion.fill import TargetBlob, find_target, footprint_mask, image_points, less_nearer
 from fusion.glass import Glass, blind_zone, find_glass
 from fusion.glass_image import PaneOutline, refine_outline
 from fusion.paperpolar import PAPER_POLAR, PolarDepth, fit_polar_depth, polar_target
@@ -165,11 +165,14 @@ def fuse(images: dict[float, np.ndarray], dirs_lidar: np.ndarray, range_m: np.nd
                                                  "edge": edge},
                          splat_px=splat, transparent=clear)
     lap("projection", 0.75)
-    corners_uv, _ = project_points(glass.corners_lidar, camera.K, camera.dist, camera.R,
-                                   camera.t)
+    corners_uv, corners_z = project_points(glass.corners_lidar, camera.K, camera.dist,
+                                           camera.R, camera.t)
     why: list[str] = []
     footprint = footprint_mask(corners_uv, camera.size)
-    blob = find_target(S_raw, footprint, why=why)
+    # What stands in front of the pane (a cabinet beside the door) is no part of the view
+    # behind it.
+    behind = less_nearer(footprint, proj.zbuffer_m, float(np.nanmin(corners_z)))
+    blob = find_target(S_raw, behind, why=why)
     # The floor in front of the glass: points on the sensors' side of the pane's plane.
     front = cloud.xyz_m @ glass.plane[:3] + glass.plane[3] > 0.05
     floor = fit_floor(cloud.select(front), seed=seed)

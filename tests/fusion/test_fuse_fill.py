@@ -1,12 +1,12 @@
 """The target segmented behind the pane, against a synthetic truth: a target as wide as most of
 the pane's footprint is found whole (the row background does not assume it is a minority of
-the row)."""
+the row), and what stands in front of the pane is taken out of the footprint."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from fusion.fill import segment_target
+from fusion.fill import less_nearer, segment_target
 
 H, W = 200, 260
 
@@ -39,3 +39,16 @@ def test_a_target_wider_than_half_the_pane_is_found_whole():
         # The lowest edge: the last target row is 149, the first floor row 150.
         assert abs(float(np.polyval(blob.bottom_line, u_mid)) - 149.5) <= 1.0
         assert not blob.touches_bottom
+
+
+def test_what_stands_in_front_of_the_pane_leaves_the_footprint():
+    fp = np.zeros((100, 100), bool)
+    fp[10:90, 10:90] = True
+    z = np.full((100, 100), np.inf)
+    z[50:100, 70:100] = 2.0  # a cabinet 1.5 m in front of the pane
+    z[10:90, 10:13] = 3.45  # the wall around the pane's frame, 5 cm in front: kept
+    out = less_nearer(fp, z, 3.5, grow_px=3)
+    hidden = np.zeros((100, 100), bool)
+    hidden[47:100, 67:100] = True
+    assert np.array_equal(out, fp & ~hidden)
+    assert less_nearer(fp, np.full((100, 100), np.inf), 3.5) is fp

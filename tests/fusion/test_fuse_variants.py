@@ -1,8 +1,9 @@
 """Scene variants read from ``sim/scenes/*.json`` (the cart's distance, size and yaw, a cart as
-wide as most of the door; the door's place; a window with the cart close behind it), rendered
-at 10⁻² lx, 25 frames per angle: the range holds (contact: error ≤ 2 % of range and within 2σ,
-lateral ≤ 5 cm) and so do the bounds (the interval holds the truth, no wider than the geometric
-one + 10 %).
+wide as most of the door; the door's place, one moved right until the cabinet in front of it
+hides part of it, and one where a low cabinet hides the cart's foot; a window with the cart
+close behind it), rendered at 10⁻² lx, 25 frames per angle: the range holds (contact: error
+≤ 2 % of range and within 2σ, lateral ≤ 5 cm) and so do the bounds (the interval holds the
+truth, no wider than the geometric one + 10 %).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ SCENES = Path(__file__).resolve().parents[2] / "sim" / "scenes"
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["door-cart-near", "door-cart-yawed", "door-shifted",
-                                  "door-cart-wide"])
+                                  "door-cart-wide", "door-behind-cabinet"])
 def test_contact_range_holds_on_variants(fuse_session, tmp_path, name):
     res, truth = _fused(fuse_session(str(SCENES / f"{name}.json")), tmp_path)
     t = res.target
@@ -35,8 +36,11 @@ def test_contact_range_holds_on_variants(fuse_session, tmp_path, name):
 
 
 @pytest.mark.slow
-def test_bounds_hold_with_the_cart_close_behind_a_window(fuse_session, tmp_path):
-    res, truth = _fused(fuse_session(str(SCENES / "window-cart-near.json")), tmp_path)
+@pytest.mark.parametrize("name", ["window-cart-near", "door-cart-behind-cabinet"])
+def test_bounds_hold_where_the_contact_is_hidden(fuse_session, tmp_path, name):
+    # Behind a window's sill, and behind a door whose lower part a low cabinet in front hides
+    # (the cart's top seen above it, its foot not).
+    res, truth = _fused(fuse_session(str(SCENES / f"{name}.json")), tmp_path)
     t = res.target
     assert t is not None and t.case == "bounds", res.target_notes
     (true_t,) = truth["targets"]
