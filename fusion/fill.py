@@ -134,16 +134,13 @@ def row_background(sm: np.ndarray, footprint: np.ndarray, *, passes: int = 3,
     w = sm.shape[1]
     n = footprint.sum(axis=1)
     u = np.arange(w, dtype=np.float64)[None, :]
-    rank = np.cumsum(footprint, axis=1) - 1  # each footprint pixel's place from the row's left
-    nb = np.maximum(np.round(band_frac * n), min_band_px)[:, None]
-    left = footprint & (rank < nb)
-    right = footprint & (rank >= n[:, None] - nb) & ~left
-    m_l, u_l = _band_median(sm, left), _band_mean_u(left, u)
-    m_r, u_r = _band_median(sm, right), _band_mean_u(right, u)
+    nb = np.maximum(np.round(band_frac * n), min_band_px).astype(int)
+    m_l, u_l = _end_band(sm, footprint, nb, side=1)
+    m_r, u_r = _end_band(sm, footprint, nb, side=-1)
     du = u_r - u_l
-    two = (left.sum(1) > 0) & (right.sum(1) > 0) & (du > 0)
+    two = np.isfinite(m_l) & np.isfinite(m_r) & (du > 0)
     b = np.where(two, (m_r - m_l) / np.where(two, du, 1.0), 0.0)
-    a = np.where(two, m_l - b * u_l, np.where(n > 0, _band_median(sm, footprint), 0.0))
+    a = np.where(two, m_l - b * u_l, np.where(np.isfinite(m_l), m_l, 0.0))
     for _ in range(passes):
         bg = a[:, None] + b[:, None] * u
         res = sm - bg
@@ -158,20 +155,27 @@ def row_background(sm: np.ndarray, footprint: np.ndarray, *, passes: int = 3,
     return a[:, None] + b[:, None] * u
 
 
-def _band_median(sm: np.ndarray, sel: np.ndarray) -> np.ndarray:
-    """(H,) per row the median of ``sm`` over the pixels ``sel`` (0 where none)."""
-    w = sm.shape[1]
-    k = sel.sum(axis=1)
-    srt = np.sort(np.where(sel, sm, np.inf), axis=1)
-    lo = np.take_along_axis(srt, np.maximum((k - 1) // 2, 0)[:, None], axis=1)[:, 0]
-    hi = np.take_along_axis(srt, np.minimum(k // 2, w - 1)[:, None], axis=1)[:, 0]
-    return np.where(k > 0, 0.5 * (lo + hi), 0.0)
-
-
-def _band_mean_u(sel: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """(H,) per row the mean column of the pixels ``sel`` (0 where none)."""
-    k = sel.sum(axis=1)
-    return np.where(k > 0, (sel * u).sum(axis=1) / np.maximum(k, 1), 0.0)
+def _end_band(sm: np.ndarray, footprint: np.ndarray, nb: np.ndarray, *, side: int
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """(H,) per row the median of ``sm`` over the ``nb`` footprint pixels at the row's left
+    (``side`` 1) or right (−1) end, and their mean column; NaN where the row has none."""
+    h, w = sm.shape
+    has = np.asarray(footprint.any(axis=1), bool)
+    if side > 0:
+        first = np.argmax(footprint, axis=1)
+    else:
+        first = w - 1 - np.argmax(footprint[:, ::-1], axis=1)
+    k = np.arange(int(nb.max()) if nb.size else 0)
+    cols = np.clip(first[:, None] + side * k[None, :], 0, w - 1)
+    rows = np.arange(h)[:, None]
+    ok = has[:, None] & (k[None, :] < nb[:, None]) & footprint[rows, cols]
+    cnt = ok.sum(axis=1)
+    srt = np.sort(np.where(ok, sm[rows, cols], np.inf), axis=1)
+    lo = np.take_along_axis(srt, np.maximum((cnt - 1) // 2, 0)[:, None], axis=1)[:, 0]
+    hi = np.take_along_axis(srt, np.minimum(cnt // 2, max(k.size - 1, 0))[:, None], axis=1)[:, 0]
+    med = np.where(cnt > 0, 0.5 * (lo + hi), np.nan)
+    u_mean = np.where(cnt > 0, (ok * cols).sum(axis=1) / np.maximum(cnt, 1), np.nan)
+    return med, u_mean
 
 
 def segment_target(s0: np.ndarray, footprint: np.ndarray, *, sigma_px: float = 3.0,
