@@ -10,7 +10,8 @@ Two cases (the report says which):
 
 * **contact** — the target's floor contact is in view (a glass door, a partition): the rays
   through its lowest image edge meet the floor plane at its footprint's front edge; ``range_m`` is
-  the least horizontal (X–Y) distance from the LiDAR origin along that edge. σ combines the edge's
+  the least horizontal (X–Y) distance from the LiDAR origin along that edge (where the edge's
+  slope was too noisy to keep, the line through its middle along the pane). σ combines the edge's
   pixel uncertainty (the line's standard error, at least ``edge_floor_px``) through ∂r/∂v,
   the floor plane's height uncertainty through r/h, and a 5 mm floor.
 * **bounds** — the contact is hidden (a sill, the image's edge): the ray through the target's
@@ -130,7 +131,18 @@ def range_target(blob: TargetBlob, floor: Floor, pane_plane: np.ndarray | None, 
     """Range the segmented target (module docstring: contact or bounds)."""
     u0, u1 = blob.u_range
     us = np.arange(u0, u1 + 1, dtype=float)
-    vs = np.polyval(blob.bottom_line, us)
+    line = blob.bottom_line
+    if blob.edge is not None and blob.edge.cov[0, 0] == 0.0 and not blob.touches_bottom:
+        # The edge's slope was too noisy to keep: the foot is taken to run along the pane (a
+        # target stands square to the wall it is behind), a line the camera's roll and the
+        # lens tilt in the image off its centre; level there, it is nearer than the foot at
+        # one end and farther at the other, and the range, its nearest point, comes out long.
+        u_mid = 0.5 * (u0 + u1)
+        v_mid = float(np.polyval(line, u_mid))
+        a = _along_slope(u_mid, v_mid, floor, pane_plane, K=K, dist=dist, R=R, t=t)
+        if a is not None:
+            line = np.array([a, v_mid - a * u_mid])
+    vs = np.polyval(line, us)
     origin, d = camera_rays(np.column_stack([us, vs]), K=K, dist=dist, R=R, t=t)
     floor_pts = ray_plane(origin, d, floor.plane)
     if not np.all(np.isfinite(floor_pts)):
@@ -154,6 +166,33 @@ def range_target(blob: TargetBlob, floor: Floor, pane_plane: np.ndarray | None, 
                           + 0.005 ** 2))
     center, size = _front_face(blob, floor, origin, floor_pts, K=K, dist=dist, R=R, t=t)
     return Target(r, sigma, (r - 2 * sigma, r + 2 * sigma), CONTACT, center, size, floor_pts)
+
+
+def _along_slope(u: float, v: float, floor: Floor, pane_plane: np.ndarray | None, *,
+                 K: np.ndarray, dist: np.ndarray, R: np.ndarray, t: np.ndarray,
+                 half_m: float = 0.2) -> float | None:
+    """dv/du in the image of a floor line through pixel (u, v)'s floor point, along the pane
+    (square to the camera's line of sight there where no pane is known), ``half_m`` either
+    side; None where it cannot be drawn."""
+    from fusion.projection import project_points
+
+    origin, d = camera_rays(np.array([[u, v]]), K=K, dist=dist, R=R, t=t)
+    p = ray_plane(origin, d, floor.plane)[0]
+    sight = p[:2] - origin[:2]
+    if not np.all(np.isfinite(p)) or np.hypot(*sight) < 1e-6:
+        return None
+    n = floor.plane[:3]
+    if pane_plane is not None and np.linalg.norm(np.cross(pane_plane[:3], n)) > 0.5:
+        across = np.cross(pane_plane[:3], n)
+    else:
+        across = np.array([-sight[1], sight[0], 0.0])
+    across = across - (across @ n) * n  # along the floor
+    across /= np.linalg.norm(across)
+    uv, _ = project_points(np.stack([p - half_m * across, p + half_m * across]), K, dist, R, t)
+    du = float(uv[1, 0] - uv[0, 0])
+    if not np.all(np.isfinite(uv)) or abs(du) < 1e-6:
+        return None
+    return float(uv[1, 1] - uv[0, 1]) / du
 
 
 def _bounds(blob: TargetBlob, floor: Floor, pane_plane: np.ndarray | None, origin: np.ndarray,

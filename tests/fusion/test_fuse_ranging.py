@@ -2,7 +2,8 @@
 
 glass-door (contact in view) at 10⁻² lx, 25 frames per angle: range error ≤ 2 % of range, within
 2σ, σ ≤ 2 %, lateral centre error ≤ 5 cm. glass-cart (the sill hides the contact): the bounds
-interval holds the truth and is no wider than the geometric interval + 10 %.
+interval holds the truth and is no wider than the geometric interval + 10 %. Synthetic: a foot
+edge measured level off the image's centre is ranged as the line along the pane it is.
 """
 
 from __future__ import annotations
@@ -13,8 +14,11 @@ import numpy as np
 import pytest
 
 from app.fuse_inputs import read_calib, read_session
+from fusion.fill import TargetBlob
+from fusion.footedge import FootEdge
 from fusion.pipeline import Camera, FuseError, fuse
-from fusion.ranging import ray_plane
+from fusion.projection import project_points
+from fusion.ranging import Floor, range_target, ray_plane
 from sim.score import score, truth_calibration
 from tests.fusion.fuse_sessions import fuse_session
 
@@ -85,3 +89,43 @@ def test_fuse_refuses_a_cloud_without_a_pane():
         fuse({a: img for a in (0.0, 45.0, 90.0, 135.0)}, dirs, np.full((3, 50), 5.0),
              np.full((3, 50), 30.0), Camera(np.eye(3), np.zeros(5), np.eye(3), np.zeros(3),
                                             (60, 50)))
+
+
+def _level_edge_blob(v_mid: float, u_range: tuple[int, int]) -> TargetBlob:
+    """A blob whose lowest edge was measured level at row ``v_mid`` (its slope too noisy to
+    keep: the edge's covariance holds no slope)."""
+    cov = np.zeros((2, 2))
+    cov[1, 1] = 0.3 ** 2
+    line = np.array([0.0, v_mid])
+    edge = FootEdge(line, cov, u_range, np.array(u_range, float), np.full(2, v_mid), 0.3,
+                    np.ones(3), 10.0)
+    mask = np.zeros((576, 720), bool)
+    return TargetBlob(mask, mask, line, u_range, 0.3, 8, False, v_mid - 100, 10.0, edge)
+
+
+def test_a_level_edge_off_the_centre_is_taken_along_the_pane():
+    # A camera rolled 1°, 1.32 m above the floor; the cart's foot 4.73 m away, x 0.25–0.95 m,
+    # along the pane (y = 3.55 m). Off the image's centre that line is not level: a level line
+    # through its middle row puts the nearest end too far.
+    roll = np.deg2rad(1.0)
+    base = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # camera z along LiDAR y
+    rz = np.array([[np.cos(roll), -np.sin(roll), 0], [np.sin(roll), np.cos(roll), 0], [0, 0, 1]])
+    R = rz @ base
+    centre = np.array([0.03, 0.05, 0.12])
+    t = -R @ centre
+    K = np.array([[600.0, 0, 360], [0, 600.0, 288], [0, 0, 1]])
+    dist = np.zeros(5)
+    floor = Floor(np.array([0.0, 0.0, 1.0, 1.2]), 0.002, 1000)
+    pane = np.array([0.0, 1.0, 0.0, -3.55])
+    xs = np.linspace(0.25, 0.95, 101)
+    foot = np.column_stack([xs, np.full(xs.size, 4.73), np.full(xs.size, -1.2)])
+    uv, _ = project_points(foot, K, dist, R, t)
+    span = uv[-1, 0] - uv[0, 0]
+    u_range = (int(uv[0, 0] + 0.1 * span), int(uv[-1, 0] - 0.1 * span))
+    inner = (uv[:, 0] >= u_range[0]) & (uv[:, 0] <= u_range[1])
+    blob = _level_edge_blob(float(np.mean(uv[inner, 1])), u_range)
+    got = range_target(blob, floor, pane, K=K, dist=dist, R=R, t=t)
+    assert got is not None and got.case == "contact"
+    # The nearest point of the inner 80 % (x ≈ 0.32 m) is what can be ranged.
+    r_inner = float(np.hypot(0.25 + 0.1 * 0.7, 4.73))
+    assert abs(got.range_m - r_inner) <= 0.002 * r_inner
