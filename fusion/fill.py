@@ -4,11 +4,12 @@ The pane's visible corners (LiDAR frame) projected into the image bound its foot
 ``margin_px`` it keeps clear of the frame, which the two sensors see from slightly different
 places. Inside it, S0 (hot pixels removed by a 3 × 3 median, then a Gaussian of ``sigma_px``)
 is compared with the background of its own row: behind a pane stand a far wall and a floor, each
-level across a row but for the lens's fall-off, and the target covers less than half of the
-footprint's width, so a straight line along the row, started at its median and refitted around
-the target (:func:`row_background`), is the background. A pixel belongs to the target where it
-departs from its row by more than ``k_sigma`` times the residual's robust σ; the largest
-connected blob (after an opening and a closing) is the target.
+level across a row but for the lens's fall-off, and the target stands clear of the pane's sides
+(it may cover most of the row), so a straight line along the row, started through the row's two
+ends and refitted around the target (:func:`row_background`), is the background. What stands in
+front of the pane is first taken out of the footprint (:func:`less_nearer`). A pixel belongs to
+the target where it departs from its row by more than ``k_sigma`` times the residual's robust
+σ; the largest connected blob (after an opening and a closing) is the target.
 
 Its lowest edge is found per column to a fraction of a pixel: the crossing, on the smoothed
 column profile, of the level halfway between the target just above the blob's lowest pixel and
@@ -76,6 +77,28 @@ def footprint_mask(corners_uv: np.ndarray, size: tuple[int, int], *, margin_px: 
     return m.astype(bool)
 
 
+def less_nearer(footprint: np.ndarray, zbuffer_m: np.ndarray, pane_depth_m: float, *,
+                in_front_m: float = 0.15, grow_px: int = 3) -> np.ndarray:
+    """``footprint`` less the pixels where the LiDAR sees a surface nearer than the pane.
+
+    Something standing in front of the glass (a cabinet beside a door) hides part of it from
+    the camera; what the camera sees there is that surface, not what stands behind the pane,
+    and no background along the row runs through it. ``zbuffer_m`` (H, W) is the projection's
+    depth buffer (camera z, metres; the pane's own returns left out), ``pane_depth_m`` the
+    pane's nearest camera depth: a pixel whose buffer is ``in_front_m`` nearer than that is
+    taken out, grown by ``grow_px`` for the blur at the surface's outline.
+    """
+    import cv2
+
+    near = footprint & (zbuffer_m < pane_depth_m - in_front_m)
+    if not near.any():
+        return footprint
+    if grow_px > 0:
+        k = np.ones((2 * grow_px + 1, 2 * grow_px + 1), np.uint8)
+        near = cv2.dilate(near.astype(np.uint8), k).astype(bool)
+    return footprint & ~near
+
+
 def destripe(img: np.ndarray, *, width_px: int = 15) -> np.ndarray:
     """``img`` less its column offsets (the CCD's column pattern, the same in every frame): per
     column, the median over the rows of the image less its horizontal running mean."""
@@ -97,21 +120,27 @@ def smooth_s0(s0: np.ndarray, *, sigma_px: float) -> np.ndarray:
     return cv2.GaussianBlur(a, (k, k), sigma_px)
 
 
-def row_background(sm: np.ndarray, footprint: np.ndarray, *, passes: int = 3) -> np.ndarray:
+def row_background(sm: np.ndarray, footprint: np.ndarray, *, passes: int = 3,
+                   band_frac: float = 0.03, min_band_px: int = 6) -> np.ndarray:
     """(H, W) background: per row a straight line in u through the footprint's background.
 
-    It starts at each row's median (the target covers less than half the row) and is refitted
-    by least squares to the pixels within 2.5 robust σ of it, ``passes`` times, so the lens's
-    fall-off toward the image's edge is followed while the target's pixels are left out.
+    It starts at the line through the medians of the row's two ends (``band_frac`` of its
+    footprint pixels at either side, at least ``min_band_px``): the target stands inside the
+    pane, clear of its sides, but may cover most of the row (a cart as wide as the door), so
+    the row's own median may be the target's level. The line is then refitted by least squares
+    to the pixels within 2.5 robust σ of it, ``passes`` times, so the lens's fall-off toward
+    the image's edge is followed while the target's pixels are left out.
     """
-    h, w = sm.shape
+    w = sm.shape[1]
     n = footprint.sum(axis=1)
-    srt = np.sort(np.where(footprint, sm, np.inf), axis=1)
-    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[:, None], axis=1)[:, 0]
-    hi = np.take_along_axis(srt, np.minimum(n // 2, w - 1)[:, None], axis=1)[:, 0]
-    a = np.where(n > 0, 0.5 * (lo + hi), 0.0)
-    b = np.zeros(h)
     u = np.arange(w, dtype=np.float64)[None, :]
+    nb = np.maximum(np.round(band_frac * n), min_band_px).astype(int)
+    m_l, u_l = _end_band(sm, footprint, nb, side=1)
+    m_r, u_r = _end_band(sm, footprint, nb, side=-1)
+    du = u_r - u_l
+    two = np.isfinite(m_l) & np.isfinite(m_r) & (du > 0)
+    b = np.where(two, (m_r - m_l) / np.where(two, du, 1.0), 0.0)
+    a = np.where(two, m_l - b * u_l, np.where(np.isfinite(m_l), m_l, 0.0))
     for _ in range(passes):
         bg = a[:, None] + b[:, None] * u
         res = sm - bg
@@ -124,6 +153,29 @@ def row_background(sm: np.ndarray, footprint: np.ndarray, *, passes: int = 3) ->
         a = np.where(ok, (s2 * t0 - s1 * t1) / np.where(ok, det, 1.0), a)
         b = np.where(ok, (s0 * t1 - s1 * t0) / np.where(ok, det, 1.0), b)
     return a[:, None] + b[:, None] * u
+
+
+def _end_band(sm: np.ndarray, footprint: np.ndarray, nb: np.ndarray, *, side: int
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """(H,) per row the median of ``sm`` over the ``nb`` footprint pixels at the row's left
+    (``side`` 1) or right (−1) end, and their mean column; NaN where the row has none."""
+    h, w = sm.shape
+    has = np.asarray(footprint.any(axis=1), bool)
+    if side > 0:
+        first = np.argmax(footprint, axis=1)
+    else:
+        first = w - 1 - np.argmax(footprint[:, ::-1], axis=1)
+    k = np.arange(int(nb.max()) if nb.size else 0)
+    cols = np.clip(first[:, None] + side * k[None, :], 0, w - 1)
+    rows = np.arange(h)[:, None]
+    ok = has[:, None] & (k[None, :] < nb[:, None]) & footprint[rows, cols]
+    cnt = ok.sum(axis=1)
+    srt = np.sort(np.where(ok, sm[rows, cols], np.inf), axis=1)
+    lo = np.take_along_axis(srt, np.maximum((cnt - 1) // 2, 0)[:, None], axis=1)[:, 0]
+    hi = np.take_along_axis(srt, np.minimum(cnt // 2, max(k.size - 1, 0))[:, None], axis=1)[:, 0]
+    med = np.where(cnt > 0, 0.5 * (lo + hi), np.nan)
+    u_mean = np.where(cnt > 0, (ok * cols).sum(axis=1) / np.maximum(cnt, 1), np.nan)
+    return med, u_mean
 
 
 def segment_target(s0: np.ndarray, footprint: np.ndarray, *, sigma_px: float = 3.0,
