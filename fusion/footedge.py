@@ -4,9 +4,9 @@ At 10⁻³ lx the cart's foot stands against a floor only a little brighter than
 (0.5 DN against a per-pixel noise of 3 DN, most of it fixed pattern that averaging frames does
 not remove), but the floor behind the glass reflects polarized light (S1 ≈ 0.2 DN there, the
 cart ≈ 0) and S1, S2 carry no fixed pattern (it is the same in all four exposures and cancels).
-The planes' contrasts across the edge are combined as Fisher's linear discriminant: each plane's
-residual from its row background (:func:`fusion.fill.row_background`), weighted by its contrast
-over its noise variance, gives the one image in which the step is largest against its noise.
+The planes' contrasts across the edge are combined as Fisher's linear discriminant: each plane,
+weighted by its step between the bands just above and below the edge over its noise variance,
+gives the one image in which the step is largest against its noise.
 (S1 and S2 are used, not DoP: the measured DoP is biased upward by noise, physics.md §2.8,
 while S1 and S2 are unbiased and linear in the light.)
 
