@@ -20,7 +20,7 @@ from app.gui.controllers import DeviceSet
 from app.gui.devices_page import DevicesPage
 from app.gui.fusion_page import FusionPage
 from app.gui.heap import freeze_startup, thaw
-from app.gui.jobs import Job
+from app.gui.jobs import WARM, Job
 from app.gui.sessions_page import SessionsPage
 from app.gui.simbench import BenchEnded, BenchKeeper, Endpoints, SimBench
 from app.gui.window import MainWindow
@@ -33,7 +33,6 @@ log = logging.getLogger(__name__)
 REPLAY_POLARIZER = ("replay: the polarizer answers only the recorded capture's commands; "
                     "Capture on the Capture page replays them (not opened live)")
 
-WARM = "compile the numba kernels"
 
 
 def _warm() -> None:
@@ -97,7 +96,6 @@ def build(endpoints: Endpoints, *, cal: str | None = None, sessions_dir: Path | 
     CALIB.json and the Calibration page's K.json. A QApplication must exist."""
     bridge = EventBridge()
     handler = attach_log_handler(bridge)
-    Job(WARM, _warm, emit=bridge.post).start()  # the first capture must not compile
     devices = DeviceSet(endpoints, emit=bridge.post, cal=cal)
     window = MainWindow(bridge)
     window.add_page(DevicesPage(devices, bridge), "Devices")
@@ -113,6 +111,9 @@ def build(endpoints: Endpoints, *, cal: str | None = None, sessions_dir: Path | 
     if session is not None:
         window.set_session(session)
     freeze_startup(collect=True)  # before any device streams: the loop's work starts here
+    # The first capture must not compile; started once every page listens for its end (the
+    # Capture page's Start waits for it).
+    Job(WARM, _warm, emit=bridge.post).start()
     if connect:
         devices.connect_all()
     return gui

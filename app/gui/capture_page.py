@@ -11,7 +11,7 @@ from PySide6 import QtCore, QtWidgets
 from app.acquire import NOMINAL_ANGLES_DEG, CaptureEvent, CaptureSettings
 from app.gui.capture import CaptureRun, ExposureMean, PolarImages, load_session_images
 from app.gui.controllers import DeviceSet
-from app.gui.jobs import Job, JobDone
+from app.gui.jobs import WARM, Job, JobDone
 from app.gui.views import ImagePanel
 from app.gui.window import MainWindow
 
@@ -47,6 +47,11 @@ class CapturePage(QtWidgets.QWidget):
         self.overwrite = QtWidgets.QCheckBox("overwrite")
         self.start_btn = QtWidgets.QPushButton("Start")
         self.start_btn.setObjectName("capture_start")
+        # Until the start-up job has loaded the kernels: a capture that compiled them itself
+        # would hold the interpreter lock, and the window, for seconds on a machine's first run.
+        self.kernels_ready = False
+        self.start_btn.setEnabled(False)
+        self.start_btn.setToolTip("waiting for the compiled kernels to load")
         self.cancel_btn = QtWidgets.QPushButton("Cancel")
         self.cancel_btn.setObjectName("capture_cancel")
         self.cancel_btn.setEnabled(False)
@@ -168,6 +173,13 @@ class CapturePage(QtWidgets.QWidget):
             self.s0.show_image(ev.s0_display, levels=(0, 255))
             self.dop.show_image(ev.dop, levels=ev.dop_levels)
             self.aop.show_image(ev.aop_deg, levels=(0.0, 180.0))
+        elif isinstance(ev, JobDone) and ev.name == WARM:
+            self.kernels_ready = True
+            self.start_btn.setToolTip("")
+            if not ev.ok:
+                self.status.setText(f"the kernels did not load ({ev.error}): the first "
+                                    "capture compiles them")
+            self.start_btn.setEnabled(self.job is None or self.result is not None)
         elif isinstance(ev, JobDone) and ev.name == JOB:
             self.result = ev
             self.start_btn.setEnabled(True)

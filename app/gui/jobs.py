@@ -14,6 +14,9 @@ log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
 
 EXPECTED_ERRORS = (ValueError, OSError, RuntimeError)  # bad input, I/O, DriverError
+# The start-up job that loads (on a machine's first run, compiles) the numba kernels; what must
+# not compile while it runs (a capture) waits for its JobDone.
+WARM = "compile the numba kernels"
 
 
 class JobStatus(enum.Enum):

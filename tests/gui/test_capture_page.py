@@ -16,6 +16,8 @@ CAPTURE_MS = 120_000  # homing 16 s + four angles on a loaded machine
 def _ready(gui, qtbot):
     bar = gui.window.device_bar.indicators
     qtbot.waitUntil(lambda: all(bar[d].health is not Health.OFF for d in bar), timeout=20_000)
+    start = gui.window.page("Capture").start_btn  # once the kernels are loaded
+    qtbot.waitUntil(start.isEnabled, timeout=120_000)
 
 
 @pytest.mark.slow

@@ -244,11 +244,15 @@ def test_start_up_objects_are_frozen_out_of_the_collector(qtbot):
 
     g = build(Endpoints(), connect=False)
     qtbot.addWidget(g.window)
+    start = g.window.page("Capture").start_btn
+    # the loop has not run, so the start-up job's end cannot have been seen yet
+    assert not start.isEnabled(), "Start before the kernels are loaded"
     done: list[JobDone] = []
     g.bridge.other.connect(lambda ev: done.append(ev) if isinstance(ev, JobDone) else None)
     try:
         qtbot.waitUntil(lambda: any(ev.name == WARM for ev in done), timeout=120_000)
         assert all(ev.ok for ev in done), done
+        assert start.isEnabled()
         frozen = gc.get_freeze_count()
         assert frozen > 50_000  # the app's start-up objects, numba's dispatchers among them
         assert len(gc.get_objects()) < 0.05 * frozen
