@@ -34,7 +34,6 @@ REPLAY_POLARIZER = ("replay: the polarizer answers only the recorded capture's c
                     "Capture on the Capture page replays them (not opened live)")
 
 
-
 def _warm() -> None:
     """Compile the kernels, then freeze what the compile left alive (``app.gui.heap``)."""
     warm_kernels()

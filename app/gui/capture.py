@@ -56,7 +56,7 @@ class ExposureMean:
 
     @classmethod
     def of(cls, angle_deg: float, image: np.ndarray) -> ExposureMean:
-        mean = image.astype(np.float32)
+        mean = np.asarray(image, np.float32)  # a fresh array from its file: no copy needed
         return cls(angle_deg, mean, stretch_u8(mean))
 
 
