@@ -161,9 +161,24 @@ def _panorama_map(azimuth_rad: np.ndarray, elevation_rad: np.ndarray, shape: tup
     return sel, pix
 
 
+LEVELS_SAMPLE = 65_536  # values the display levels are taken on (their 99th percentile to ~1 %)
+
+
 def colour_levels(image: np.ndarray) -> tuple[float, float]:
-    """(low, high) display levels of an image with NaN holes: its 1st and 99th percentiles."""
-    finite = image[np.isfinite(image)]
+    """(low, high) display levels of an image (or of 1-D values) with NaN holes: its 1st and
+    99th percentiles, taken on a regular sample of about :data:`LEVELS_SAMPLE` values (every
+    k-th pixel each way), or on all when that sample holds too few finite ones. Display
+    levels need no more, and the percentiles of a whole 720×576 image held the interpreter lock
+    for 7 ms (the GUI thread waits on it)."""
+    a = np.asarray(image)
+    if a.ndim == 2:
+        k = max(1, math.isqrt(a.size // LEVELS_SAMPLE))
+        sample = a[::k, ::k]
+    else:
+        sample = a.reshape(-1)[:: max(1, a.size // LEVELS_SAMPLE)]
+    finite = sample[np.isfinite(sample)]
+    if finite.size < min(a.size, LEVELS_SAMPLE) // 16:
+        finite = a[np.isfinite(a)]
     if finite.size == 0:
         return 0.0, 1.0
     lo, hi = (float(v) for v in np.percentile(finite, [1, 99]))

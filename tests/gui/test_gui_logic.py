@@ -11,7 +11,7 @@ import pytest
 from app.cmd_gui import has_display
 from app.gui import health, sessions
 from app.gui.controllers import RecentCount
-from app.gui.imaging import FrameAverager, fps_of, panorama, stretch_u8
+from app.gui.imaging import FrameAverager, colour_levels, fps_of, panorama, stretch_u8
 from app.gui.simbench import Endpoints
 from drivers.session import SessionWriter
 
@@ -102,6 +102,26 @@ def test_stretch_maps_percentiles_to_full_scale():
     assert not stretch_u8(np.full((4, 4), 7.0)).any()
     with pytest.raises(ValueError, match="gamma"):
         stretch_u8(img, gamma=0)
+
+
+def test_colour_levels_from_a_sample_match_the_whole_image(rng):
+    # a DoP-like image with NaN holes (dark pixels): the sampled 1st/99th percentiles within
+    # 3 % of the range of those of every finite pixel: 4 standard deviations of the 99th
+    # percentile of ~70 k samples of this distribution (0.66 %), 8 steps of a 256-entry map
+    img = rng.gamma(2.0, 0.05, size=(576, 720)).astype(np.float32)
+    img[rng.random(img.shape) < 0.3] = np.nan
+    want = np.percentile(img[np.isfinite(img)], [1, 99])
+    got = colour_levels(img)
+    span = want[1] - want[0]
+    assert abs(got[0] - want[0]) < 0.03 * span and abs(got[1] - want[1]) < 0.03 * span
+    # 1-D values (a cloud's reflectivity) are sampled too; a sparse image is not missed
+    vals = img[np.isfinite(img)]
+    assert abs(colour_levels(vals)[1] - want[1]) < 0.03 * span
+    sparse = np.full((64, 64), np.nan, np.float32)
+    sparse[1, 1], sparse[2, 3] = 0.2, 0.6
+    lo, hi = colour_levels(sparse)
+    assert 0.2 <= lo < 0.21 and 0.59 < hi <= 0.6
+    assert colour_levels(np.full((8, 8), np.nan)) == (0.0, 1.0)
 
 
 def test_panorama_puts_a_slot_where_its_direction_points():
