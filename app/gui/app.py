@@ -11,6 +11,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2  # noqa: F401 - loaded here, see below
 from PySide6 import QtCore, QtWidgets
 
 from app.gui.bridge import BridgeLogHandler, EventBridge, attach_log_handler, detach_log_handler
@@ -27,6 +28,10 @@ from app.gui.window import MainWindow
 from app.warmup import warm_kernels
 
 log = logging.getLogger(__name__)
+
+# OpenCV is imported with the window, not where it is first used (a capture's first frame, on
+# the session writer's thread): loading its library takes ~80 ms with the interpreter lock held
+# throughout, and the event loop stalled that long at the start of every first capture.
 
 # sim replay's polarizer answers the recorded capture's conversation line by line: the live
 # controller's own HELLO/STREAM would depart from it, so only a capture opens it.
