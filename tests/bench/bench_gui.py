@@ -26,6 +26,7 @@ CLOUD_POINTS = 1_300_000
 ORBIT_S = 8.0
 LIVE_S = 60.0
 CAPTURE_FRAMES = 4  # per angle: the glass-door capture
+CAPTURE_RUNS = 3  # one capture's longest stall is one draw: the rows are the worst capture's
 FLOOR_S = 20.0
 
 
@@ -61,8 +62,11 @@ def _live() -> dict[str, float]:
 
 @functools.cache
 def _capture() -> dict[str, float]:
-    with tempfile.TemporaryDirectory(prefix="bench-gui-") as tmp:
-        return _probe("capture", str(Path(tmp) / "session"), str(CAPTURE_FRAMES))
+    runs = []
+    for _ in range(CAPTURE_RUNS):
+        with tempfile.TemporaryDirectory(prefix="bench-gui-") as tmp:
+            runs.append(_probe("capture", str(Path(tmp) / "session"), str(CAPTURE_FRAMES)))
+    return max(runs, key=lambda r: r["loop_latency_max_ms"])
 
 
 def _floor() -> dict[str, float]:
@@ -117,6 +121,7 @@ def cases() -> list[Case]:
              lambda: Measurement(_live()["camera_frames"], "frames", _on())),
         Case(f"gui live bench {LIVE_S:g} s + 3D turning, LiDAR packets lost",
              lambda: Measurement(_live()["lidar_lost"], "packets", _on())),
-        *_loop_cases(f"gui capture {CAPTURE_FRAMES}/angle + 3D turning", _capture),
+        *_loop_cases(f"gui capture {CAPTURE_FRAMES}/angle + 3D turning, worst of {CAPTURE_RUNS}",
+                     _capture),
         *_loop_cases(f"gui idle one-label app {FLOOR_S:g} s (the machine's)", _floor),
     ]
