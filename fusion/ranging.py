@@ -54,9 +54,13 @@ class Target:
     range_interval_m : [near, far] horizontal distances.
     case : ``contact`` or ``bounds``.
     center_lidar : (3,) centre of the visible front face, metres (its depth is not seen).
-    size_m : [w, h, d], metres; d is None (the camera sees the front face only).
+    size_m : [w, h, d], metres; d is None (the camera sees the front face only); for bounds
+        all None: how wide a target is depends on how far it is, and that is not known.
     contact_lidar : (M, 3) floor points along the lowest edge (contact) or the lowest sight
         line's floor point (bounds).
+    width_interval_m : for bounds, [w_near, w_far]: the width across the line of sight its
+        silhouette (front face and any side seen) would have at the near and at the far end of
+        the range interval (None for contact).
     """
 
     range_m: float | None
@@ -66,15 +70,18 @@ class Target:
     center_lidar: np.ndarray
     size_m: tuple[float, float, float | None]
     contact_lidar: np.ndarray
+    width_interval_m: tuple[float, float] | None = None
 
     def as_json(self) -> dict[str, object]:
-        def r(x: float | None, n: int = 4) -> float | None:
-            return None if x is None else round(float(x), n)
+        def r(x: float | None, n: int = 4) -> float | None:  # None for what is not known
+            return None if x is None or not np.isfinite(x) else round(float(x), n)
 
         return {"range_m": r(self.range_m), "range_sigma_m": r(self.range_sigma_m),
                 "range_interval_m": [r(v) for v in self.range_interval_m], "case": self.case,
                 "center_lidar": [r(v) for v in self.center_lidar],
-                "size_m": [r(v) for v in self.size_m]}
+                "size_m": [r(v) for v in self.size_m],
+                "width_interval_m": (None if self.width_interval_m is None
+                                     else [r(v) for v in self.width_interval_m])}
 
 
 def camera_rays(uv_px: np.ndarray, *, K: np.ndarray, dist: np.ndarray, R: np.ndarray,
@@ -200,15 +207,27 @@ def _bounds(blob: TargetBlob, floor: Floor, pane_plane: np.ndarray | None, origi
     i = int(np.argmax(horiz))  # the lowest sight line that still ends on the target
     far = float(horiz[i])
     near = float(np.hypot(*origin[:2]))
+    near_pt = None
     if pane_plane is not None:
         p = ray_plane(origin, d[i : i + 1], pane_plane)[0]
         if np.all(np.isfinite(p)):
-            near = float(np.hypot(p[0], p[1]))
-    mid = floor_pts[len(floor_pts) // 2]
-    center = np.array([float(np.mean(floor_pts[:, 0])), float(mid[1]), float("nan")])
-    w = float(np.linalg.norm(floor_pts[-1, :2] - floor_pts[0, :2]) / 0.8)  # inner 80 % of it
-    return Target(None, None, (near, far), BOUNDS, center, (w, float("nan"), None),
-                  floor_pts[i : i + 1])
+            near, near_pt = float(np.hypot(p[0], p[1])), p
+    # Its centre: on the bearing of the blob's middle, halfway through the interval (its
+    # height is not known: the foot is hidden).
+    bearing = floor_pts[len(floor_pts) // 2, :2]
+    bearing = bearing / max(float(np.hypot(*bearing)), 1e-9)
+    center = np.append(bearing * 0.5 * (near + far), float("nan"))
+    # The width the blob's columns span scales with the distance from the camera: where the
+    # floor points lie it is the chord between the end ones (the inner 80 % of the blob).
+    cam = origin[:2]
+    at_floor_m = float(np.mean(np.hypot(*(floor_pts[:, :2] - cam).T)))
+    w_floor = float(np.linalg.norm(floor_pts[-1, :2] - floor_pts[0, :2]) / 0.8)
+    d_near = float(np.hypot(*(near_pt[:2] - cam))) if near_pt is not None else 0.0
+    d_far = float(np.hypot(*(floor_pts[i, :2] - cam)))
+    widths = (w_floor * d_near / at_floor_m, w_floor * d_far / at_floor_m)
+    nan = float("nan")
+    return Target(None, None, (near, far), BOUNDS, center, (nan, nan, None),
+                  floor_pts[i : i + 1], widths)
 
 
 def _front_face(blob: TargetBlob, floor: Floor, origin: np.ndarray, floor_pts: np.ndarray, *,

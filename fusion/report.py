@@ -187,9 +187,11 @@ def _target_text(res: FuseResult) -> str:
         return "No target found behind the pane."
     near, far = t.range_interval_m
     if t.case == BOUNDS:
+        w_near, w_far = t.width_interval_m or (float("nan"), float("nan"))
         return (f"<b>bounds</b>: the target's floor contact is hidden; it stands between "
                 f"{near:.2f} m (the pane) and {far:.2f} m (where its lowest visible sight line "
-                f"meets the floor). No point range is claimed.")
+                f"meets the floor), {w_near:.2f}–{w_far:.2f} m wide at those ends. No point "
+                f"range is claimed.")
     if t.case == PAPER_POLAR:
         return (f"<b>paper-polar</b>: range {t.range_m:.3f} m ± {t.range_sigma_m:.3f} m (1σ), "
                 f"the median of the target's pixels put at the depth the paper's M_polar "

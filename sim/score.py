@@ -10,9 +10,10 @@ session (what ``polarfuse sim truth-calib`` writes).
   distance to the truth's (metres); or whether "no glass" was right.
 * target — matched to the truth's nearest target: the range error against ``footprint_range_m``
   (metres and % of range) and whether it lies within 2σ (contact); whether the interval holds
-  the truth and its width against the geometric interval (bounds); the lateral error of the
-  centre (across the horizontal line of sight, metres). A target of any case with a range and
-  a σ (contact, paper-polar) gets the range error.
+  the truth and its width against the geometric interval, and whether the width interval
+  holds the true silhouette's width (bounds); the lateral error of the centre (across the
+  horizontal line of sight, metres). A target of any case with a range and a σ (contact,
+  paper-polar) gets the range error.
 """
 
 from __future__ import annotations
@@ -51,6 +52,16 @@ def _glass_score(truth_glass: dict[str, Any] | None, found: dict[str, Any] | Non
                 err.max()), 4)}
 
 
+def silhouette_width_m(target: dict[str, Any]) -> float:
+    """A truth target's silhouette width across the horizontal line of sight from the LiDAR:
+    the scene's boxes are axis-aligned, so ΔX·cos θ + ΔY·sin θ at bearing θ (its front face
+    and the side it shows)."""
+    x, y = (float(v) for v in target["center_lidar"][:2])
+    dx, _, dy = (float(v) for v in target["size_m"])
+    bearing = math.atan2(abs(x), y)
+    return dx * math.cos(bearing) + dy * abs(math.sin(bearing))
+
+
 def _target_score(truth_targets: list[dict[str, Any]], found: dict[str, Any]) -> dict[str, Any]:
     c_f = np.asarray(found["center_lidar"], float)
     best = min(truth_targets, key=lambda t: float(np.hypot(*(np.asarray(t["center_lidar"])[:2]
@@ -69,6 +80,10 @@ def _target_score(truth_targets: list[dict[str, Any]], found: dict[str, Any]) ->
         out["interval_width_m"] = round(far - near, 4)
         out["geometric_width_m"] = round(geo[1] - geo[0], 4)
         out["width_ratio"] = round((far - near) / max(geo[1] - geo[0], 1e-9), 4)
+    widths = found.get("width_interval_m")
+    if widths and best.get("size_m"):
+        out["width_interval_contains_truth"] = bool(
+            widths[0] <= silhouette_width_m(best) <= widths[1])
     if found.get("range_m") is not None and found.get("range_sigma_m") is not None:
         err = float(found["range_m"]) - true_r
         sig = float(found["range_sigma_m"])

@@ -34,8 +34,8 @@ def test_fuse_writes_its_files_in_their_schemas(door):
     assert np.asarray(g["corners_lidar"]).shape == (4, 3) and len(g["normal_lidar"]) == 3
     (t,) = json.loads((out / "target.json").read_text())["targets"]
     assert set(t) == {"range_m", "range_sigma_m", "range_interval_m", "case", "center_lidar",
-                      "size_m"}
-    assert t["case"] == "contact" and len(t["size_m"]) == 3
+                      "size_m", "width_interval_m"}
+    assert t["case"] == "contact" and len(t["size_m"]) == 3 and t["width_interval_m"] is None
     from drivers.cloudio import read_cloud
 
     cloud = read_cloud(out / "fused.ply")

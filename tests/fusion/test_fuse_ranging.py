@@ -19,7 +19,7 @@ from fusion.footedge import FootEdge
 from fusion.pipeline import Camera, FuseError, fuse
 from fusion.projection import project_points
 from fusion.ranging import Floor, range_target, ray_plane
-from sim.score import score, truth_calibration
+from sim.score import score, silhouette_width_m, truth_calibration
 from tests.fusion.fuse_sessions import fuse_session
 
 __all__ = ["fuse_session"]
@@ -67,6 +67,16 @@ def test_bounds_behind_a_window_hold_the_truth(fuse_session, tmp_path):
     g_near, g_far = true_t["range_interval_geometric_m"]
     assert far - near <= 1.1 * (g_far - g_near)
     assert t.as_json()["range_m"] is None
+    _width_holds(t, true_t)
+
+
+def _width_holds(t, true_t):
+    """A bounds target claims no size, and its width interval holds the true silhouette's width
+    across the line of sight, its ends within 3 cm: 5 pixels of the blob's edges at 5 m."""
+    assert t.as_json()["size_m"] == [None, None, None]
+    silhouette = silhouette_width_m(true_t)
+    w_near, w_far = t.width_interval_m
+    assert w_near - 0.03 <= silhouette <= w_far + 0.03, (t.width_interval_m, silhouette)
 
 
 def test_ray_meets_the_floor_where_geometry_says():

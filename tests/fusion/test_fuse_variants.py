@@ -14,7 +14,7 @@ import pytest
 
 from sim.score import score
 from tests.fusion.fuse_sessions import fuse_session
-from tests.fusion.test_fuse_ranging import _fused
+from tests.fusion.test_fuse_ranging import _fused, _width_holds
 
 __all__ = ["fuse_session"]
 
@@ -48,3 +48,4 @@ def test_bounds_hold_where_the_contact_is_hidden(fuse_session, tmp_path, name):
     assert near <= true_t["footprint_range_m"] <= far
     g_near, g_far = true_t["range_interval_geometric_m"]
     assert far - near <= 1.1 * (g_far - g_near)
+    _width_holds(t, true_t)
