@@ -58,6 +58,10 @@ class CapturePage(QtWidgets.QWidget):
         self.status = QtWidgets.QLabel("idle")
         self.status.setObjectName("capture_status")
         self.status.setWordWrap(True)
+        # Room for three lines from the start: a message that wraps does not move the column.
+        self.status.setMinimumHeight(3 * self.status.fontMetrics().lineSpacing())
+        self.status.setAlignment(QtCore.Qt.AlignmentFlag.AlignLeft
+                                 | QtCore.Qt.AlignmentFlag.AlignTop)
         form = QtWidgets.QFormLayout()
         form.addRow("Session folder", self.out)
         form.addRow("Frames per angle", self.frames)

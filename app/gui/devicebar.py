@@ -23,6 +23,9 @@ class DeviceIndicator(QtWidgets.QFrame):
         self.light.setFixedSize(14, 14)
         self.name = QtWidgets.QLabel(f"<b>{TITLES.get(device, device)}</b>")
         self.summary = QtWidgets.QLabel("—")
+        # Its text changes several times a second: the bar is laid out once, not at each.
+        self.summary.setSizePolicy(QtWidgets.QSizePolicy.Policy.Ignored,
+                                   QtWidgets.QSizePolicy.Policy.Preferred)
         self.summary.setFont(QtGui.QFontDatabase.systemFont(
             QtGui.QFontDatabase.SystemFont.FixedFont))
         row = QtWidgets.QHBoxLayout(self)
@@ -31,13 +34,19 @@ class DeviceIndicator(QtWidgets.QFrame):
         row.addWidget(self.name)
         row.addWidget(self.summary, 1)
         self.state: DeviceState | None = None
+        self.health: Health | None = None
+        self.reason = ""
         self.set_health(Health.OFF, "not connected")
 
     def set_health(self, health: Health, reason: str) -> None:
+        # A style sheet set re-polishes the widget: only when the colour changes, not at every
+        # state (several a second).
+        if health is not self.health:
+            self.light.setStyleSheet(f"background:{COLOURS[health]}; border-radius:7px;")
+        if (health, reason) != (self.health, self.reason):
+            self.setToolTip(f"{TITLES.get(self.device, self.device)}: {health.value} — {reason}")
         self.health = health
         self.reason = reason
-        self.light.setStyleSheet(f"background:{COLOURS[health]}; border-radius:7px;")
-        self.setToolTip(f"{TITLES.get(self.device, self.device)}: {health.value} — {reason}")
 
     def show_state(self, state: DeviceState) -> None:
         self.state = state
@@ -73,6 +82,9 @@ class LogPane(QtWidgets.QPlainTextEdit):
         self.setObjectName("log_pane")
         self.setReadOnly(True)
         self.setMaximumBlockCount(self.MAX_LINES)
+        # Always there: a bar that appears with the pane's first full page narrows it and
+        # every line is wrapped again.
+        self.setVerticalScrollBarPolicy(QtCore.Qt.ScrollBarPolicy.ScrollBarAlwaysOn)
         self.setFont(QtGui.QFontDatabase.systemFont(QtGui.QFontDatabase.SystemFont.FixedFont))
 
     @QtCore.Slot(str)

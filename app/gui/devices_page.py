@@ -82,8 +82,7 @@ class CameraPanel(QtWidgets.QGroupBox):
         self.average.setSuffix(" frames")
         self.average.setValue(DEFAULT_AVERAGE)
         self._set_average(DEFAULT_AVERAGE)
-        self.info = QtWidgets.QLabel("")
-        self.info.setObjectName("camera_info")
+        self.info = _status_label("camera_info")
         self.view = ImagePanel()
         self.view.setObjectName("camera_view")
         top = QtWidgets.QHBoxLayout()
@@ -115,8 +114,7 @@ class LidarPanel(QtWidgets.QGroupBox):
         self.channel = QtWidgets.QComboBox()
         self.channel.setObjectName("lidar_channel")
         self.channel.addItems(["reflectivity", "range"])
-        self.info = QtWidgets.QLabel("")
-        self.info.setObjectName("lidar_info")
+        self.info = _status_label("lidar_info")
         self.cloud = make_cloud_view()
         self.pano = ImagePanel(cmap="viridis")
         self.pano.setObjectName("lidar_panorama")
@@ -195,11 +193,25 @@ class DevicesPage(QtWidgets.QWidget):
 
 
 def _toggle(text: str, name: str) -> QtWidgets.QPushButton:
-    btn = QtWidgets.QPushButton(text)
+    """A Connect/Disconnect button as wide as its longer label: a width that followed its text
+    moved the splitter beside it, and every view on the page was resized and drawn again."""
+    btn = QtWidgets.QPushButton("Disconnect")
+    btn.setMinimumWidth(btn.sizeHint().width())
+    btn.setText(text)
     btn.setObjectName(name)
     btn.setCheckable(True)
     btn.toggled.connect(lambda on: btn.setText("Disconnect" if on else text))
     return btn
+
+
+def _status_label(name: str) -> QtWidgets.QLabel:
+    """A one-line status that takes the width it is given, whatever its text (clipped rather
+    than widened: see :func:`_toggle`)."""
+    label = QtWidgets.QLabel("")
+    label.setObjectName(name)
+    label.setSizePolicy(QtWidgets.QSizePolicy.Policy.Ignored,
+                        QtWidgets.QSizePolicy.Policy.Preferred)
+    return label
 
 
 def _connect(devices: DeviceSet, name: str, on: bool) -> None:
