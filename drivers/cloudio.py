@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike
 
-from drivers.fileio import atomic_write_bytes
+from drivers.fileio import atomic_write_bytes, atomic_write_parts
 
 FORMATS = (".ply", ".pcd")
 # The optional fields the project knows, in file order, with their stored types.
@@ -195,8 +195,8 @@ def write_cloud(
     drivers.fileio.OutputError : the file cannot be written (names the path).
     """
     p = Path(path)
-    data = encode_cloud(_suffix(p), xyz_m, intensity, fields=fields, comment=comment)
-    atomic_write_bytes(p, data)
+    atomic_write_parts(p, cloud_buffers(_suffix(p), xyz_m, intensity, fields=fields,
+                                        comment=comment))
     return len(np.asarray(xyz_m))
 
 
@@ -207,6 +207,25 @@ def _suffix(p: Path) -> str:
     return suffix
 
 
+def cloud_buffers(
+    suffix: str,
+    xyz_m: ArrayLike,
+    intensity: ArrayLike,
+    *,
+    fields: Mapping[str, ArrayLike] | None = None,
+    comment: str = "polarfuse point cloud, metres",
+) -> tuple[bytes, memoryview]:
+    """The header and the body :func:`write_cloud` writes, for a writer with its own file
+    handling (a session's manifest). ``suffix`` is ``".ply"`` or ``".pcd"``. The body is a
+    view of the records, not a copy: copying a capture's few million points into one bytes
+    object held the interpreter lock ~40 ms, and the app's event loop waited on it."""
+    if suffix not in FORMATS:
+        raise ValueError(f"format {suffix!r}: expected one of {', '.join(FORMATS)}")
+    rec = cloud_records(xyz_m, intensity, fields)
+    header = _ply_header(rec, comment) if suffix == ".ply" else _pcd_header(rec, comment)
+    return header, rec.view(np.uint8).data
+
+
 def encode_cloud(
     suffix: str,
     xyz_m: ArrayLike,
@@ -215,13 +234,8 @@ def encode_cloud(
     fields: Mapping[str, ArrayLike] | None = None,
     comment: str = "polarfuse point cloud, metres",
 ) -> bytes:
-    """The bytes :func:`write_cloud` writes, for a writer with its own file handling (a
-    session's manifest). ``suffix`` is ``".ply"`` or ``".pcd"``."""
-    if suffix not in FORMATS:
-        raise ValueError(f"format {suffix!r}: expected one of {', '.join(FORMATS)}")
-    rec = cloud_records(xyz_m, intensity, fields)
-    header = _ply_header(rec, comment) if suffix == ".ply" else _pcd_header(rec, comment)
-    return header + rec.tobytes()
+    """The bytes of :func:`cloud_buffers`, as one object."""
+    return b"".join(cloud_buffers(suffix, xyz_m, intensity, fields=fields, comment=comment))
 
 
 # --------------------------------------------------------------------------------------- reading

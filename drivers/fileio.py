@@ -22,7 +22,7 @@ import contextlib
 import errno
 import os
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import IO
 
@@ -101,7 +101,18 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], obje
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
     """:func:`atomic_write` of one bytes object."""
-    atomic_write(path, lambda f: f.write(data))
+    atomic_write_parts(path, (data,))
+
+
+def atomic_write_parts(path: str | os.PathLike[str],
+                       parts: Iterable[bytes | memoryview]) -> None:
+    """:func:`atomic_write` of buffers one after the other (each one ``write``, no copy)."""
+
+    def write(f: IO[bytes]) -> None:
+        for part in parts:
+            f.write(part)
+
+    atomic_write(path, write)
 
 
 def atomic_write_text(path: str | os.PathLike[str], text: str, *, encoding: str = "utf-8") -> None:

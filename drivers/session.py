@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from drivers.cloudio import Cloud, decode_cloud, encode_cloud
-from drivers.fileio import AppendStream, atomic_write
+from drivers.cloudio import Cloud, cloud_buffers, decode_cloud
+from drivers.fileio import AppendStream, atomic_write, atomic_write_parts
 from drivers.jsonsafe import dumps, plain
 
 log = logging.getLogger(__name__)
@@ -112,9 +112,13 @@ class SessionWriter:
     # -- whole files ------------------------------------------------------------------------
     def write_bytes(self, rel: str, data: bytes) -> Path:
         """Write one whole file atomically and list it in the manifest."""
+        return self.write_parts(rel, (data,))
+
+    def write_parts(self, rel: str, parts: Iterable[bytes | memoryview]) -> Path:
+        """:meth:`write_bytes` of buffers written one after the other, not joined first."""
         rel = _check_rel(rel)
         path = self.root / rel
-        atomic_write(path, lambda f: f.write(data))
+        atomic_write_parts(path, parts)
         self._record(rel)
         self._write_manifest()
         return path
@@ -152,11 +156,11 @@ class SessionWriter:
         fields : further named (N,) arrays (point_index, frame, …), as cloudio stores them.
         """
         try:
-            data = encode_cloud(".ply", xyz_m, intensity, fields=fields,
-                                comment="polarfuse session cloud, LiDAR frame, metres")
+            parts = cloud_buffers(".ply", xyz_m, intensity, fields=fields,
+                                  comment="polarfuse session cloud, LiDAR frame, metres")
         except ValueError as exc:
             raise ValueError(f"{rel}: {exc}") from exc
-        return self.write_bytes(rel, data)
+        return self.write_parts(rel, parts)
 
     def add_file(self, rel: str) -> Path:
         """List a file written in place by someone else (e.g. a pcap writer) in the manifest."""
