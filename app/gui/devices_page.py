@@ -103,7 +103,9 @@ class CameraPanel(QtWidgets.QGroupBox):
         self.view.show_image(img.display, levels=(0, 255))
         lo, hi = float(img.mean_dn.min()), float(img.mean_dn.max())
         self.info.setText(f"frame {img.frame.seq}, mean of {img.n_averaged}, "
-                          f"{lo:.1f}–{hi:.1f} DN stretched")
+                          f"{lo:.1f}–{hi:.1f} DN")
+        self.info.setToolTip(f"the mean of the last {img.n_averaged} frames, {lo:.1f}–{hi:.1f} "
+                             "DN, stretched to the screen's range")
 
 
 class LidarPanel(QtWidgets.QGroupBox):
