@@ -141,6 +141,10 @@ class PcapWriter:
         self._ip_id = 0
         self.packets = 0
         self._size = 0
+        # (src, dst) → link header, addresses and ports: a receiver writes every datagram of
+        # one stream with the same pair, and parsing them again for each took half the call.
+        self._links: dict[tuple[tuple[str, int], tuple[str, int]],
+                          tuple[bytes, bytes, bytes, int, int]] = {}
         self._write(struct.pack("<IHHiIII", MAGIC_NS, 2, 4, 0, 0, SNAPLEN, LINKTYPE_ETHERNET))
 
     def _write(self, data: bytes) -> None:
@@ -178,8 +182,7 @@ class PcapWriter:
             raise ValueError(f"payload of {len(payload)} B exceeds the UDP maximum")
         if t_ns < 0:
             raise ValueError(f"t_ns={t_ns}: must be >= 0")
-        src_ip, src_port = _endpoint(src, "src")
-        dst_ip, dst_port = _endpoint(dst, "dst")
+        eth, src_packed, dst_packed, src_port, dst_port = self._link(src, dst)
         udp_len = _UDP_HDR + len(payload)
         ip_len = _IP_HDR + udp_len
         self._ip_id = (self._ip_id + 1) & 0xFFFF
@@ -187,12 +190,10 @@ class PcapWriter:
             struct.pack(
                 "!BBHHHBBH4s4s",
                 0x45, 0, ip_len, self._ip_id, 0x4000, 64, IPPROTO_UDP, 0,
-                src_ip.packed, dst_ip.packed,
+                src_packed, dst_packed,
             )
         )  # fmt: skip
         struct.pack_into("!H", ip, 10, _ip_checksum(bytes(ip)))
-        eth = _mac_for(dst_ip, is_dst=True) + _mac_for(src_ip, is_dst=False)
-        eth += struct.pack("!H", ETHERTYPE_IPV4)
         # UDP checksum 0 = "not computed", allowed over IPv4; Wireshark shows it as absent.
         udp = struct.pack("!HHHH", src_port, dst_port, udp_len, 0)
         frame_len = _ETH_HDR + ip_len
@@ -200,6 +201,23 @@ class PcapWriter:
         rec = struct.pack("<IIII", sec, nsec, frame_len, frame_len)
         self._write(b"".join((rec, eth, ip, udp, payload)))
         self.packets += 1
+
+    def _link(self, src: tuple[str, int], dst: tuple[str, int]
+              ) -> tuple[bytes, bytes, bytes, int, int]:
+        try:
+            link = self._links.get((src, dst))
+        except TypeError:  # an unhashable endpoint (a list): parsed, or refused, below
+            link = None
+        if link is None:
+            src_ip, src_port = _endpoint(src, "src")
+            dst_ip, dst_port = _endpoint(dst, "dst")
+            eth = (_mac_for(dst_ip, is_dst=True) + _mac_for(src_ip, is_dst=False)
+                   + struct.pack("!H", ETHERTYPE_IPV4))
+            link = (eth, src_ip.packed, dst_ip.packed, src_port, dst_port)
+            if len(self._links) < 64:  # a few streams: a bounded table
+                with contextlib.suppress(TypeError):
+                    self._links[(src, dst)] = link
+        return link
 
     def flush(self) -> None:
         """Hand anything buffered to the OS (records already go out whole, one write each)."""
