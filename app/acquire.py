@@ -438,7 +438,9 @@ class CaptureController:
             raise
         self.status = Status.FINISHED
         self._shutdown(complete=True, why="")
-        self._emit("done", message=f"cycle {self.summary.get('cycle_s')} s")
+        cycle = self.summary.get("cycle_s")
+        n = len(self.settings.angles_deg)
+        self._emit("done", message="" if cycle is None else f"{n} angles in {cycle:.2f} s")
         return self.summary
 
     # ------------------------------------------------------------------ startup

@@ -194,8 +194,10 @@ class CapturePage(QtWidgets.QWidget):
                 self.status.setText(f"cancelled: {ev.result.get('session')} is readable and "
                                     "marked incomplete")
             else:
-                self.status.setText(f"done: {ev.result.get('session')}, cycle "
-                                    f"{ev.result.get('cycle_s')} s")
+                cycle = ev.result.get("cycle_s")
+                took = (f", {len(self.per_angle)} angles in {cycle:.2f} s"
+                        if isinstance(cycle, float) else "")
+                self.status.setText(f"done: {ev.result.get('session')}{took}")
                 self.overall.setValue(100)
 
     def _progress(self, ev: CaptureEvent) -> None:
