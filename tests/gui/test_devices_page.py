@@ -51,11 +51,21 @@ def test_disconnect_and_reconnect_camera(gui, qtbot):
     qtbot.waitUntil(lambda: _health(gui, "camera") in LIVE, timeout=WAIT_MS)
     btn = page.camera.connect_btn
     assert btn.isChecked() and btn.text() == "Disconnect"
+    # A device's coming and going resizes no view: each resize draws the page again (a
+    # capture's start and end once stalled the event loop so).
+    qtbot.waitUntil(lambda: page.camera.view.shown > 0, timeout=WAIT_MS)
+    views = (page.camera.view, page.lidar.cloud, page.lidar.pano, page.polarizer)
+    sizes = [v.size() for v in views]
     btn.click()
     qtbot.waitUntil(lambda: _health(gui, "camera") is Health.OFF, timeout=WAIT_MS)
     assert btn.text() == "Connect"
+    qtbot.wait(100)  # the layouts' posted requests
+    assert [v.size() for v in views] == sizes
     btn.click()  # at once: the old thread may still be closing
     qtbot.waitUntil(lambda: _health(gui, "camera") in LIVE, timeout=WAIT_MS)
+    qtbot.waitUntil(lambda: page.camera.info.text().startswith("frame"), timeout=WAIT_MS)
+    qtbot.wait(100)
+    assert [v.size() for v in views] == sizes
 
 
 @pytest.mark.slow
