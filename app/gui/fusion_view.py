@@ -128,6 +128,11 @@ def box_segments(center_m: np.ndarray, size_m: np.ndarray) -> np.ndarray:
     return np.array([[corners[i], corners[j]] for i, j in edges])
 
 
+def _m(v: float | None) -> str:
+    """Metres to the millimetre; ``?`` for what is not known (a bounds target's height)."""
+    return "?" if v is None else f"{v:.3f}"
+
+
 def summary_text(summary: dict[str, Any]) -> str:
     """``fuse_session``'s summary in lines an operator reads: the pane, the target, the times,
     where the files went."""
@@ -138,8 +143,13 @@ def summary_text(summary: dict[str, Any]) -> str:
              "behind it" if g else "glass: none found"]
     if t is not None:
         near, far = t.get("range_interval_m") or (None, None)
-        lines.append(f"target: {target_label(t)} ({t.get('case')}), interval "
-                     f"{near}–{far} m, centre {t.get('center_lidar')} m (LiDAR frame)")
+        centre = ", ".join(_m(v) for v in t.get("center_lidar") or ())
+        line = (f"target: {target_label(t)} ({t.get('case')}), interval {_m(near)}–{_m(far)} m, "
+                f"centre [{centre}] m (LiDAR frame)")
+        widths = t.get("width_interval_m")
+        if widths:
+            line += f", {_m(widths[0])}–{_m(widths[1])} m wide at those ends"
+        lines.append(line)
     times = summary.get("timings_s") or {}
     lines.append("times: " + ", ".join(f"{k} {v:.1f} s" for k, v in times.items()))
     lines.append(f"written to {summary.get('out')}")

@@ -115,5 +115,12 @@ def test_summary_text_reads_as_lines():
                             "timings_s": {"cloud": 2.98}, "out": "/x/fusion"})
     assert text.splitlines() == [
         "glass: 4168 points on the pane, plane rms 10.2 mm, 7 slots blind behind it",
-        "target: 4.735 ± 0.010 m (contact), interval 4.71–4.76 m, centre [0.0, 4.7, -0.7] m "
-        "(LiDAR frame)", "times: cloud 3.0 s", "written to /x/fusion"]
+        "target: 4.735 ± 0.010 m (contact), interval 4.710–4.760 m, centre [0.000, 4.700, "
+        "-0.700] m (LiDAR frame)", "times: cloud 3.0 s", "written to /x/fusion"]
+    # a bounds target: its height is not known, its width is an interval
+    bounds = fv.summary_text({"target": {"range_m": None, "range_interval_m": [4.1, 5.3],
+                                         "case": "bounds", "center_lidar": [0.1, 4.7, None],
+                                         "width_interval_m": [0.39, 0.5]}})
+    assert bounds.splitlines()[1] == (
+        "target: 4.10–5.30 m (bounds), interval 4.100–5.300 m, centre [0.100, 4.700, ?] m "
+        "(LiDAR frame), 0.390–0.500 m wide at those ends")
