@@ -208,11 +208,12 @@ def _header(lines: list[str]) -> tuple[str | None, int]:
 def _parse_fast(lines: list[str]) -> tuple[str | None, np.ndarray]:
     """The table in one call of numpy's C parser: a 6400-row table in ~6 ms, against ~20 ms
     line by line, the interpreter lock held either way (the app loads one as a capture
-    starts). ValueError for anything it does not take whole; :func:`_parse_checked` says why."""
+    starts). ValueError for anything it does not take whole (a comment among the rows
+    included: the checked parse takes those); :func:`_parse_checked` says why."""
     mode, first = _header(lines)
     if first == len(lines):
         raise ValueError("no rows")
-    a = np.loadtxt(lines[first:], dtype=np.float64, comments="#", ndmin=2)
+    a = np.loadtxt(lines[first:], dtype=np.float64, comments=None, ndmin=2)
     if a.shape[0] == 0 or a.shape[1] != 1 + 2 * N_FOV:
         raise ValueError("not a whole table")
     if not np.array_equal(a[:, 0], np.arange(1, a.shape[0] + 1)):

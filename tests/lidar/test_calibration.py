@@ -64,6 +64,22 @@ def test_bad_cal_files(tmp_path: Path, text: str, match: str) -> None:
         load_calibration(path)
 
 
+@pytest.mark.parametrize("sep", ["\n", "\r\n", "\n\n", "\n# a note\n", "\n \t\n"])
+def test_a_table_reads_the_same_however_its_lines_are_spelled(tmp_path: Path, sep: str) -> None:
+    # numpy's parser reads the rows at once; a comment among them sends the table to the
+    # line-by-line parse: either way the same values, and an inline comment is refused by both
+    rows = [f"{i} " + "\t".join(f"{0.25 * i + k:.6f}" for k in range(16)) for i in (1, 2, 3)]
+    path = tmp_path / "t.cal"
+    path.write_bytes(("VERSION 1\n" + sep.join(rows) + "\n").encode())
+    cal = load_calibration(path)
+    want = np.array([[0.25 * i + k for k in range(16)] for i in (1, 2, 3)])
+    np.testing.assert_array_equal(cal.azimuth_deg, want[:, 0::2])
+    np.testing.assert_array_equal(cal.elevation_deg, want[:, 1::2])
+    path.write_text(rows[0] + " # inline\n")
+    with pytest.raises(ValueError, match=r"t\.cal:1: 19 columns"):
+        load_calibration(path)
+
+
 @pytest.mark.slow
 def test_save_and_load_round_trip(capture: Capture, tmp_path: Path) -> None:
     cal = load_calibration(capture.cal)
