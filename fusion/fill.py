@@ -45,7 +45,7 @@ class TargetBlob:
     bottom_n : columns that gave an edge sample.
     touches_bottom : the blob reaches the footprint's bottom (its floor contact is hidden).
     top_v : the blob's top row at its central columns (median), pixels.
-    contrast : median |S0 − background| inside the blob over the residual's σ.
+    contrast : median |S0 − background| inside the blob over the residual's σ outside it.
     edge : the lowest edge measured on all Stokes planes (:mod:`fusion.footedge`), where the
         foot is in view; ``bottom_line`` and ``u_range`` are then its.
     """
@@ -128,8 +128,12 @@ def row_background(sm: np.ndarray, footprint: np.ndarray, *, passes: int = 3,
     footprint pixels at either side, at least ``min_band_px``): the target stands inside the
     pane, clear of its sides, but may cover most of the row (a cart as wide as the door), so
     the row's own median may be the target's level. The line is then refitted by least squares
-    to the pixels within 2.5 robust σ of it, ``passes`` times, so the lens's fall-off toward
-    the image's edge is followed while the target's pixels are left out.
+    to the pixels within 2.5 σ of it, ``passes`` times, so the lens's fall-off toward the
+    image's edge is followed while the target's pixels are left out. That σ is the image's
+    noise (:func:`noise_sigma`), not the residual's spread: a target covering much of the
+    footprint (door-cart-wide's cart, over a third of it) spreads the residual, and its
+    pixels, 4 noise σ off the line, fell within 2.5 of those σ and drew the row's line onto
+    the target.
     """
     w = sm.shape[1]
     n = footprint.sum(axis=1)
@@ -141,10 +145,10 @@ def row_background(sm: np.ndarray, footprint: np.ndarray, *, passes: int = 3,
     two = np.isfinite(m_l) & np.isfinite(m_r) & (du > 0)
     b = np.where(two, (m_r - m_l) / np.where(two, du, 1.0), 0.0)
     a = np.where(two, m_l - b * u_l, np.where(np.isfinite(m_l), m_l, 0.0))
+    sig = noise_sigma(sm, footprint)
     for _ in range(passes):
         bg = a[:, None] + b[:, None] * u
         res = sm - bg
-        sig = 1.4826 * float(np.median(np.abs(res[footprint]))) if footprint.any() else 0.0
         wgt = (footprint & (np.abs(res) <= 2.5 * max(sig, 1e-12))).astype(np.float64)
         s0, s1, s2 = wgt.sum(1), (wgt * u).sum(1), (wgt * u * u).sum(1)
         t0, t1 = (wgt * sm).sum(1), (wgt * u * sm).sum(1)
@@ -153,6 +157,16 @@ def row_background(sm: np.ndarray, footprint: np.ndarray, *, passes: int = 3,
         a = np.where(ok, (s2 * t0 - s1 * t1) / np.where(ok, det, 1.0), a)
         b = np.where(ok, (s0 * t1 - s1 * t0) / np.where(ok, det, 1.0), b)
     return a[:, None] + b[:, None] * u
+
+
+def noise_sigma(sm: np.ndarray, footprint: np.ndarray, *, lag_px: int = 30) -> float:
+    """The noise σ of ``sm`` in ``footprint``: the robust spread of the differences between
+    pixels ``lag_px`` apart along a row, over √2. At that lag the smoothing (σ ≤ 10 px) leaves
+    them nearly independent, the background's slope adds little, and a target's pixels differ
+    from each other no more than the noise does: only its outline's few pixels are outliers."""
+    both = footprint[:, lag_px:] & footprint[:, :-lag_px]
+    d = (sm[:, lag_px:] - sm[:, :-lag_px])[both]
+    return 1.4826 * float(np.median(np.abs(d))) / np.sqrt(2) if d.size else 0.0
 
 
 def _end_band(sm: np.ndarray, footprint: np.ndarray, nb: np.ndarray, *, side: int
@@ -213,8 +227,23 @@ def segment_target(s0: np.ndarray, footprint: np.ndarray, *, sigma_px: float = 3
     if stats[big, cv2.CC_STAT_AREA] < min_area_px:
         return None
     mask = labels == big
-    contrast = float(np.median(np.abs(res[mask])) / sig)
+    contrast = float(np.median(np.abs(res[mask])) / _sigma_outside(res, footprint, mask, sig))
     return _edges(sm, mask, footprint, contrast)
+
+
+def _sigma_outside(res: np.ndarray, footprint: np.ndarray, mask: np.ndarray, sig: float, *,
+                   grow_px: int = 6, min_px: int = 1000) -> float:
+    """The residual's robust σ in ``footprint`` outside ``mask`` grown by ``grow_px`` (its
+    blurred outline), at most ``sig`` (the whole footprint's): a target covering much of the
+    footprint spreads the whole's residual, and its contrast measured in that σ is too low
+    (door-cart-wide at 10⁻³ lx, 25 frames, seed 1, 6 px: 3.3 σ, against the rest 3.8 σ)."""
+    import cv2
+
+    k = np.ones((2 * grow_px + 1, 2 * grow_px + 1), np.uint8)
+    out = footprint & ~cv2.dilate(mask.astype(np.uint8), k).astype(bool)
+    if out.sum() < min_px:
+        return sig
+    return min(sig, 1.4826 * float(np.median(np.abs(res[out]))))
 
 
 def _edges(sm: np.ndarray, mask: np.ndarray, footprint: np.ndarray, contrast: float
@@ -298,7 +327,12 @@ def find_target(stokes: np.ndarray, footprint: np.ndarray, *,
     refuse every one of them: none of the 20 empty sessions gives a target at these gates
     (the nearest, at 10⁻² lx, a blob of 3.05 σ with that 74 σ step), nor at the 4 σ and 4 of
     before. With them glass-door at 10⁻³ lx, 25 frames is ranged on all ten seeds, nine within
-    2σ; at 4 σ and 4 it was six, five within 2σ.
+    2σ; at 4 σ and 4 it was six, five within 2σ. Since the rows' background is refitted within
+    noise σ and a blob's contrast is measured against the residual outside it, glass-door at
+    10⁻³ lx, 25 frames is ranged within 2σ on all ten seeds, door-cart-wide (a cart over a
+    third of the footprint) on seeds 0–2 of 0–3 (seed 3 refused: its foot's row known to
+    10 px), and door-empty still gives no target on seeds 0–9 at 10⁻² and 10⁻³ lx, 25 frames
+    (its blobs: 4.2 σ at the most, every one refused by the foot's gates).
     """
     from fusion.footedge import foot_edge
 

@@ -3,7 +3,7 @@ wide as most of the door; the door's place, one moved right until the cabinet in
 hides part of it, and one where a low cabinet hides the cart's foot; a window with the cart
 close behind it), rendered at 10⁻² lx, 25 frames per angle: the range holds (contact: error
 ≤ 2 % of range and within 2σ, lateral ≤ 5 cm) and so do the bounds (the interval holds the
-truth, no wider than the geometric one + 10 %).
+truth, no wider than the geometric one + 10 %). The wide cart is ranged at 10⁻³ lx too.
 """
 
 from __future__ import annotations
@@ -49,3 +49,17 @@ def test_bounds_hold_where_the_contact_is_hidden(fuse_session, tmp_path, name):
     g_near, g_far = true_t["range_interval_geometric_m"]
     assert far - near <= 1.1 * (g_far - g_near)
     _width_holds(t, true_t)
+
+
+@pytest.mark.slow
+def test_wide_cart_ranged_at_a_thousandth_of_a_lux(fuse_session, tmp_path):
+    # The cart covers over a third of the door's footprint and stands ~15 px clear of its
+    # frame: at 10⁻³ lx, 25 frames per angle its rows' background must still come from the row
+    # ends and its contrast from the residual beside it (seeds 0-2 ranged within 0.4 %, seed 3
+    # refused).
+    res, truth = _fused(fuse_session(str(SCENES / "door-cart-wide.json"), lux=1e-3), tmp_path)
+    t = res.target
+    assert t is not None and t.case == "contact", res.target_notes
+    r_true = truth["targets"][0]["footprint_range_m"]
+    err = t.range_m - r_true
+    assert abs(err) <= 0.02 * r_true and abs(err) <= 2 * t.range_sigma_m, (t.range_m, r_true)
