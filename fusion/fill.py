@@ -246,12 +246,19 @@ def _sigma_outside(res: np.ndarray, footprint: np.ndarray, mask: np.ndarray, sig
     return min(sig, 1.4826 * float(np.median(np.abs(res[out]))))
 
 
-def _edges(sm: np.ndarray, mask: np.ndarray, footprint: np.ndarray, contrast: float
-           ) -> TargetBlob | None:
+def inner_columns(mask: np.ndarray) -> tuple[int, int]:
+    """The first and last of the central 80 % of the columns ``mask`` (H, W) covers (its
+    rounded corners left out)."""
     cols = np.flatnonzero(mask.any(axis=0))
     c0, c1 = int(cols[0]), int(cols[-1])
     span = c1 - c0
-    inner = np.arange(c0 + int(0.1 * span), c1 - int(0.1 * span) + 1)
+    return c0 + int(0.1 * span), c1 - int(0.1 * span)
+
+
+def _edges(sm: np.ndarray, mask: np.ndarray, footprint: np.ndarray, contrast: float
+           ) -> TargetBlob | None:
+    i0, i1 = inner_columns(mask)
+    inner = np.arange(i0, i1 + 1)
     h = mask.shape[0]
     us, vs, gaps = [], [], []
     for u in inner:

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fusion.cloud import Cloud, fit_plane_ransac
-from fusion.fill import TargetBlob
+from fusion.fill import TargetBlob, inner_columns
 
 log = logging.getLogger(__name__)
 
@@ -171,7 +171,16 @@ def range_target(blob: TargetBlob, floor: Floor, pane_plane: np.ndarray | None, 
     h_cam = float(origin @ floor.plane[:3] + floor.plane[3])
     sigma = float(np.sqrt((dr_dv * sigma_v) ** 2 + (r * floor.sigma_h_m / h_cam) ** 2
                           + 0.005 ** 2))
-    center, size = _front_face(blob, floor, origin, floor_pts, K=K, dist=dist, R=R, t=t)
+    # The face spans the blob's inner columns, not the foot edge's: at 10⁻³ lx the step at the
+    # foot is found on part of them only (door-cart-wide seed 7: columns 257-348 of 267-459).
+    face_pts = floor_pts
+    if blob.mask.any():
+        ends_u = np.asarray(inner_columns(blob.mask), float)
+        o_e, d_e = camera_rays(np.column_stack([ends_u, np.polyval(line, ends_u)]), K=K,
+                               dist=dist, R=R, t=t)
+        ends = ray_plane(o_e, d_e, floor.plane)
+        face_pts = ends if np.all(np.isfinite(ends)) else floor_pts
+    center, size = _front_face(blob, floor, origin, face_pts, K=K, dist=dist, R=R, t=t)
     return Target(r, sigma, (r - 2 * sigma, r + 2 * sigma), CONTACT, center, size, floor_pts)
 
 
