@@ -133,7 +133,7 @@ def fuse_session(session: Path, calib_path: Path, *, progress: Any = None,
     return files, {"session": str(session), "target": target, "glass": glass,
                    "depth_model": depth_model,
                    "target_notes": list(res.target_notes),
-        "pane_outline": None if res.outline is None else res.outline.as_json(),
+                   "pane_outline": None if res.outline is None else res.outline.as_json(),
                    "timings_s": {k: round(v, 4) for k, v in res.timings_s.items()}}
 
 
@@ -195,7 +195,7 @@ def fused_ply(res: Any) -> bytes:
     """The LiDAR and image-derived points in the project's one PLY layout (``drivers.cloudio``):
     x y z, intensity, dop, aop, edge (1 on a Canny edge of S0), source (0 LiDAR, 1 image),
     visible, point_index (the LiDAR slot, -1 for image points), then s0 and edge_strength."""
-    from drivers.cloudio import encode_cloud
+    from drivers.cloudio import cloud_buffers
     from fusion.cloud import SOURCE_IMAGE
 
     lid, img = res.cloud, res.image_cloud
@@ -217,7 +217,8 @@ def fused_ply(res: Any) -> bytes:
         "s0": np.concatenate([p.s0, at(res.stokes[0])]),
         "edge_strength": strength,
     }
-    return encode_cloud(".ply", np.concatenate([lid.xyz_m, img.xyz_m]),
-                        np.concatenate([lid.intensity, np.zeros(n_i)]), fields=fields,
-                        comment="polarfuse fused cloud, LiDAR frame (X right, Y forward, Z up), "
-                                "metres; source 0 = LiDAR, 1 = image")
+    return b"".join(cloud_buffers(
+        ".ply", np.concatenate([lid.xyz_m, img.xyz_m]),
+        np.concatenate([lid.intensity, np.zeros(n_i)]), fields=fields,
+        comment="polarfuse fused cloud, LiDAR frame (X right, Y forward, Z up), "
+                "metres; source 0 = LiDAR, 1 = image"))

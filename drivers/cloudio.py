@@ -226,18 +226,6 @@ def cloud_buffers(
     return header, rec.view(np.uint8).data
 
 
-def encode_cloud(
-    suffix: str,
-    xyz_m: ArrayLike,
-    intensity: ArrayLike,
-    *,
-    fields: Mapping[str, ArrayLike] | None = None,
-    comment: str = "polarfuse point cloud, metres",
-) -> bytes:
-    """The bytes of :func:`cloud_buffers`, as one object."""
-    return b"".join(cloud_buffers(suffix, xyz_m, intensity, fields=fields, comment=comment))
-
-
 # --------------------------------------------------------------------------------------- reading
 
 
