@@ -214,8 +214,10 @@ def _check_replayable(replay: Path) -> None:
     if manifest.get("complete", True) is True:
         return
     cut = manifest.get("interrupted") or {}
-    how = " ".join(str(x) for x in (cut.get("why"), "during", cut.get("during")) if x) or \
-        str(manifest.get("status") or "not finished")
+    parts = (cut.get("why"), cut.get("during") and f"during {cut['during']}")
+    # No record of an interruption: the process died (kill -9, power) in that state.
+    how = " ".join(str(p) for p in parts if p) or \
+        f"it stopped while {manifest.get('status') or 'not finished'}"
     raise ValueError(f"--replay: {replay}: its capture is incomplete ({how}), so a capture of "
                      f"its replay cannot finish; `polarfuse sim replay {replay}` streams what it "
                      "holds")

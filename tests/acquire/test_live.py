@@ -99,7 +99,7 @@ def test_kill_9_mid_capture_leaves_an_intact_incomplete_session(tmp_path) -> Non
                      str(tmp_path / "KR"))
     _, stderr = again.communicate(timeout=60)
     assert again.returncode == 2, stderr
-    assert f"{out}: its capture is incomplete" in stderr
+    assert f"{out}: its capture is incomplete (it stopped while running)" in stderr
     assert not (tmp_path / "KR").exists()
 
 
