@@ -117,8 +117,8 @@ def test_colour_levels_from_a_sample_match_the_whole_image(rng):
     # 1-D values (a cloud's reflectivity) are sampled too; a sparse image is not missed
     vals = img[np.isfinite(img)]
     assert abs(colour_levels(vals)[1] - want[1]) < 0.03 * span
-    sparse = np.full((64, 64), np.nan, np.float32)
-    sparse[1, 1], sparse[2, 3] = 0.2, 0.6
+    sparse = np.full((1024, 1024), np.nan, np.float32)  # sampled every 4th pixel each way
+    sparse[1, 1], sparse[2, 3] = 0.2, 0.6  # neither on that grid
     lo, hi = colour_levels(sparse)
     assert 0.2 <= lo < 0.21 and 0.59 < hi <= 0.6
     assert colour_levels(np.full((8, 8), np.nan)) == (0.0, 1.0)
