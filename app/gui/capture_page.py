@@ -49,7 +49,6 @@ class CapturePage(QtWidgets.QWidget):
         self.start_btn.setObjectName("capture_start")
         # Until the start-up job has loaded the kernels: a capture that compiled them itself
         # would hold the interpreter lock, and the window, for seconds on a machine's first run.
-        self.kernels_ready = False
         self.start_btn.setEnabled(False)
         self.start_btn.setToolTip("waiting for the compiled kernels to load")
         self.cancel_btn = QtWidgets.QPushButton("Cancel")
@@ -178,7 +177,6 @@ class CapturePage(QtWidgets.QWidget):
             self.dop.show_image(ev.dop, levels=ev.dop_levels)
             self.aop.show_image(ev.aop_deg, levels=(0.0, 180.0))
         elif isinstance(ev, JobDone) and ev.name == WARM:
-            self.kernels_ready = True
             self.start_btn.setToolTip("")
             if not ev.ok:
                 self.status.setText(f"the kernels did not load ({ev.error}): the first "
