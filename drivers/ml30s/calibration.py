@@ -180,11 +180,12 @@ def load_calibration(path: str | os.PathLike[str]) -> AngleTable:
     p = Path(path)
     with open(p, encoding="ascii", errors="replace") as f:
         lines = f.read().splitlines()
+    mode, first = _header(lines)
     try:
-        mode, a = _parse_fast(lines)
+        a = _parse_fast(lines[first:])
     except ValueError:
         # Parsed again line by line only to say which line is wrong, and how.
-        mode, a = _parse_checked(lines, p)
+        a = _parse_checked(lines, first, p)
     if mode is not None:
         suffix = mode.rsplit("_160", 1)[-1].lstrip("_") if "_160" in mode else ""
         want = _ROWS_FOR_MODE.get(suffix)
@@ -205,25 +206,24 @@ def _header(lines: list[str]) -> tuple[str | None, int]:
     return mode, len(lines)
 
 
-def _parse_fast(lines: list[str]) -> tuple[str | None, np.ndarray]:
-    """The table in one call of numpy's C parser: a 6400-row table in ~6 ms, against ~20 ms
-    line by line, the interpreter lock held either way (the app loads one as a capture
+def _parse_fast(rows: list[str]) -> np.ndarray:
+    """The table's rows in one call of numpy's C parser: a 6400-row table in ~6 ms, against
+    ~20 ms line by line, the interpreter lock held either way (the app loads one as a capture
     starts). ValueError for anything it does not take whole (a comment among the rows
     included: the checked parse takes those); :func:`_parse_checked` says why."""
-    mode, first = _header(lines)
-    if first == len(lines):
+    if not rows:
         raise ValueError("no rows")
-    a = np.loadtxt(lines[first:], dtype=np.float64, comments=None, ndmin=2)
+    a = np.loadtxt(rows, dtype=np.float64, comments=None, ndmin=2)
     if a.shape[0] == 0 or a.shape[1] != 1 + 2 * N_FOV:
         raise ValueError("not a whole table")
     if not np.array_equal(a[:, 0], np.arange(1, a.shape[0] + 1)):
         raise ValueError("row indices out of order")
-    return mode, a
+    return a
 
 
-def _parse_checked(lines: list[str], p: Path) -> tuple[str | None, np.ndarray]:
-    """The table line by line, each line checked: the first fault raises, naming the line."""
-    mode, first = _header(lines)
+def _parse_checked(lines: list[str], first: int, p: Path) -> np.ndarray:
+    """The rows from ``lines[first]`` on, line by line, each checked: the first fault raises,
+    naming the line."""
     rows: list[list[float]] = []
     for lineno, line in enumerate(lines[first:], first + 1):
         text = line.strip()
@@ -241,7 +241,7 @@ def _parse_checked(lines: list[str], p: Path) -> tuple[str | None, np.ndarray]:
         rows.append(values)
     if not rows:
         raise ValueError(f"{p}: no calibration rows")
-    return mode, np.asarray(rows, dtype=np.float64)
+    return np.asarray(rows, dtype=np.float64)
 
 
 def table_from_pairs(
