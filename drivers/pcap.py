@@ -141,10 +141,11 @@ class PcapWriter:
         self._ip_id = 0
         self.packets = 0
         self._size = 0
-        # (src, dst) → link header, addresses and ports: a receiver writes every datagram of
-        # one stream with the same pair, and parsing them again for each took half the call.
-        self._links: dict[tuple[tuple[str, int], tuple[str, int]],
-                          tuple[bytes, bytes, bytes, int, int]] = {}
+        # The last (src, dst) and its link header, addresses and ports: a receiver writes every
+        # datagram of its stream with the same pair, and parsing them again for each took half
+        # the call.
+        self._pair: tuple[object, object] | None = None
+        self._link_header = (b"", b"", b"", 0, 0)
         self._write(struct.pack("<IHHiIII", MAGIC_NS, 2, 4, 0, 0, SNAPLEN, LINKTYPE_ETHERNET))
 
     def _write(self, data: bytes) -> None:
@@ -204,20 +205,14 @@ class PcapWriter:
 
     def _link(self, src: tuple[str, int], dst: tuple[str, int]
               ) -> tuple[bytes, bytes, bytes, int, int]:
-        try:
-            link = self._links.get((src, dst))
-        except TypeError:  # an unhashable endpoint (a list): parsed, or refused, below
-            link = None
-        if link is None:
+        if (src, dst) != self._pair:
             src_ip, src_port = _endpoint(src, "src")
             dst_ip, dst_port = _endpoint(dst, "dst")
             eth = (_mac_for(dst_ip, is_dst=True) + _mac_for(src_ip, is_dst=False)
                    + struct.pack("!H", ETHERTYPE_IPV4))
-            link = (eth, src_ip.packed, dst_ip.packed, src_port, dst_port)
-            if len(self._links) < 64:  # a few streams: a bounded table
-                with contextlib.suppress(TypeError):
-                    self._links[(src, dst)] = link
-        return link
+            self._pair = (src, dst)
+            self._link_header = (eth, src_ip.packed, dst_ip.packed, src_port, dst_port)
+        return self._link_header
 
     def flush(self) -> None:
         """Hand anything buffered to the OS (records already go out whole, one write each)."""
