@@ -28,8 +28,9 @@ PLY is binary little-endian 1.0, PCD is v0.7 binary; both readers here read what
 write and the ASCII variants. KITTI ``.bin`` (:func:`write_kitti_bin`) is the flat float32
 x, y, z, reflectance record per point that the KITTI odometry set and its tools use.
 
-Every file goes through :func:`drivers.fileio.atomic_write_bytes`: a reader never sees half a
-file, and a full disk raises ``OutputError`` naming the final path.
+Every file goes through :func:`drivers.fileio.atomic_write_parts`, the records written from
+the array (no copy): a reader never sees half a file, and a full disk raises ``OutputError``
+naming the final path.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike
 
-from drivers.fileio import atomic_write_bytes, atomic_write_parts
+from drivers.fileio import atomic_write_parts
 
 FORMATS = (".ply", ".pcd")
 # The optional fields the project knows, in file order, with their stored types.
@@ -369,7 +370,7 @@ def write_kitti_bin(path: str | os.PathLike[str], xyz_m: ArrayLike, reflectance:
     Returns the points written. Raises ``ValueError`` on shapes that do not fit.
     """
     rec = cloud_records(xyz_m, reflectance)
-    atomic_write_bytes(Path(path), rec.tobytes())
+    atomic_write_parts(Path(path), (rec.view(np.uint8).data,))
     return len(rec)
 
 

@@ -107,12 +107,7 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
 def atomic_write_parts(path: str | os.PathLike[str],
                        parts: Iterable[bytes | memoryview]) -> None:
     """:func:`atomic_write` of buffers one after the other (each one ``write``, no copy)."""
-
-    def write(f: IO[bytes]) -> None:
-        for part in parts:
-            f.write(part)
-
-    atomic_write(path, write)
+    atomic_write(path, lambda f: f.writelines(parts))
 
 
 def atomic_write_text(path: str | os.PathLike[str], text: str, *, encoding: str = "utf-8") -> None:
