@@ -57,6 +57,12 @@ class FootEdge:
     weights: np.ndarray
     snr: float
 
+    @property
+    def slope_dropped(self) -> bool:
+        """The slope was too noisy to keep: the line is level, its slope's variance 0 (how
+        :func:`_edge_line` gives it)."""
+        return bool(self.cov[0, 0] == 0.0)
+
     def sigma_v_px(self, u: float) -> float:
         """σ of the edge row at column ``u``, pixels."""
         x = np.array([u, 1.0])

@@ -139,7 +139,7 @@ def range_target(blob: TargetBlob, floor: Floor, pane_plane: np.ndarray | None, 
     u0, u1 = blob.u_range
     us = np.arange(u0, u1 + 1, dtype=float)
     line = blob.bottom_line
-    if blob.edge is not None and blob.edge.cov[0, 0] == 0.0 and not blob.touches_bottom:
+    if blob.edge is not None and blob.edge.slope_dropped and not blob.touches_bottom:
         # The edge's slope was too noisy to keep: the foot is taken to run along the pane (a
         # target stands square to the wall it is behind), a line the camera's roll and the
         # lens tilt in the image off its centre; level there, it is nearer than the foot at
